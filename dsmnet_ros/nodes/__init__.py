@@ -1,0 +1,1 @@
+"""rclpy nodes: the only modules of dsmnet_ros that import rclpy."""

@@ -1,0 +1,81 @@
+"""The ``dsmnet`` command-line tool: one entry point, one module per subcommand.
+
+Each subcommand lives in ``dsmnet_ros/tools/<module>.py`` and exposes
+``add_arguments(parser: argparse.ArgumentParser) -> None`` and ``run(args) -> int``.
+Modules are imported lazily, so ``dsmnet --help`` stays fast and a subcommand's heavy
+dependencies (torch, rclpy) load only when it runs.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from dsmnet_ros.errors import DsmnetError
+
+#: subcommand -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("dsmnet_ros.tools.simulate", "simulate LiDAR captures (HPMB protocol, vehicle scale) and training sets"),
+    "replay": ("dsmnet_ros.tools.replay", "publish a rosbag2 / MCAP / ROS 1 bag into ROS 2 topics"),
+    "refine-bag": ("dsmnet_ros.tools.refine_bag", "refine a bag offline with the refiner pipeline"),
+    "convert-kitti": ("dsmnet_ros.tools.convert_kitti", "convert a KITTI odometry sequence to a rosbag2 MCAP"),
+    "convert-frames": ("dsmnet_ros.tools.convert_frames", "convert PCD/PLY/NPY frames plus a poses file to a bag"),
+    "train": ("dsmnet_ros.tools.train", "train the DSMNet model on simulated training sets"),
+    "evaluate": ("dsmnet_ros.tools.evaluate", "evaluate the DSMNet model on held-out sets"),
+    "benchmark": ("dsmnet_ros.tools.benchmark", "run the DSMNet vs classical comparison benchmark"),
+}
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2, no traceback."""
+
+
+def _load(name: str):
+    module_name, _ = SUBCOMMANDS[name]
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if err.name == module_name:
+            return None
+        raise
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dsmnet", description="dsmnet_ros command-line tools")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_text) in SUBCOMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
+        parser = build_parser()
+        if argv and argv[0] not in ("-h", "--help"):
+            parser.print_usage(sys.stderr)
+            print(f"dsmnet: error: unknown command {argv[0]!r} (choose from {', '.join(SUBCOMMANDS)})",
+                  file=sys.stderr)
+            return 2
+        parser.print_help()
+        return 0
+    name = argv[0]
+    module = _load(name)
+    if module is None:
+        print(f"dsmnet: the '{name}' subcommand is not available in this build yet", file=sys.stderr)
+        return 2
+    parser = argparse.ArgumentParser(prog=f"dsmnet {name}", description=SUBCOMMANDS[name][1])
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except (CliError, DsmnetError, FileNotFoundError) as err:
+        print(f"dsmnet {name}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"dsmnet {name}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
