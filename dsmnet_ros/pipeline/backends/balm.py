@@ -1,0 +1,285 @@
+"""BALM-style plane bundle adjustment over a window: our own implementation after Liu & Zhang,
+"BALM: Bundle Adjustment for Lidar Mapping" (RA-L 2021), a classical baseline of the paper.
+
+1. **Plane features.** The window's points (each frame subsampled to ``max_points_per_frame``)
+   are put in the world frame with the current poses and hashed into voxels of
+   ``voxel_size``. A voxel is a plane feature when it holds >= ``min_points_per_voxel`` points from
+   >= 2 frames and its covariance eigenvalues satisfy lambda_min / lambda_mid < ``planarity_ratio``.
+   Voxels that fail are split into 8 children, down to ``max_depth`` levels (BALM's adaptive
+   voxelisation).
+2. **Eigenvalue cost.** For the fixed voxel association, the cost is
+   ``sum_v N_v * lambda_min(C_v)``, where C_v is the covariance of all points in voxel v under the
+   current poses: the sum of squared distances to each voxel's best plane.
+3. **Levenberg-Marquardt over the window poses.** The residual of point i in voxel v is
+   ``n_v . (w_i - c_v)`` with n_v the smallest eigenvector and c_v the centroid of v. Its
+   Jacobian differentiates w_i and the centroid c_v (which couples every frame that sees v);
+   the normal's dependence is dropped, which leaves the gradient exact (n_v minimises the
+   Rayleigh quotient, so its first-order effect on the cost vanishes) and approximates the
+   Hessian. Poses are perturbed on the left about the window centroid o:
+   ``w' = w + omega x (w - o) + v``. LM damping adapts to whether the true eigenvalue cost
+   fell. The first ``max(1, n_fixed)`` poses stay fixed (the gauge).
+4. Association and LM are repeated ``outer_iterations`` times; the output is the union of all
+   (not subsampled) points under the refined poses.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from dsmnet_ros.errors import ConfigError
+from dsmnet_ros.geometry.se3 import make_T, transform_points
+from dsmnet_ros.pipeline.backend import Backend, Window, WindowResult, register_backend
+
+
+@dataclass
+class BalmOptions:
+    """Options of the BALM-style backend (ROS parameters ``backend.balm.<field>``).
+
+    Attributes:
+        voxel_size: edge of the root voxels in metres.
+        max_depth: how many times a non-planar voxel may be split into 8 children.
+        min_points_per_voxel: fewer points and a voxel is not a feature.
+        planarity_ratio: a voxel is planar when lambda_min / lambda_mid is below this.
+        max_points_per_frame: frames are randomly subsampled to this many points for the BA.
+        max_iterations: LM iterations per association.
+        outer_iterations: re-associations (voxelise again with the refined poses).
+        initial_damping: initial LM damping factor (relative to diag(H)).
+        seed: seed of the subsampling.
+    """
+
+    voxel_size: float = 0.5
+    max_depth: int = 2
+    min_points_per_voxel: int = 10
+    planarity_ratio: float = 0.04
+    max_points_per_frame: int = 4000
+    max_iterations: int = 15
+    outer_iterations: int = 2
+    initial_damping: float = 1e-3
+    seed: int = 0
+
+    def validate(self) -> None:
+        if not (np.isfinite(self.voxel_size) and self.voxel_size > 0):
+            raise ConfigError(f"backend.balm.voxel_size must be > 0 m, got {self.voxel_size}")
+        if not 0 <= self.max_depth <= 6:
+            raise ConfigError(f"backend.balm.max_depth must be in [0, 6], got {self.max_depth}")
+        if self.min_points_per_voxel < 4:
+            raise ConfigError(f"backend.balm.min_points_per_voxel must be >= 4, got {self.min_points_per_voxel}")
+        if not (0 < self.planarity_ratio <= 1):
+            raise ConfigError(f"backend.balm.planarity_ratio must be in (0, 1], got {self.planarity_ratio}")
+        if self.max_points_per_frame < 10:
+            raise ConfigError(f"backend.balm.max_points_per_frame must be >= 10, got {self.max_points_per_frame}")
+        if self.max_iterations < 1:
+            raise ConfigError(f"backend.balm.max_iterations must be >= 1, got {self.max_iterations}")
+        if self.outer_iterations < 1:
+            raise ConfigError(f"backend.balm.outer_iterations must be >= 1, got {self.outer_iterations}")
+        if not (np.isfinite(self.initial_damping) and self.initial_damping > 0):
+            raise ConfigError(f"backend.balm.initial_damping must be > 0, got {self.initial_damping}")
+
+
+@dataclass
+class PlaneFeatures:
+    """The voxel association of one BA round.
+
+    Attributes:
+        frame: (P,) frame index of each feature point.
+        points_sensor: (P, 3) float64 feature points in their sensor frame.
+        voxel: (P,) voxel id in [0, V) of each feature point.
+        n_voxels: V.
+    """
+
+    frame: np.ndarray
+    points_sensor: np.ndarray
+    voxel: np.ndarray
+    n_voxels: int
+
+
+def _voxel_stats(points_world: np.ndarray, voxel: np.ndarray, n_voxels: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-voxel count (V,), centroid (V, 3), eigenvalues (V, 3) ascending, eigenvectors (V, 3, 3)."""
+    count = np.bincount(voxel, minlength=n_voxels).astype(np.float64)
+    safe = np.maximum(count, 1.0)
+    centroid = np.stack([np.bincount(voxel, points_world[:, a], n_voxels) for a in range(3)], axis=1) / safe[:, None]
+    centred = points_world - centroid[voxel]
+    cov = np.empty((n_voxels, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(voxel, centred[:, a] * centred[:, b], n_voxels) / safe
+    eigval, eigvec = np.linalg.eigh(cov)
+    return count, centroid, eigval, eigvec
+
+
+def plane_cost(points_world: np.ndarray, voxel: np.ndarray, n_voxels: int) -> float:
+    """BALM's eigenvalue cost: sum over voxels of N_v * lambda_min(C_v) (m^2)."""
+    count, _, eigval, _ = _voxel_stats(points_world, voxel, n_voxels)
+    return float(np.sum(count * np.maximum(eigval[:, 0], 0.0)))
+
+
+def extract_planes(points_sensor: list[np.ndarray], T_world_sensor: np.ndarray, options: BalmOptions
+                   ) -> PlaneFeatures:
+    """Adaptive voxelisation of the window into plane features (see the module docstring)."""
+    frame = np.concatenate([np.full(len(p), k, dtype=np.int64) for k, p in enumerate(points_sensor)])
+    local = np.concatenate(points_sensor, axis=0) if points_sensor else np.zeros((0, 3))
+    world = np.concatenate([transform_points(T, p) for T, p in zip(T_world_sensor, points_sensor)], axis=0) \
+        if points_sensor else np.zeros((0, 3))
+    pending = np.arange(len(world))
+    kept_points: list[np.ndarray] = []
+    kept_voxel: list[np.ndarray] = []
+    n_voxels = 0
+    for depth in range(options.max_depth + 1):
+        if len(pending) == 0:
+            break
+        size = options.voxel_size / (2**depth)
+        keys = np.floor(world[pending] / size).astype(np.int64)
+        _, inverse = np.unique(keys, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        n_cells = int(inverse.max()) + 1
+        count, _, eigval, _ = _voxel_stats(world[pending], inverse, n_cells)
+        frames_seen = np.zeros(n_cells, dtype=np.int64)
+        # distinct frames per cell: count unique (cell, frame) pairs
+        pairs = np.unique(inverse * (len(points_sensor) + 1) + frame[pending])
+        np.add.at(frames_seen, pairs // (len(points_sensor) + 1), 1)
+        big_enough = count >= options.min_points_per_voxel
+        planar = eigval[:, 0] < options.planarity_ratio * np.maximum(eigval[:, 1], 1e-18)
+        is_feature = big_enough & planar & (frames_seen >= 2) & (eigval[:, 1] > 0)
+        take = is_feature[inverse]
+        ids = np.cumsum(is_feature) - 1 + n_voxels
+        kept_points.append(pending[take])
+        kept_voxel.append(ids[inverse[take]])
+        n_voxels += int(is_feature.sum())
+        # only cells with enough points can yield planar children
+        pending = pending[~take & big_enough[inverse]]
+    sel = np.concatenate(kept_points) if kept_points else np.zeros(0, dtype=np.int64)
+    vox = np.concatenate(kept_voxel) if kept_voxel else np.zeros(0, dtype=np.int64)
+    return PlaneFeatures(frame=frame[sel], points_sensor=local[sel], voxel=vox.astype(np.int64), n_voxels=n_voxels)
+
+
+def _apply_increment(T_world_sensor: np.ndarray, delta: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Left-perturb poses (F, 4, 4) by delta (F, 6) = (omega, v) about ``origin`` (3,)."""
+    out = np.empty_like(T_world_sensor)
+    for k, (T, d) in enumerate(zip(T_world_sensor, delta)):
+        R = Rotation.from_rotvec(d[:3]).as_matrix()
+        out[k] = make_T(R, origin + d[3:] - R @ origin) @ T
+    return out
+
+
+def _world_points(features: PlaneFeatures, T_world_sensor: np.ndarray) -> np.ndarray:
+    R = T_world_sensor[features.frame, :3, :3]
+    t = T_world_sensor[features.frame, :3, 3]
+    return np.einsum("pij,pj->pi", R, features.points_sensor) + t
+
+
+def bundle_adjust(features: PlaneFeatures, T_world_sensor: np.ndarray, n_fixed: int, options: BalmOptions
+                  ) -> tuple[np.ndarray, dict[str, float]]:
+    """Levenberg-Marquardt on the eigenvalue cost; returns refined poses (K, 4, 4) and diagnostics."""
+    K = len(T_world_sensor)
+    poses = np.array(T_world_sensor, dtype=np.float64, copy=True)
+    free = np.arange(n_fixed, K)
+    info = {"cost_initial": 0.0, "cost_final": 0.0, "iterations": 0, "accepted": 0}
+    if features.n_voxels == 0 or len(free) == 0:
+        return poses, info
+    world = _world_points(features, poses)
+    origin = world.mean(axis=0)
+    cost = plane_cost(world, features.voxel, features.n_voxels)
+    info["cost_initial"] = cost
+    damping = options.initial_damping
+    col_of_frame = np.full(K, -1, dtype=np.int64)
+    col_of_frame[free] = np.arange(len(free))
+    n_par = 6 * len(free)
+    point_free = col_of_frame[features.frame] >= 0
+    for _ in range(options.max_iterations):
+        info["iterations"] += 1
+        count, centroid, _, eigvec = _voxel_stats(world, features.voxel, features.n_voxels)
+        normal = eigvec[:, :, 0][features.voxel]  # (P, 3)
+        residual = np.einsum("pi,pi->p", normal, world - centroid[features.voxel])
+        # g_j = d(n . w_j)/d(omega, v) = [(w_j - o) x n, n]
+        g = np.concatenate([np.cross(world - origin, normal), normal], axis=1)  # (P, 6)
+        # per (voxel, free frame) sums of g, for the centroid's share of the Jacobian
+        flat = features.voxel[point_free] * len(free) + col_of_frame[features.frame[point_free]]
+        G = np.zeros((features.n_voxels * len(free), 6))
+        np.add.at(G, flat, g[point_free])
+        G = G.reshape(features.n_voxels, len(free) * 6) / np.maximum(count, 1.0)[:, None]
+        J = -G[features.voxel]  # (P, n_par)
+        rows = np.nonzero(point_free)[0]
+        cols = 6 * col_of_frame[features.frame[rows]]
+        for a in range(6):
+            J[rows, cols + a] += g[rows, a]
+        H = J.T @ J
+        grad = J.T @ residual
+        diag = np.maximum(np.diag(H), 1e-12)
+        improved = False
+        for _attempt in range(8):
+            try:
+                step = np.linalg.solve(H + damping * np.diag(diag), -grad)
+            except np.linalg.LinAlgError:
+                damping *= 10.0
+                continue
+            delta = np.zeros((K, 6))
+            delta[free] = step.reshape(len(free), 6)
+            trial = _apply_increment(poses, delta, origin)
+            trial_world = _world_points(features, trial)
+            trial_cost = plane_cost(trial_world, features.voxel, features.n_voxels)
+            if trial_cost < cost:
+                poses, world = trial, trial_world
+                relative_drop = (cost - trial_cost) / max(cost, 1e-300)
+                cost = trial_cost
+                damping = max(damping / 3.0, 1e-9)
+                improved = True
+                info["accepted"] += 1
+                break
+            damping *= 4.0
+        if not improved or relative_drop < 1e-7:
+            break
+    info["cost_final"] = cost
+    return poses, info
+
+
+@register_backend
+class BalmBackend(Backend):
+    """Plane bundle adjustment of the window poses; outputs the registered union."""
+
+    name = "balm"
+    options_cls = BalmOptions
+
+    def __init__(self, options: BalmOptions | None = None) -> None:
+        super().__init__(options)
+        self.options.validate()
+
+    def refine(self, window: Window) -> WindowResult:
+        t0 = time.perf_counter()
+        opts = self.options
+        rng = np.random.default_rng(opts.seed + int(window.index))
+        full = [np.asarray(p, dtype=np.float64) for p in window.points_sensor]
+        sampled = [p if len(p) <= opts.max_points_per_frame
+                   else p[rng.choice(len(p), opts.max_points_per_frame, replace=False)] for p in full]
+        poses = np.array(window.T_world_sensor, dtype=np.float64, copy=True)
+        n_fixed = min(max(1, int(window.n_fixed)), len(window))
+        info: dict[str, float] = {"n_fixed": n_fixed, "iterations": 0, "accepted": 0}
+        t_assoc = t_lm = 0.0
+        for outer in range(opts.outer_iterations):
+            ta = time.perf_counter()
+            features = extract_planes(sampled, poses, opts)
+            tb = time.perf_counter()
+            poses, round_info = bundle_adjust(features, poses, n_fixed, opts)
+            t_assoc += tb - ta
+            t_lm += time.perf_counter() - tb
+            if outer == 0:
+                info["cost_initial"] = round_info["cost_initial"]
+            info["cost_final"] = round_info["cost_final"]
+            info["n_planes"] = features.n_voxels
+            info["n_feature_points"] = int(len(features.frame))
+            info["iterations"] += round_info["iterations"]
+            info["accepted"] += round_info["accepted"]
+        tc = time.perf_counter()
+        points_world = np.concatenate([transform_points(T, p) for T, p in zip(poses, full)], axis=0) \
+            if full else np.zeros((0, 3))
+        t1 = time.perf_counter()
+        return WindowResult(
+            T_world_sensor=poses,
+            points_world=points_world.astype(np.float32),
+            confidence=np.ones(len(points_world), dtype=np.float32),
+            timings_s={"associate": t_assoc, "lm": t_lm, "accumulate": t1 - tc, "total": t1 - t0},
+            info=info,
+        )
