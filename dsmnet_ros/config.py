@@ -1,0 +1,303 @@
+"""One typed configuration tree for the refiner (node and offline tools alike).
+
+The tree is a set of dataclasses rooted at :class:`RefinerConfig`. Each leaf field carries its
+description and its admissible range (``metadata``), which the node turns into ROS
+``ParameterDescriptor``s. Names flatten to dotted ROS parameter names::
+
+    keyframes.min_translation_m   window.size   backend.name   backend.gicp.max_iterations
+
+Backend options are the options dataclasses registered in :mod:`dsmnet_ros.pipeline.backend`;
+they live under ``backend.<name>.<field>``.
+
+YAML files may be plain nested mappings or the ROS 2 parameter-file form
+(``<node>: {ros__parameters: {...}}``), so ``config/refiner.yaml`` serves both
+``--params-file`` and :func:`load_config`.
+
+Validation happens in one place, :meth:`RefinerConfig.validate`, and raises
+:class:`~dsmnet_ros.errors.ConfigError` naming the dotted field and its value.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dsmnet_ros.errors import ConfigError, InputFileError
+
+
+def _leaf(default: Any, help: str, *, lo: float | None = None, hi: float | None = None,
+          choices: tuple[str, ...] | None = None, read_only: bool = False) -> Any:
+    """A config field with its description and range (``lo``/``hi`` inclusive)."""
+    meta = {"help": help, "lo": lo, "hi": hi, "choices": choices, "read_only": read_only}
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class FramesConfig:
+    """Frame ids of the outputs and how to read the input cloud's frame."""
+
+    map_frame: str = _leaf("map", "frame of the refined outputs (cloud, map, path, odometry)")
+    odom_frame: str = _leaf("odom", "frame of the input odometry (its header.frame_id when empty)")
+    sensor_frame: str = _leaf("", "child frame of the output odometry; empty: the input's child_frame_id")
+    cloud_frame: str = _leaf(
+        "auto", "frame of input clouds: 'sensor', 'odom', or 'auto' (odom when the cloud's "
+        "frame_id equals odom_frame, else sensor)", choices=("auto", "sensor", "odom"))
+
+
+@dataclass
+class InputConfig:
+    """Subscriptions and the bounded input queue."""
+
+    reliability: str = _leaf("best_effort", "QoS reliability of the inputs (bags replayed reliably "
+                             "need 'reliable' only if the publisher is reliable-only)",
+                             choices=("best_effort", "reliable"), read_only=True)
+    qos_depth: int = _leaf(10, "QoS history depth of the input subscriptions", lo=1, hi=1000,
+                           read_only=True)
+    cloud_queue_size: int = _leaf(8, "clouds waiting for the worker; the oldest is dropped when full",
+                                  lo=1, hi=10000)
+    odom_queue_size: int = _leaf(2000, "odometry messages waiting for the worker (drop-oldest)",
+                                 lo=1, hi=100000)
+    min_range_m: float = _leaf(0.0, "points closer to the sensor are discarded", lo=0.0, hi=1000.0)
+    max_range_m: float = _leaf(100.0, "points farther from the sensor are discarded", lo=0.01, hi=10000.0)
+    deskew: bool = _leaf(False, "deskew clouds with their per-point times (needs a time field)")
+
+
+@dataclass
+class SyncConfig:
+    """Matching clouds to odometry by stamp."""
+
+    tolerance_s: float = _leaf(0.05, "a cloud may take the nearest odometry pose within this time "
+                               "when it is not bracketed by two poses", lo=0.0, hi=10.0)
+    max_gap_s: float = _leaf(0.5, "two odometry poses farther apart than this are a gap: no "
+                             "interpolation across it", lo=0.001, hi=60.0)
+    max_pending_clouds: int = _leaf(50, "clouds waiting for odometry newer than their stamp "
+                                    "(drop-oldest)", lo=1, hi=10000)
+    odom_history_s: float = _leaf(10.0, "odometry kept for matching, behind the newest pose",
+                                  lo=0.1, hi=3600.0)
+    time_jump_back_s: float = _leaf(1.0, "a stamp this far behind the newest one is a time jump "
+                                    "(bag loop): the state resets; smaller regressions are "
+                                    "dropped as out of order", lo=0.0, hi=3600.0)
+
+
+@dataclass
+class KeyframeConfig:
+    """Keyframe selection and per-keyframe downsampling."""
+
+    min_translation_m: float = _leaf(0.5, "a frame is a keyframe once the sensor moved this far "
+                                     "from the last keyframe", lo=0.0, hi=1000.0)
+    min_rotation_deg: float = _leaf(10.0, "... or turned this much", lo=0.0, hi=360.0)
+    max_interval_s: float = _leaf(2.0, "... or this much time passed (0 disables)", lo=0.0, hi=3600.0)
+    voxel_size_m: float = _leaf(0.1, "voxel size of the keyframe cloud (0 keeps every point)",
+                                lo=0.0, hi=10.0)
+    max_points: int = _leaf(20000, "at most this many points per keyframe (even subsampling)",
+                            lo=16, hi=10_000_000)
+
+
+@dataclass
+class WindowConfig:
+    """Sliding windows of keyframes."""
+
+    size: int = _leaf(5, "K: keyframes per window", lo=1, hi=100)
+    stride: int = _leaf(2, "new keyframes between two windows (K - stride keyframes overlap)",
+                        lo=1, hi=100)
+
+
+@dataclass
+class MapConfig:
+    """The refined global map."""
+
+    voxel_size_m: float = _leaf(0.1, "voxel size of the global map (points are averaged per voxel)",
+                                lo=0.001, hi=100.0)
+    max_voxels: int = _leaf(2_000_000, "memory bound: least recently updated voxels are evicted "
+                            "beyond this", lo=1000, hi=100_000_000)
+    publish_period_s: float = _leaf(2.0, "period of the ~/map publication (0 disables)", lo=0.0, hi=3600.0)
+
+
+@dataclass
+class OutputConfig:
+    """Files, diagnostics and TF."""
+
+    output_dir: str = _leaf("dsmnet_output", "directory of ~/save_map and save_on_shutdown files")
+    save_on_shutdown: bool = _leaf(False, "write map.ply and trajectory.tum when the node stops")
+    publish_tf: bool = _leaf(True, "broadcast map->odom when tf2_ros imports")
+    diagnostics_period_s: float = _leaf(1.0, "period of /diagnostics (0 disables)", lo=0.0, hi=3600.0)
+    log_throttle_s: float = _leaf(5.0, "minimum seconds between two warnings of one kind", lo=0.0, hi=3600.0)
+
+
+#: default backend while the dsmnet backend has no shipped weights (see docs/NODE.md)
+DEFAULT_BACKEND = "gicp"
+
+
+@dataclass
+class BackendConfig:
+    """The refinement backend and the options of each backend (``backend.<name>.<field>``)."""
+
+    name: str = _leaf(DEFAULT_BACKEND, "refinement backend: dsmnet, gicp, passthrough, mls, balm")
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def options_for(self, name: str | None = None) -> Any:
+        """The validated options dataclass of backend ``name`` (default: the selected one)."""
+        from dsmnet_ros.pipeline.backend import make_options
+
+        name = name or self.name
+        current = self.options.get(name)
+        if current is None or isinstance(current, Mapping):
+            return make_options(name, current)
+        return current
+
+
+@dataclass
+class RefinerConfig:
+    """The whole refiner configuration."""
+
+    frames: FramesConfig = field(default_factory=FramesConfig)
+    input: InputConfig = field(default_factory=InputConfig)
+    sync: SyncConfig = field(default_factory=SyncConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    window: WindowConfig = field(default_factory=WindowConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+
+    def validate(self) -> RefinerConfig:
+        """Check every leaf's type and range; raise ConfigError naming the first bad one."""
+        for name, value, f in iter_leaves(self):
+            _check_leaf(name, value, f)
+        if self.window.stride > self.window.size:
+            raise ConfigError(f"window.stride={self.window.stride} exceeds window.size={self.window.size}")
+        if self.input.min_range_m >= self.input.max_range_m:
+            raise ConfigError(f"input.min_range_m={self.input.min_range_m} must be below "
+                              f"input.max_range_m={self.input.max_range_m}")
+        from dsmnet_ros.pipeline.backend import available_backends
+
+        if self.backend.name not in available_backends():
+            raise ConfigError(f"backend.name={self.backend.name!r} is unknown; "
+                              f"choose from {available_backends()}")
+        self.backend.options_for()  # loads the backend module and validates its options
+        return self
+
+
+_SECTIONS = ("frames", "input", "sync", "keyframes", "window", "map", "output")
+
+
+def iter_leaves(config: RefinerConfig) -> list[tuple[str, Any, dataclasses.Field]]:
+    """(dotted name, value, dataclass field) of every non-backend-option leaf."""
+    out = []
+    for section in _SECTIONS:
+        sub = getattr(config, section)
+        for f in dataclasses.fields(sub):
+            out.append((f"{section}.{f.name}", getattr(sub, f.name), f))
+    backend_name = next(f for f in dataclasses.fields(BackendConfig) if f.name == "name")
+    out.append(("backend.name", config.backend.name, backend_name))
+    return out
+
+
+def _check_leaf(name: str, value: Any, f: dataclasses.Field) -> None:
+    expected = type(f.default) if f.default is not dataclasses.MISSING else None
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    wrong_type = expected is not None and (
+        not isinstance(value, expected) or (expected in (int, float) and isinstance(value, bool)))
+    if wrong_type:
+        raise ConfigError(f"{name}={value!r} must be of type {expected.__name__}")
+    meta = f.metadata
+    if meta.get("choices") and value not in meta["choices"]:
+        raise ConfigError(f"{name}={value!r} must be one of {list(meta['choices'])}")
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        if value != value:  # NaN
+            raise ConfigError(f"{name}={value!r} is not a number")
+        if meta.get("lo") is not None and value < meta["lo"]:
+            raise ConfigError(f"{name}={value!r} is below its minimum {meta['lo']}")
+        if meta.get("hi") is not None and value > meta["hi"]:
+            raise ConfigError(f"{name}={value!r} is above its maximum {meta['hi']}")
+
+
+def _coerce(name: str, value: Any, f: dataclasses.Field) -> Any:
+    """YAML/ROS values to the field's type (ints are accepted for floats)."""
+    expected = type(f.default)
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def config_from_dict(values: Mapping[str, Any]) -> RefinerConfig:
+    """Build and validate a config from a nested or dotted mapping (unknown keys raise)."""
+    flat = flatten(values)
+    config = RefinerConfig()
+    apply_flat(config, flat)
+    return config.validate()
+
+
+def apply_flat(config: RefinerConfig, flat: Mapping[str, Any]) -> RefinerConfig:
+    """Set dotted ``section.field`` / ``backend.<name>.<field>`` values on ``config`` in place.
+
+    Types are coerced (int -> float) but ranges are not checked: call validate() afterwards.
+    """
+    for key, value in flat.items():
+        parts = key.split(".")
+        if parts[0] == "backend" and len(parts) == 3:
+            opts = config.backend.options.setdefault(parts[1], {})
+            if not isinstance(opts, dict):
+                opts = dataclasses.asdict(opts)
+                config.backend.options[parts[1]] = opts
+            opts[parts[2]] = value
+            continue
+        if len(parts) != 2 or not (parts[0] in _SECTIONS or parts[0] == "backend"):
+            raise ConfigError(f"unknown config key {key!r}")
+        sub = getattr(config, parts[0])
+        fields = {f.name: f for f in dataclasses.fields(sub) if f.name != "options"}
+        if parts[1] not in fields:
+            raise ConfigError(f"unknown config key {key!r}; {parts[0]} has {sorted(fields)}")
+        setattr(sub, parts[1], _coerce(key, value, fields[parts[1]]))
+    return config
+
+
+def flatten(values: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested mapping -> {dotted name: leaf value}. Dotted keys pass through unchanged."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def to_flat(config: RefinerConfig, *, backends: list[str] | None = None) -> dict[str, Any]:
+    """Config -> {dotted name: value}, including ``backend.<name>.<field>`` of ``backends``
+    (default: the selected backend only)."""
+    out = {name: value for name, value, _ in iter_leaves(config)}
+    for name in backends if backends is not None else [config.backend.name]:
+        options = config.backend.options_for(name)
+        for f in dataclasses.fields(options):
+            out[f"backend.{name}.{f.name}"] = getattr(options, f.name)
+    return out
+
+
+def load_config(path: str | os.PathLike[str], node_name: str = "refiner") -> RefinerConfig:
+    """Read a YAML config (plain or ROS ``ros__parameters`` form) and validate it."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputFileError(f"config file {p} does not exist")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise InputFileError(f"config file {p} is not valid YAML: {err}") from err
+    if not isinstance(data, Mapping):
+        raise InputFileError(f"config file {p}: top level must be a mapping, got {type(data).__name__}")
+    return config_from_dict(ros_parameters_section(data, node_name))
+
+
+def ros_parameters_section(data: Mapping[str, Any], node_name: str = "refiner") -> Mapping[str, Any]:
+    """The ``ros__parameters`` mapping of ``node_name`` (or ``/**``), or ``data`` itself."""
+    for key in (node_name, f"/{node_name}", "/**"):
+        section = data.get(key)
+        if isinstance(section, Mapping) and "ros__parameters" in section:
+            return section["ros__parameters"] or {}
+    return data
