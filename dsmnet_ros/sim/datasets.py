@@ -1,0 +1,324 @@
+"""Training-set generators for the model: registration pairs (MVP-RG-like) and sampling sets (MVP-SP-like).
+
+Both draw object instances (name, seed) with names balanced over OBJECT_NAMES and seeds from
+``seeds`` (TRAIN_SEEDS by default), view them from HPMB-like viewpoints (2 m +- 0.3 m, a rail
+offset and any turntable angle) with the chosen sensor's real ray pattern and noise, and write
+one ``.npz`` plus ``manifest.json``. Coordinates are in metres in the object frame shifted so
+the object's bounding-box centre is the origin.
+
+Clouds are resampled to a fixed size: a random subset without replacement when a view has
+enough points, else every point plus random repeats (``*_n_unique`` records how many distinct
+points there were; a VLP-16 at 2 m sees a few hundred points of an object).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from dsmnet_ros.errors import ConfigError
+from dsmnet_ros.geometry.se3 import invert, make_T, transform_points
+from dsmnet_ros.io.atomic import atomic_path, atomic_write_text
+from dsmnet_ros.sim.objects import OBJECT_NAMES, make_object
+from dsmnet_ros.sim.raycast import RayScene, scan, xyz
+from dsmnet_ros.sim.sensors import get_sensor
+from dsmnet_ros.sim.splits import TRAIN_SEEDS, split_of
+from dsmnet_ros.sim.trajectories import hpmb_viewpoint
+
+DATASET_VERSION = 1
+Progress = Callable[[int, int], None]
+
+#: the noise-free reference scanner used for sampling-set targets: 0.25 deg grids (9 mm at 2 m)
+#: are dense enough for a 2048-point FPS target and ~6x cheaper than the 0.1 deg capture reference
+TARGET_REFERENCE_STEP_DEG = 0.25
+
+#: regime -> (max rotation deg, max translation m, max turntable difference between the views deg)
+REGIMES: dict[str, tuple[float, float, float]] = {
+    "small": (5.0, 0.2, 20.0),
+    "large": (180.0, 0.5, 60.0),
+}
+
+
+@dataclass
+class _Instance:
+    name: str
+    seed: int
+    scene: RayScene
+    centre: np.ndarray  # (3,) bounding-box centre in the object frame
+    height: float
+
+
+def _instance(name: str, seed: int) -> _Instance:
+    mesh = make_object(name, seed)
+    lo, hi = mesh.bounds
+    return _Instance(name, seed, RayScene(mesh), (lo + hi) / 2.0, float(hi[2] - lo[2]))
+
+
+def _random_viewpoint(rng: np.random.Generator, inst: _Instance, turn_deg: float) -> np.ndarray:
+    return hpmb_viewpoint(turn_deg=turn_deg, rail_offset_m=float(rng.uniform(-0.45, 0.45)),
+                          distance_m=float(rng.uniform(1.7, 2.3)),
+                          sensor_height_m=float(inst.centre[2] + rng.uniform(-0.15, 0.15) * inst.height))
+
+
+def _scan_world(inst: _Instance, sensor, T_world_sensor: np.ndarray, rng: np.random.Generator,
+                *, noise: bool = True) -> np.ndarray:
+    """(N, 3) float64 points of one scan, in the object frame."""
+    return transform_points(T_world_sensor, xyz(scan(inst.scene, sensor, T_world_sensor, rng, noise=noise,
+                                                     dropout=noise)))
+
+
+def resample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) -> (n, 3): random subset, or every point plus random repeats when N < n."""
+    if len(points) == 0:
+        raise ConfigError("resample: cannot resample an empty cloud")
+    if len(points) >= n:
+        return points[rng.choice(len(points), n, replace=False)]
+    extra = rng.choice(len(points), n - len(points), replace=True)
+    return np.concatenate([points, points[extra]])[rng.permutation(n)]
+
+
+def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) -> (n, 3) by farthest point sampling (compiled fpsample); repeats when N < n."""
+    if len(points) <= n:
+        return resample(points, n, rng)
+    import fpsample
+
+    idx = fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(points, dtype=np.float32), n, h=7,
+                                              start_idx=int(rng.integers(len(points))))
+    return points[np.asarray(idx, dtype=np.int64)]
+
+
+def random_transform(rng: np.random.Generator, max_angle_deg: float, max_translation_m: float) -> np.ndarray:
+    """(4, 4) rotation of uniform random axis and angle U(0, max), translation of random direction and norm U(0, max)."""
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    angle = np.radians(rng.uniform(0.0, max_angle_deg))
+    direction = rng.standard_normal(3)
+    direction /= np.linalg.norm(direction)
+    return make_T(Rotation.from_rotvec(axis * angle).as_matrix(), direction * rng.uniform(0.0, max_translation_m))
+
+
+def _check_common(n: int, label: str, seeds: Sequence[int], sensor: str) -> list[int]:
+    if int(n) < 1:
+        raise ConfigError(f"{label}={n} must be >= 1")
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ConfigError("seeds is empty")
+    if any(s < 0 for s in seeds):
+        raise ConfigError(f"seeds must be >= 0 (got min {min(seeds)})")
+    get_sensor(sensor)
+    return seeds
+
+
+def _seeds_repr(seeds: Sequence[int]) -> dict:
+    if isinstance(seeds, range):
+        return {"start": seeds.start, "stop": seeds.stop, "step": seeds.step}
+    seeds = list(seeds)
+    return {"values": seeds} if len(seeds) <= 64 else {"count": len(seeds), "min": min(seeds), "max": max(seeds)}
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+
+def _instances(rng: np.random.Generator, seeds: list[int], count: int, per_instance: int):
+    """Yield (instance, k) for ``count`` samples, ``per_instance`` samples per object instance."""
+    produced = 0
+    index = 0
+    while produced < count:
+        name = OBJECT_NAMES[index % len(OBJECT_NAMES)]
+        index += 1
+        inst = _instance(name, int(rng.choice(seeds)))
+        for _ in range(min(per_instance, count - produced)):
+            yield inst
+            produced += 1
+
+
+def generate_registration_set(out_dir: str | os.PathLike[str], *, n_pairs: int, regime: str = "small",
+                              sensor: str = "vlp16", seeds: Sequence[int] = TRAIN_SEEDS, n_points: int = 2048,
+                              rng_seed: int = 0, pairs_per_object: int = 4, min_points: int = 64,
+                              progress: Progress | None = None) -> Path:
+    """Write ``out_dir/pairs.npz`` and ``out_dir/manifest.json``; return the npz path.
+
+    Each pair is two noisy partial views of one object from two HPMB-like viewpoints whose
+    turntable angles differ by at most 20 deg (small) or 60 deg (large). The target view stays in
+    the (centred) object frame; the source view is moved by the inverse of a random
+    ``T_target_source`` with rotation up to 5 deg and translation up to 0.2 m (small) or rotation
+    up to 180 deg and translation up to 0.5 m (large), so
+    ``target ~ source @ R.T + t`` on the overlap.
+
+    npz arrays: source (N, n_points, 3) float32, target (N, n_points, 3) float32,
+    T_target_source (N, 4, 4) float64, object_name (N,) str, object_seed (N,) int64,
+    source_n_unique / target_n_unique (N,) int64 distinct points before resampling.
+    """
+    if regime not in REGIMES:
+        raise ConfigError(f"regime={regime!r} is unknown (choose from {', '.join(REGIMES)})")
+    seeds_list = _check_common(n_pairs, "n_pairs", seeds, sensor)
+    if n_points < 16:
+        raise ConfigError(f"n_points={n_points} must be >= 16")
+    sensor_model = get_sensor(sensor)
+    max_angle, max_trans, max_turn = REGIMES[regime]
+    rng = np.random.default_rng(rng_seed)
+    t_start = time.perf_counter()
+    source = np.empty((n_pairs, n_points, 3), np.float32)
+    target = np.empty((n_pairs, n_points, 3), np.float32)
+    T_all = np.empty((n_pairs, 4, 4))
+    names, obj_seeds, n_src, n_tgt = [], [], [], []
+    retries = 0
+    for i, inst in enumerate(_instances(rng, seeds_list, n_pairs, pairs_per_object)):
+        for _attempt in range(20):
+            turn_a = float(rng.uniform(0.0, 360.0))
+            turn_b = turn_a + float(rng.uniform(-max_turn, max_turn))
+            view_a = _scan_world(inst, sensor_model, _random_viewpoint(rng, inst, turn_a), rng) - inst.centre
+            view_b = _scan_world(inst, sensor_model, _random_viewpoint(rng, inst, turn_b), rng) - inst.centre
+            if len(view_a) >= min_points and len(view_b) >= min_points:
+                break
+            retries += 1
+        else:
+            raise ConfigError(f"object {inst.name!r} seed {inst.seed}: no view with >= {min_points} points "
+                              f"from sensor {sensor!r} in 20 tries")
+        T_target_source = random_transform(rng, max_angle, max_trans)
+        source[i] = resample(transform_points(invert(T_target_source), view_a), n_points, rng)
+        target[i] = resample(view_b, n_points, rng)
+        T_all[i] = T_target_source
+        names.append(inst.name)
+        obj_seeds.append(inst.seed)
+        n_src.append(len(view_a))
+        n_tgt.append(len(view_b))
+        if progress is not None:
+            progress(i + 1, n_pairs)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    npz_path = out / "pairs.npz"
+    _write_npz(npz_path, {
+        "source": source, "target": target, "T_target_source": T_all,
+        "object_name": np.array(names, dtype="<U16"), "object_seed": np.array(obj_seeds, dtype=np.int64),
+        "source_n_unique": np.array(n_src, dtype=np.int64), "target_n_unique": np.array(n_tgt, dtype=np.int64),
+    })
+    manifest = {
+        "kind": "registration", "version": DATASET_VERSION, "file": npz_path.name,
+        "generator": "dsmnet_ros.sim.datasets.generate_registration_set",
+        "args": {"n_pairs": n_pairs, "regime": regime, "sensor": sensor, "n_points": n_points,
+                 "rng_seed": rng_seed, "pairs_per_object": pairs_per_object, "min_points": min_points},
+        "seeds": _seeds_repr(seeds), "split": split_of(set(obj_seeds)),
+        "regime_limits": {"max_rotation_deg": max_angle, "max_translation_m": max_trans,
+                          "max_view_turn_difference_deg": max_turn},
+        "sensor": sensor_model.describe(),
+        "noise": {"range_sigma_m": sensor_model.range_sigma_m, "dropout_prob": sensor_model.dropout_prob},
+        "frame": "object frame, origin at the object's bounding-box centre; T_target_source maps source into target",
+        "counts": {"pairs": n_pairs, "objects": {n: names.count(n) for n in sorted(set(names))},
+                   "distinct_instances": len(set(zip(names, obj_seeds))), "view_retries": retries},
+        "points_unique_median": {"source": float(np.median(n_src)), "target": float(np.median(n_tgt))},
+        "elapsed_s": round(time.perf_counter() - t_start, 2),
+    }
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
+    return npz_path
+
+
+def generate_sampling_set(out_dir: str | os.PathLike[str], *, n_sets: int, frames_per_set: int = 5,
+                          n_input: int = 4096, n_target: int = 2048, sensor: str = "vlp16",
+                          seeds: Sequence[int] = TRAIN_SEEDS, rng_seed: int = 0, sets_per_object: int = 4,
+                          residual_rotation_deg: float = 0.3, residual_translation_m: float = 0.005,
+                          turn_step_deg: float = 5.0, target_views: str = "same",
+                          progress: Progress | None = None) -> Path:
+    """Write ``out_dir/sampling.npz`` and ``out_dir/manifest.json``; return the npz path.
+
+    Each set is one HPMB-like group: ``frames_per_set`` noisy frames from one rail position with
+    the turntable turning ``turn_step_deg`` between frames. Every frame is put into the object
+    frame with its true pose times a small residual error (rotation N(0, residual_rotation_deg)
+    per axis, translation N(0, residual_translation_m) per axis), as if registered; the frames
+    are stacked and resampled to ``n_input`` points.
+
+    The target is the clean surface: noise-free reference scans (0.25 deg grid, no dropout)
+    from the same viewpoints (``target_views='same'``, the HPMB ground-truth definition) or from
+    12 viewpoints all around the object (``'complete'``), reduced to ``n_target`` points by FPS.
+
+    npz arrays: input (N, n_input, 3) float32, target (N, n_target, 3) float32,
+    object_name (N,) str, object_seed (N,) int64, input_n_unique (N,) int64.
+    """
+    seeds_list = _check_common(n_sets, "n_sets", seeds, sensor)
+    if frames_per_set < 1:
+        raise ConfigError(f"frames_per_set={frames_per_set} must be >= 1")
+    if n_input < 16 or n_target < 16:
+        raise ConfigError(f"n_input={n_input} and n_target={n_target} must be >= 16")
+    if target_views not in ("same", "complete"):
+        raise ConfigError(f"target_views={target_views!r} must be 'same' or 'complete'")
+    sensor_model = get_sensor(sensor)
+    reference = get_sensor("reference").with_overrides(
+        elevations_deg=tuple(float(e) for e in np.arange(-45.0, 45.0 + 1e-9, TARGET_REFERENCE_STEP_DEG)),
+        azimuth_step_deg=TARGET_REFERENCE_STEP_DEG, range_sigma_m=0.0, dropout_prob=0.0)
+    rng = np.random.default_rng(rng_seed)
+    t_start = time.perf_counter()
+    inputs = np.empty((n_sets, n_input, 3), np.float32)
+    targets = np.empty((n_sets, n_target, 3), np.float32)
+    names, obj_seeds, n_unique = [], [], []
+    for i, inst in enumerate(_instances(rng, seeds_list, n_sets, sets_per_object)):
+        for _attempt in range(20):
+            turn0 = float(rng.uniform(0.0, 360.0))
+            rail = float(rng.uniform(-0.45, 0.45))
+            distance = float(rng.uniform(1.7, 2.3))
+            height = float(inst.centre[2] + rng.uniform(-0.15, 0.15) * inst.height)
+            poses = [hpmb_viewpoint(turn_deg=turn0 + j * turn_step_deg, rail_offset_m=rail, distance_m=distance,
+                                    sensor_height_m=height) for j in range(frames_per_set)]
+            frames = []
+            for T_world_sensor in poses:
+                residual = make_T(Rotation.from_euler("xyz", rng.normal(0.0, residual_rotation_deg, 3),
+                                                      degrees=True).as_matrix(),
+                                  rng.normal(0.0, residual_translation_m, 3))
+                frame_sensor = xyz(scan(inst.scene, sensor_model, T_world_sensor, rng))
+                frames.append(transform_points(T_world_sensor @ residual, frame_sensor))
+            stacked = np.concatenate(frames) - inst.centre
+            if len(stacked) >= 16:
+                break
+        else:
+            raise ConfigError(f"object {inst.name!r} seed {inst.seed}: sensor {sensor!r} saw < 16 points in 20 tries")
+        if target_views == "same":
+            ref_poses = poses
+        else:
+            ref_poses = [hpmb_viewpoint(turn_deg=a, rail_offset_m=0.0, distance_m=2.0, sensor_height_m=h)
+                         for a in np.arange(0.0, 360.0, 30.0)
+                         for h in [inst.centre[2] + (0.35 if a % 60 else -0.2) * inst.height]]
+        surface = np.concatenate([_scan_world(inst, reference, T, rng, noise=False) for T in ref_poses]) - inst.centre
+        inputs[i] = resample(stacked, n_input, rng)
+        targets[i] = farthest_point_sample(surface, n_target, rng)
+        names.append(inst.name)
+        obj_seeds.append(inst.seed)
+        n_unique.append(len(stacked))
+        if progress is not None:
+            progress(i + 1, n_sets)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    npz_path = out / "sampling.npz"
+    _write_npz(npz_path, {
+        "input": inputs, "target": targets, "object_name": np.array(names, dtype="<U16"),
+        "object_seed": np.array(obj_seeds, dtype=np.int64), "input_n_unique": np.array(n_unique, dtype=np.int64),
+    })
+    manifest = {
+        "kind": "sampling", "version": DATASET_VERSION, "file": npz_path.name,
+        "generator": "dsmnet_ros.sim.datasets.generate_sampling_set",
+        "args": {"n_sets": n_sets, "frames_per_set": frames_per_set, "n_input": n_input, "n_target": n_target,
+                 "sensor": sensor, "rng_seed": rng_seed, "sets_per_object": sets_per_object,
+                 "residual_rotation_deg": residual_rotation_deg, "residual_translation_m": residual_translation_m,
+                 "turn_step_deg": turn_step_deg, "target_views": target_views},
+        "seeds": _seeds_repr(seeds), "split": split_of(set(obj_seeds)),
+        "sensor": sensor_model.describe(),
+        "noise": {"range_sigma_m": sensor_model.range_sigma_m, "dropout_prob": sensor_model.dropout_prob,
+                  "residual_rotation_deg": residual_rotation_deg, "residual_translation_m": residual_translation_m},
+        "target": {"scanner": "reference (noise-free)", "grid_step_deg": TARGET_REFERENCE_STEP_DEG,
+                   "views": target_views, "reduction": "farthest point sampling"},
+        "frame": "object frame, origin at the object's bounding-box centre",
+        "counts": {"sets": n_sets, "objects": {n: names.count(n) for n in sorted(set(names))},
+                   "distinct_instances": len(set(zip(names, obj_seeds)))},
+        "input_points_unique_median": float(np.median(n_unique)),
+        "elapsed_s": round(time.perf_counter() - t_start, 2),
+    }
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
+    return npz_path

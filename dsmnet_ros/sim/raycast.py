@@ -1,0 +1,167 @@
+"""Ray casting against triangle meshes with Embree (trimesh + embreex), and LiDAR scans.
+
+:func:`scan` turns a mesh, a :class:`~dsmnet_ros.sim.sensors.SensorModel` and a pose
+``T_world_sensor`` into one LiDAR frame: a structured array in the sensor frame with the
+XYZIRT layout (x, y, z, intensity, ring, time). Noise is drawn from the ``rng`` passed in, so a
+frame is deterministic given the generator's state.
+
+Model of one return (documented in docs/SIMULATOR.md):
+- the first triangle hit along the ray gives the true range r;
+- returns with r outside [min_range_m, max_range_m] are lost;
+- a return is lost with probability ``dropout_prob``, and always when the incidence is grazing
+  (|cos(angle between ray and face normal)| < ``grazing_dropout_cos``);
+- the measured range is r + N(0, range_sigma_m^2) along the ray;
+- intensity = 255 * reflectivity * |cos(incidence)| (reflectivity per mesh, default 0.5).
+
+The sensor is treated as static during one revolution (no motion distortion); per-point time
+offsets are still written as a real spinning sensor would stamp them.
+"""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from dsmnet_ros.errors import ConfigError
+from dsmnet_ros.sim.sensors import SensorModel, get_sensor
+
+
+def xyzirt_dtype() -> np.dtype:
+    """The PointCloud2 XYZIRT record layout shared with msgs_adapters (x, y, z, intensity, ring, time)."""
+    try:
+        from msgs_adapters import XYZIRT_DTYPE  # the single source of truth once it exists
+
+        return np.dtype(XYZIRT_DTYPE)
+    except ImportError:
+        return np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
+                         ("ring", "<u2"), ("time", "<f4")])
+
+
+class RayScene:
+    """A triangle mesh with a built Embree acceleration structure (build once, cast many times).
+
+    Args:
+        mesh: the scene geometry, in the world frame (metres).
+        reflectivity: (F,) per-face reflectivity in [0, 1], or a scalar for every face.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, reflectivity: float | np.ndarray = 0.5) -> None:
+        if len(mesh.faces) == 0:
+            raise ConfigError("RayScene: mesh has no faces")
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+        self.mesh = mesh
+        self._intersector = RayMeshIntersector(mesh, scale_to_box=False)
+        self.face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
+        refl = np.asarray(reflectivity, dtype=np.float64)
+        self.reflectivity = np.broadcast_to(refl, (len(mesh.faces),)) if refl.ndim == 0 else refl
+        if self.reflectivity.shape != (len(mesh.faces),):
+            raise ConfigError(f"RayScene: reflectivity has shape {refl.shape}, expected ({len(mesh.faces)},)")
+
+    def cast(self, origins_world: np.ndarray, directions_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First hits of rays.
+
+        Args:
+            origins_world: (R, 3) or (3,) ray origins; directions_world: (R, 3) unit vectors.
+
+        Returns:
+            ranges (R,) float64 distance to the first hit (inf where the ray misses),
+            face (R,) int64 index of the hit triangle (-1 where the ray misses).
+        """
+        directions_world = np.ascontiguousarray(directions_world, dtype=np.float64)
+        origins_world = np.ascontiguousarray(
+            np.broadcast_to(np.asarray(origins_world, dtype=np.float64), directions_world.shape))
+        ranges = np.full(len(directions_world), np.inf)
+        face = np.full(len(directions_world), -1, dtype=np.int64)
+        if len(directions_world) == 0:
+            return ranges, face
+        locations, index_ray, index_tri = self._intersector.intersects_location(
+            origins_world, directions_world, multiple_hits=False)
+        if len(index_ray):
+            ranges[index_ray] = np.einsum("ij,ij->i", locations - origins_world[index_ray],
+                                          directions_world[index_ray])
+            face[index_ray] = index_tri
+        return ranges, face
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        """(centre (3,), radius) of a sphere enclosing the mesh's bounding box."""
+        lo, hi = self.mesh.bounds
+        centre = (lo + hi) / 2.0
+        return centre, float(np.linalg.norm(hi - lo) / 2.0)
+
+
+def view_window(scene: RayScene, T_world_sensor: np.ndarray, margin_deg: float = 1.0,
+                ) -> tuple[tuple[float, float] | None, tuple[float, float] | None]:
+    """Azimuth/elevation windows (degrees, sensor frame) covering the scene's bounding sphere.
+
+    Returns (None, None) when the sensor is inside or close to the sphere (no useful window).
+    """
+    centre_world, radius = scene.bounding_sphere()
+    R = T_world_sensor[:3, :3]
+    centre_sensor = R.T @ (centre_world - T_world_sensor[:3, 3])
+    dist = float(np.linalg.norm(centre_sensor))
+    if dist <= radius * 1.05:
+        return None, None
+    half = np.degrees(np.arcsin(min(1.0, radius / dist))) + margin_deg
+    az = np.degrees(np.arctan2(centre_sensor[1], centre_sensor[0]))
+    el = np.degrees(np.arcsin(centre_sensor[2] / dist))
+    horizontal = float(np.hypot(centre_sensor[0], centre_sensor[1]))
+    # the azimuth extent widens with elevation; fall back to a full turn near the poles
+    az_half = 180.0 if horizontal <= radius else float(np.degrees(np.arcsin(radius / horizontal)) + margin_deg)
+    az_window = None if az_half >= 180.0 else (az - az_half, az + az_half)
+    return az_window, (el - half, el + half)
+
+
+def scan(scene: RayScene, sensor: SensorModel | str, T_world_sensor: np.ndarray, rng: np.random.Generator,
+         *, noise: bool = True, dropout: bool = True, windowed: bool = True) -> np.ndarray:
+    """Simulate one revolution of ``sensor`` at ``T_world_sensor`` (4, 4) against ``scene``.
+
+    Args:
+        noise: add Gaussian range noise of ``sensor.range_sigma_m``.
+        dropout: apply random dropout (grazing-incidence loss and range limits always apply).
+        windowed: cast only the rays that can reach the scene's bounding sphere (same hits, faster).
+
+    Returns:
+        (N,) structured array with dtype :func:`xyzirt_dtype`, points in the sensor frame, in
+        firing order; ``ring`` is the laser index (0 = lowest), ``time`` the offset in seconds
+        from the start of the revolution.
+    """
+    sensor = get_sensor(sensor)
+    T_world_sensor = np.asarray(T_world_sensor, dtype=np.float64)
+    az_window, el_window = view_window(scene, T_world_sensor) if windowed else (None, None)
+    directions_sensor, ring, time_s = sensor.rays(
+        _round_window(az_window), _round_window(el_window))
+    R = T_world_sensor[:3, :3]
+    directions_world = directions_sensor @ R.T
+    ranges, face = scene.cast(T_world_sensor[:3, 3], directions_world)
+    hit = np.isfinite(ranges) & (ranges >= sensor.min_range_m) & (ranges <= sensor.max_range_m)
+    cos_incidence = np.zeros(len(ranges))
+    cos_incidence[hit] = np.abs(np.einsum("ij,ij->i", scene.face_normals[face[hit]], directions_world[hit]))
+    hit &= cos_incidence >= sensor.grazing_dropout_cos
+    # draw every random number for every ray, so the stream (and thus the frame) does not depend
+    # on which rays happened to hit
+    keep_draw = rng.random(len(ranges))
+    noise_draw = rng.standard_normal(len(ranges))
+    if dropout and sensor.dropout_prob > 0:
+        hit &= keep_draw >= sensor.dropout_prob
+    idx = np.flatnonzero(hit)
+    measured = ranges[idx] + (noise_draw[idx] * sensor.range_sigma_m if noise else 0.0)
+    measured = np.maximum(measured, 0.0)
+    out = np.empty(len(idx), dtype=xyzirt_dtype())
+    xyz = directions_sensor[idx] * measured[:, None]
+    out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    out["intensity"] = 255.0 * scene.reflectivity[face[idx]] * cos_incidence[idx]
+    out["ring"] = ring[idx]
+    out["time"] = time_s[idx]
+    return out
+
+
+def _round_window(window: tuple[float, float] | None) -> tuple[float, float] | None:
+    # widen to whole degrees so the ray cache is hit across nearby poses
+    if window is None:
+        return None
+    return (float(np.floor(window[0])), float(np.ceil(window[1])))
+
+
+def xyz(points: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 coordinates of an XYZIRT structured array."""
+    return np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)

@@ -1,0 +1,77 @@
+"""Sensor trajectories: the HPMB rail-and-turntable protocol and a driving trajectory.
+
+HPMB protocol (see docs/SIMULATOR.md). The world frame is the object's (turntable) frame: the
+object stands on z = 0 around the turntable axis (the world z axis). In the lab, the sensor
+looks along +x at the axis from ``distance_m`` away, at height ``sensor_height_m``, and slides on
+a rail parallel to the lab y axis, centred in front of the object. Frame k belongs to rail group
+g = k // turns_per_group; the turntable has turned k * turn_step_deg when frame k is taken.
+Turning the object by +a about z is, in the object frame, the sensor orbiting by -a:
+``T_world_sensor = Rz(-a) @ T_lab_sensor``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from dsmnet_ros.errors import ConfigError
+from dsmnet_ros.geometry.se3 import make_T
+
+
+def rot_z(angle_deg: float) -> np.ndarray:
+    """(4, 4) rotation about z by ``angle_deg``."""
+    return make_T(Rotation.from_euler("z", angle_deg, degrees=True).as_matrix())
+
+
+def hpmb_viewpoint(*, turn_deg: float, rail_offset_m: float, distance_m: float, sensor_height_m: float,
+                   ) -> np.ndarray:
+    """(4, 4) T_world_sensor of one HPMB-like viewpoint (world = turntable/object frame)."""
+    T_lab_sensor = make_T(translation=np.array([-distance_m, rail_offset_m, sensor_height_m]))
+    return rot_z(-turn_deg) @ T_lab_sensor
+
+
+def hpmb_poses(*, n_groups: int = 18, turns_per_group: int = 5, rail_step_m: float = 0.05,
+               turn_step_deg: float = 5.0, distance_m: float = 2.0, sensor_height_m: float = 0.5,
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The HPMB capture protocol.
+
+    Returns:
+        T_world_sensor (K, 4, 4) with K = n_groups * turns_per_group,
+        group (K,) int rail group index, turn_deg (K,) turntable angle of each frame.
+    """
+    if n_groups < 1 or turns_per_group < 1:
+        raise ConfigError(f"n_groups={n_groups} and turns_per_group={turns_per_group} must be >= 1")
+    if distance_m <= 0:
+        raise ConfigError(f"distance_m={distance_m} must be > 0")
+    k = np.arange(n_groups * turns_per_group)
+    group = k // turns_per_group
+    rail = (group - (n_groups - 1) / 2.0) * rail_step_m
+    turn = k * turn_step_deg
+    poses = np.stack([hpmb_viewpoint(turn_deg=float(a), rail_offset_m=float(y), distance_m=distance_m,
+                                     sensor_height_m=sensor_height_m) for a, y in zip(turn, rail)])
+    return poses, group, turn.astype(np.float64)
+
+
+def driving_poses(centreline_xy: np.ndarray, *, n_frames: int, speed_mps: float, rate_hz: float = 10.0,
+                  sensor_height_m: float = 1.73) -> np.ndarray:
+    """Poses of a vehicle driving along a polyline at constant speed.
+
+    Args:
+        centreline_xy: (P, 2) polyline in the world frame (metres), long enough for the drive.
+
+    Returns:
+        T_world_sensor (n_frames, 4, 4): the sensor at ``sensor_height_m``, x along the direction
+        of travel, z up.
+    """
+    pts = np.asarray(centreline_xy, dtype=np.float64)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    arclen = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.arange(n_frames) * speed_mps / rate_hz
+    if s[-1] > arclen[-1] - 1.0:
+        raise ConfigError(f"n_frames={n_frames} at {speed_mps} m/s needs {s[-1]:.0f} m of road, "
+                          f"the scene has {arclen[-1]:.0f} m")
+    x = np.interp(s, arclen, pts[:, 0])
+    y = np.interp(s, arclen, pts[:, 1])
+    ahead = np.minimum(s + 1.0, arclen[-1])
+    yaw = np.arctan2(np.interp(ahead, arclen, pts[:, 1]) - y, np.interp(ahead, arclen, pts[:, 0]) - x)
+    return np.stack([make_T(Rotation.from_euler("z", a).as_matrix(), np.array([xi, yi, sensor_height_m]))
+                     for xi, yi, a in zip(x, y, yaw)])
