@@ -1,0 +1,262 @@
+"""Decoding sensor_msgs/PointCloud2 into numpy, zero-copy where the buffer allows.
+
+Names and signatures follow ``sensor_msgs_py.point_cloud2`` (``read_points``,
+``read_points_numpy``), with its two faults fixed: inputs are checked with typed errors instead
+of ``assert``, and organized clouds reshape to ``(height, width)``. Works on rclpy messages and
+rosbags dataclasses alike (duck typing on ``fields``, ``point_step``, ``row_step``, ``data``...).
+
+Point order is row-major: index ``v * width + u`` for row ``v`` and column ``u``.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from msgs_adapters.errors import PointCloudLayoutError
+from msgs_adapters.point_fields import (
+    DATATYPE_TO_DTYPE,
+    FieldSpec,
+    dtype_from_fields,
+    expanded_names,
+    field_specs,
+)
+
+
+class CloudLayout(NamedTuple):
+    """The validated geometry of a PointCloud2 (plain values)."""
+
+    height: int
+    width: int
+    point_step: int
+    row_step: int
+    is_bigendian: bool
+    specs: list[FieldSpec]
+
+
+def cloud_layout(cloud: Any) -> CloudLayout:
+    """Validate a PointCloud2's steps and fields against its data length.
+
+    Raises:
+        PointCloudLayoutError: bad steps, data length != row_step * height, bad fields.
+    """
+    try:
+        height, width = int(cloud.height), int(cloud.width)
+        point_step, row_step = int(cloud.point_step), int(cloud.row_step)
+        is_bigendian = bool(cloud.is_bigendian)
+        fields = cloud.fields
+    except (AttributeError, TypeError, ValueError) as err:
+        raise PointCloudLayoutError(f"cloud={type(cloud).__name__} is not a PointCloud2 ({err})") from err
+    if height < 0 or width < 0:
+        raise PointCloudLayoutError(f"height={height}, width={width}: negative size")
+    if width > 0 and point_step == 0:
+        raise PointCloudLayoutError(f"point_step=0 with width={width}")
+    if row_step < width * point_step:
+        raise PointCloudLayoutError(
+            f"row_step={row_step} < width * point_step = {width} * {point_step} = {width * point_step}")
+    length = _data_length(cloud.data)
+    if length != row_step * height:
+        raise PointCloudLayoutError(
+            f"len(data)={length} != row_step * height = {row_step} * {height} = {row_step * height}")
+    specs = field_specs(fields)
+    dtype_from_fields(specs, point_step)  # validates datatypes, bounds, overlaps
+    return CloudLayout(height, width, point_step, row_step, is_bigendian, specs)
+
+
+def _data_length(data: Any) -> int:
+    try:
+        return memoryview(data).nbytes
+    except TypeError:
+        return len(data)
+
+
+def _data_bytes(data: Any) -> np.ndarray:
+    """The data field as a flat uint8 array, without copying when it exposes a buffer."""
+    try:
+        view = memoryview(data)
+    except TypeError:  # a plain list of ints (hand-built message)
+        return np.asarray(data, dtype=np.uint8)
+    return np.frombuffer(view.cast("B") if view.format != "B" or view.ndim != 1 else view, dtype=np.uint8)
+
+
+def _select_dtype(full_dtype: np.dtype, layout: CloudLayout, field_names: Iterable[str] | None) -> np.dtype:
+    if field_names is None:
+        return full_dtype
+    if isinstance(field_names, str):
+        field_names = [field_names]
+    expansion = expanded_names(layout.specs)
+    selected: list[str] = []
+    for name in field_names:
+        if name in expansion:
+            selected.extend(expansion[name])
+        elif name in full_dtype.names:
+            selected.append(name)
+        else:
+            raise PointCloudLayoutError(
+                f"field_names contains {name!r}, not a field of the cloud (fields: {list(expansion)})")
+    return np.dtype({"names": selected,
+                     "formats": [full_dtype.fields[n][0] for n in selected],
+                     "offsets": [full_dtype.fields[n][1] for n in selected],
+                     "itemsize": full_dtype.itemsize})
+
+
+def _grid_view(cloud: Any, layout: CloudLayout, dtype: np.dtype) -> np.ndarray:
+    """(height, width) array of ``dtype`` over the message buffer (a view; no copy)."""
+    raw = _data_bytes(cloud.data)
+    if layout.height * layout.width == 0:
+        return np.zeros((layout.height, layout.width), dtype=dtype)
+    return np.ndarray(shape=(layout.height, layout.width), dtype=dtype, buffer=raw,
+                      offset=0, strides=(layout.row_step, layout.point_step))
+
+
+def _finite_mask(points: np.ndarray) -> np.ndarray:
+    """True where every floating-point field of a structured array is finite."""
+    mask = np.ones(points.shape, dtype=bool)
+    for name in points.dtype.names:
+        if points.dtype.fields[name][0].kind == "f":
+            mask &= np.isfinite(points[name])
+    return mask
+
+
+def read_points(cloud: Any, field_names: Iterable[str] | None = None, skip_nans: bool = False,
+                uvs: Sequence[tuple[int, int]] | np.ndarray | None = None,
+                reshape_organized_cloud: bool = False) -> np.ndarray:
+    """Points of a PointCloud2 as a structured numpy array.
+
+    Args:
+        cloud: sensor_msgs/PointCloud2 (rclpy or rosbags).
+        field_names: fields to keep (a ``count > 1`` field name selects all its ``name_<k>``);
+            default all. The dtype keeps the message's offsets and ``itemsize == point_step``.
+        skip_nans: drop points where a selected floating-point field is NaN or +-inf.
+        uvs: optional (u, v) = (column, row) pairs; only those points are returned, in that order.
+        reshape_organized_cloud: return shape ``(height, width)`` instead of ``(height * width,)``.
+
+    Returns:
+        Structured array, fields in the cloud's byte order. A zero-copy view of ``cloud.data``
+        when the rows are unpadded (``row_step == width * point_step``) or reshaped, no points are
+        skipped and no uvs are given; otherwise a copy.
+
+    Raises:
+        PointCloudLayoutError: invalid layout (see :func:`cloud_layout`), unknown field name,
+            or skip_nans/uvs combined with reshape_organized_cloud.
+    """
+    layout = cloud_layout(cloud)
+    dtype = _select_dtype(dtype_from_fields(layout.specs, layout.point_step,
+                                            is_bigendian=layout.is_bigendian), layout, field_names)
+    grid = _grid_view(cloud, layout, dtype)
+    if reshape_organized_cloud:
+        if skip_nans or uvs is not None:
+            raise PointCloudLayoutError(
+                "reshape_organized_cloud=True cannot be combined with skip_nans=True or uvs "
+                "(the result would no longer be a (height, width) grid)")
+        return grid
+    if uvs is not None:
+        uv = np.asarray(uvs, dtype=np.int64).reshape(-1, 2)
+        bad = (uv[:, 0] < 0) | (uv[:, 0] >= layout.width) | (uv[:, 1] < 0) | (uv[:, 1] >= layout.height)
+        if bad.any():
+            raise PointCloudLayoutError(
+                f"uvs[{int(np.argmax(bad))}]={tuple(uv[np.argmax(bad)])} outside width={layout.width}, "
+                f"height={layout.height}")
+        points = grid[uv[:, 1], uv[:, 0]]
+    else:
+        points = grid.reshape(-1)  # a view when rows are unpadded, else a copy
+    if skip_nans:
+        points = points[_finite_mask(points)]
+    return points
+
+
+def structured_to_plain(points: np.ndarray, dtype: np.dtype | type | None = None) -> np.ndarray:
+    """(..., F) plain array from a structured array of F scalar fields (native byte order).
+
+    ``dtype`` defaults to the common type of the fields (``np.result_type``).
+    """
+    names = points.dtype.names
+    if not names:
+        raise PointCloudLayoutError(f"dtype={points.dtype} has no fields")
+    out_dtype = np.dtype(dtype) if dtype is not None else np.result_type(
+        *[points.dtype.fields[n][0].newbyteorder("=") for n in names])
+    out = np.empty(points.shape + (len(names),), dtype=out_dtype)
+    for column, name in enumerate(names):
+        out[..., column] = points[name]
+    return out
+
+
+def read_points_numpy(cloud: Any, field_names: Iterable[str] | None = None, skip_nans: bool = False,
+                      uvs: Sequence[tuple[int, int]] | np.ndarray | None = None,
+                      reshape_organized_cloud: bool = False, *,
+                      dtype: np.dtype | type | None = None) -> np.ndarray:
+    """Points as a plain 2-D array ``(N, F)`` (or ``(height, width, F)`` when reshaped).
+
+    Unlike sensor_msgs_py, fields of different datatypes are allowed: they are promoted to
+    their common type (``np.result_type``), or cast to ``dtype`` when given. Arguments as in
+    :func:`read_points`.
+    """
+    points = read_points(cloud, field_names, skip_nans, uvs, reshape_organized_cloud)
+    return structured_to_plain(points, dtype)
+
+
+def _xyz_specs(layout: CloudLayout) -> list[FieldSpec]:
+    by_name = {spec.name: spec for spec in layout.specs}
+    missing = [axis for axis in ("x", "y", "z") if axis not in by_name]
+    if missing:
+        raise PointCloudLayoutError(
+            f"cloud has no field(s) {missing}; fields are {[s.name for s in layout.specs]}")
+    xyz = [by_name[axis] for axis in ("x", "y", "z")]
+    for spec in xyz:
+        if spec.count != 1:
+            raise PointCloudLayoutError(f"field {spec.name!r} has count={spec.count}; expected 1")
+    return xyz
+
+
+def xyz_view(cloud: Any, layout: CloudLayout | None = None) -> np.ndarray:
+    """(H*W, 3) array of x, y, z.
+
+    A zero-copy view (cloud byte order and datatype) when x, y, z are three equal, adjacent
+    fields and rows are unpadded; otherwise a native-order copy in their common type.
+    """
+    layout = layout or cloud_layout(cloud)
+    x, y, z = _xyz_specs(layout)
+    order = ">" if layout.is_bigendian else "<"
+    n_points = layout.height * layout.width
+    scalar = DATATYPE_TO_DTYPE[x.datatype].newbyteorder(order)
+    contiguous = (x.datatype == y.datatype == z.datatype
+                  and y.offset == x.offset + scalar.itemsize and z.offset == y.offset + scalar.itemsize)
+    if contiguous and n_points and layout.row_step == layout.width * layout.point_step:
+        return np.ndarray(shape=(n_points, 3), dtype=scalar, buffer=_data_bytes(cloud.data),
+                          offset=x.offset, strides=(layout.point_step, scalar.itemsize))
+    grid = read_points(cloud, ["x", "y", "z"], reshape_organized_cloud=True).reshape(-1)
+    return structured_to_plain(grid, np.result_type(*[grid.dtype.fields[a][0].newbyteorder("=")
+                                                      for a in "xyz"]))
+
+
+def finite_xyz_mask(cloud: Any) -> np.ndarray:
+    """(H*W,) bool: True where x, y and z are all finite (the points ``read_xyz`` keeps)."""
+    xyz = xyz_view(cloud)
+    if xyz.dtype.kind != "f":
+        return np.ones(xyz.shape[0], dtype=bool)
+    return np.isfinite(xyz).all(axis=1)
+
+
+def read_xyz(cloud: Any, skip_nans: bool = True, dtype: np.dtype | type = np.float32) -> np.ndarray:
+    """(N, 3) contiguous array of x, y, z in the cloud's frame (``header.frame_id``).
+
+    Args:
+        cloud: sensor_msgs/PointCloud2 (rclpy or rosbags) with x, y, z fields of any datatype.
+        skip_nans: drop points with a non-finite coordinate (then N <= height * width).
+        dtype: output dtype (native byte order).
+
+    Returns:
+        A new array (never a view of the message), rows in row-major point order.
+    """
+    layout = cloud_layout(cloud)
+    xyz = xyz_view(cloud, layout)
+    if skip_nans and xyz.dtype.kind == "f":
+        finite = np.isfinite(xyz).all(axis=1)
+        if not finite.all():
+            return np.ascontiguousarray(xyz[finite], dtype=dtype)  # boolean indexing already copied
+    return np.array(xyz, dtype=dtype, order="C", copy=True)
+
+
+__all__ = ["CloudLayout", "cloud_layout", "finite_xyz_mask", "read_points",
+           "read_points_numpy", "read_xyz", "structured_to_plain", "xyz_view"]
