@@ -1,0 +1,576 @@
+"""The DSMNet vs classical post-processing benchmark (issue #8; paper Table "HPMB").
+
+For each held-out object (seeds from :data:`dsmnet_ros.sim.splits.EVAL_SEEDS`), each sensor and
+each odometry (the "preprocessing"), a simulated HPMB-protocol capture is run offline through the
+refiner core (:class:`dsmnet_ros.pipeline.core.RefinerCore`, the same entry point as the node)
+once per post-processing method:
+
+==========  =====================================================================
+method      backend
+==========  =====================================================================
+none        ``passthrough``: the raw odometry map (priors unchanged)
+mls         ``mls``: our PCL-style moving-least-squares projection
+balm        ``balm``: our BALM-style plane bundle adjustment
+dsmnet      ``dsmnet``: the trained model (marked *pending* when it cannot be built)
+==========  =====================================================================
+
+The reconstruction is the core's voxel-fused global map (``map_points()``), compared against the
+capture's dense ground-truth surface: F-score@1% (tau = 1% of the gt bounding-box diagonal),
+CD-L1 (mm) and CD-L2; the refined keyframe poses are compared with the ground-truth poses at the
+same stamps: mean E_R (deg) and E_t (mm). Time per window is the median of the core's
+per-window processing time. A vehicle-scale sequence gives the KITTI-like table: ATE RMSE,
+RPE (delta 1 keyframe) and map F-score.
+
+Everything is seeded: the same config gives the same figures (times aside).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dsmnet_ros.errors import ConfigError, DsmnetError
+from dsmnet_ros.eval.metrics import ate_rmse, pose_errors, rpe, surface_metrics
+
+#: post-processing method -> refiner backend
+METHOD_BACKENDS: dict[str, str] = {"none": "passthrough", "mls": "mls", "balm": "balm", "dsmnet": "dsmnet"}
+METHODS: tuple[str, ...] = tuple(METHOD_BACKENDS)
+SENSORS: tuple[str, ...] = ("vlp16", "xt32")
+ODOMETRIES: tuple[str, ...] = ("icp", "gicp", "kiss")
+CLASSICAL: tuple[str, ...] = ("none", "mls", "balm")
+
+#: backend options per scale; object scale: ~1 m objects at 2 m, vehicle scale: streets
+OBJECT_OPTIONS: dict[str, dict[str, Any]] = {
+    "passthrough": {"voxel_size_m": 0.0},
+    "mls": {"search_radius": 0.04, "polynomial_order": 2, "max_neighbors": 40},
+    "balm": {"voxel_size": 0.2, "max_depth": 2, "min_points_per_voxel": 8, "planarity_ratio": 0.1,
+             "max_points_per_frame": 3000},
+    "dsmnet": {},
+}
+VEHICLE_OPTIONS: dict[str, dict[str, Any]] = {
+    "passthrough": {"voxel_size_m": 0.0},
+    "mls": {"search_radius": 0.3, "polynomial_order": 2, "max_neighbors": 30},
+    "balm": {"voxel_size": 1.0, "max_depth": 2, "min_points_per_voxel": 10, "planarity_ratio": 0.04,
+             "max_points_per_frame": 6000},
+    "dsmnet": {},
+}
+
+
+class BenchmarkError(DsmnetError):
+    """The benchmark was configured with an unknown object, sensor, odometry or method."""
+
+
+@dataclass
+class EvalCapture:
+    """One simulated capture, as the benchmark consumes it.
+
+    Attributes:
+        name: label, e.g. ``quadruped#10000/vlp16/gicp``.
+        stamps_ns: (F,) int64 frame stamps, increasing.
+        points_sensor: F arrays (N_f, 3) float32, each in its sensor frame.
+        T_world_sensor_odom: (F, 4, 4) float64 odometry poses (the priors), world frame.
+        T_world_sensor_gt: (F, 4, 4) float64 ground-truth poses, same world frame.
+        gt_points: (M, 3) float32 dense ground-truth surface, world frame.
+    """
+
+    name: str
+    stamps_ns: np.ndarray
+    points_sensor: list[np.ndarray]
+    T_world_sensor_odom: np.ndarray
+    T_world_sensor_gt: np.ndarray
+    gt_points: np.ndarray
+
+
+@dataclass
+class PipelineSettings:
+    """How the refiner core is configured for a capture (same for every method).
+
+    Every frame becomes a keyframe at object scale (the rail and turntable steps are the
+    keyframes), clouds are kept at full resolution and the map voxel is finer than tau.
+    """
+
+    window_size: int = 5
+    window_stride: int = 2
+    keyframe_min_translation_m: float = 0.001
+    keyframe_min_rotation_deg: float = 0.5
+    keyframe_voxel_m: float = 0.0
+    keyframe_max_points: int = 20000
+    map_voxel_m: float = 0.004
+    max_range_m: float = 100.0
+
+
+@dataclass
+class MethodRun:
+    """What one method produced on one capture."""
+
+    stamps_ns: np.ndarray
+    T_world_sensor: np.ndarray
+    points_world: np.ndarray
+    window_times_s: list[float]
+
+
+@dataclass
+class Row:
+    """One (capture, method) result. Metrics are NaN when ``status`` is not 'ok'."""
+
+    object: str
+    seed: int
+    sensor: str
+    odometry: str
+    method: str
+    status: str = "ok"
+    fscore: float = float("nan")
+    precision: float = float("nan")
+    recall: float = float("nan")
+    cd_l1_mm: float = float("nan")
+    cd_l2_mm2: float = float("nan")
+    E_R_deg: float = float("nan")
+    E_t_mm: float = float("nan")
+    ate_m: float = float("nan")
+    rpe_m: float = float("nan")
+    rpe_deg: float = float("nan")
+    s_per_window: float = float("nan")
+    n_windows: int = 0
+    n_map_points: int = 0
+
+
+@dataclass
+class BenchmarkConfig:
+    """What the benchmark runs. ``preset('default')`` is the documented <= 30 min set."""
+
+    objects: list[str] = field(default_factory=lambda: ["quadruped", "chair", "lamp"])
+    seeds: list[int] = field(default_factory=lambda: [10_000])
+    sensors: list[str] = field(default_factory=lambda: list(SENSORS))
+    odometries: list[str] = field(default_factory=lambda: list(ODOMETRIES))
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    n_groups: int = 18
+    pipeline: PipelineSettings = field(default_factory=PipelineSettings)
+    vehicle: bool = True
+    vehicle_frames: int = 60
+    vehicle_sensor: str = "hdl64"
+    vehicle_odometry: str = "kiss"
+    vehicle_seed: int = 10_000
+    vehicle_pipeline: PipelineSettings = field(default_factory=lambda: PipelineSettings(
+        window_size=5, window_stride=2, keyframe_min_translation_m=0.5, keyframe_min_rotation_deg=5.0,
+        keyframe_voxel_m=0.1, map_voxel_m=0.1))
+    sim_seed: int = 0
+
+    def validate(self) -> BenchmarkConfig:
+        for method in self.methods:
+            if method not in METHOD_BACKENDS:
+                raise BenchmarkError(f"method={method!r} is unknown (choose from {', '.join(METHODS)})")
+        for sensor in self.sensors:
+            if sensor not in SENSORS:
+                raise BenchmarkError(f"sensor={sensor!r} is unknown (choose from {', '.join(SENSORS)})")
+        for odometry in self.odometries:
+            if odometry not in ODOMETRIES:
+                raise BenchmarkError(f"odometry={odometry!r} is unknown (choose from {', '.join(ODOMETRIES)})")
+        from dsmnet_ros.sim.splits import EVAL_SEEDS
+
+        for seed in self.seeds:
+            if seed not in EVAL_SEEDS:
+                raise BenchmarkError(f"seed={seed} is not a held-out seed (EVAL_SEEDS is "
+                                     f"[{EVAL_SEEDS.start}, {EVAL_SEEDS.stop}))")
+        if self.n_groups < 1:
+            raise ConfigError(f"n_groups must be >= 1, got {self.n_groups}")
+        return self
+
+
+def preset(name: str) -> BenchmarkConfig:
+    """'default' (the RESULTS.md set) or 'quick' (about a minute, for tests and smoke runs)."""
+    if name == "default":
+        return BenchmarkConfig()
+    if name == "quick":
+        return BenchmarkConfig(objects=["chair"], sensors=["vlp16"], odometries=["gicp"], n_groups=3,
+                               vehicle=True, vehicle_frames=20)
+    raise ConfigError(f"preset={name!r} is unknown (choose from default, quick)")
+
+
+# ---- captures -----------------------------------------------------------------------------------
+def load_hpmb_capture(object_name: str, seed: int, sensor: str, odometry: str, n_groups: int,
+                      sim_seed: int = 0) -> EvalCapture:
+    """Simulate an HPMB-protocol capture (dsmnet_ros.sim) and adapt it to :class:`EvalCapture`."""
+    from dsmnet_ros.sim.capture import simulate_hpmb
+
+    capture = simulate_hpmb(object_name, sensor=sensor, seed=seed, odometry=odometry, n_groups=n_groups,
+                            noise_seed=sim_seed)
+    return _adapt(capture, f"{object_name}#{seed}/{sensor}/{odometry}")
+
+
+def load_vehicle_capture(sensor: str, odometry: str, n_frames: int, seed: int, sim_seed: int = 0) -> EvalCapture:
+    """Simulate a vehicle-scale (KITTI-like) sequence and adapt it to :class:`EvalCapture`."""
+    from dsmnet_ros.sim.capture import simulate_vehicle
+
+    capture = simulate_vehicle(sensor=sensor, seed=seed, odometry=odometry, n_frames=n_frames, noise_seed=sim_seed)
+    return _adapt(capture, f"vehicle#{seed}/{sensor}/{odometry}")
+
+
+def _adapt(capture: Any, name: str) -> EvalCapture:
+    return EvalCapture(
+        name=name,
+        stamps_ns=np.asarray(capture.stamps_ns, dtype=np.int64),
+        points_sensor=[np.asarray(p, dtype=np.float32) for p in capture.points_sensor],
+        T_world_sensor_odom=np.asarray(capture.T_world_sensor_odom, dtype=np.float64),
+        T_world_sensor_gt=np.asarray(capture.T_world_sensor_gt, dtype=np.float64),
+        gt_points=np.asarray(capture.gt_points, dtype=np.float32),
+    )
+
+
+# ---- one method on one capture -------------------------------------------------------------------
+def backend_available(method: str, options: dict[str, Any] | None = None) -> tuple[bool, str]:
+    """Whether the method's backend can be built here (the dsmnet one needs its weights)."""
+    from dsmnet_ros.pipeline.backend import make_backend
+
+    try:
+        make_backend(METHOD_BACKENDS[method], dict(options or {}))
+    except (DsmnetError, ImportError, FileNotFoundError, OSError, RuntimeError) as err:
+        return False, f"{type(err).__name__}: {err}"
+    return True, ""
+
+
+def refiner_config(method: str, options: dict[str, Any], settings: PipelineSettings):
+    """The RefinerConfig the benchmark drives the core with (one per method and scale)."""
+    from dsmnet_ros.config import RefinerConfig
+
+    config = RefinerConfig()
+    config.backend.name = METHOD_BACKENDS[method]
+    config.backend.options = {config.backend.name: dict(options)}
+    config.window.size = settings.window_size
+    config.window.stride = settings.window_stride
+    config.keyframes.min_translation_m = settings.keyframe_min_translation_m
+    config.keyframes.min_rotation_deg = settings.keyframe_min_rotation_deg
+    config.keyframes.voxel_size_m = settings.keyframe_voxel_m
+    config.keyframes.max_points = settings.keyframe_max_points
+    config.map.voxel_size_m = settings.map_voxel_m
+    config.input.max_range_m = settings.max_range_m
+    # offline: every frame waits for its odometry, nothing is dropped for lag
+    config.sync.max_pending_clouds = max(config.sync.max_pending_clouds, 1000)
+    return config.validate()
+
+
+def run_method(capture: EvalCapture, method: str, options: dict[str, Any], settings: PipelineSettings) -> MethodRun:
+    """Drive the refiner core over the capture in stamp order (odometry first, then the cloud)."""
+    from dsmnet_ros.pipeline.core import RefinerCore
+
+    core = RefinerCore(refiner_config(method, options, settings))
+    T_odom = capture.T_world_sensor_odom
+    times: list[float] = []
+    outputs = []
+    for k, stamp in enumerate(capture.stamps_ns):
+        outputs += core.add_odometry(int(stamp), T_odom[k])
+        outputs += core.add_cloud(int(stamp), capture.points_sensor[k])
+    outputs += core.flush()
+    times = [float(out.process_s) for out in outputs]
+    stamps_ns, T_world_sensor = core.trajectory()
+    return MethodRun(np.asarray(stamps_ns, dtype=np.int64), np.asarray(T_world_sensor, dtype=np.float64),
+                     np.asarray(core.map_points(), dtype=np.float32), times)
+
+
+def score(capture: EvalCapture, run: MethodRun, row: Row, *, with_trajectory: bool = False) -> Row:
+    """Fill ``row`` with surface, pose and time figures of ``run`` against ``capture``'s truth."""
+    if len(run.points_world) == 0:
+        row.status = "error: empty map"
+        return row
+    surf = surface_metrics(run.points_world, capture.gt_points)
+    row.fscore, row.precision, row.recall = surf.fscore, surf.precision, surf.recall
+    row.cd_l1_mm, row.cd_l2_mm2 = surf.cd_l1_mm, surf.cd_l2 * 1e6
+    index = {int(s): i for i, s in enumerate(capture.stamps_ns)}
+    keep = [i for i, s in enumerate(run.stamps_ns) if int(s) in index]
+    if keep:
+        T_est = run.T_world_sensor[keep]
+        T_gt = capture.T_world_sensor_gt[[index[int(run.stamps_ns[i])] for i in keep]]
+        pe = pose_errors(T_est, T_gt)
+        row.E_R_deg, row.E_t_mm = pe.mean_E_R_deg, 1000.0 * pe.mean_E_t_m
+        if with_trajectory:
+            row.ate_m = ate_rmse(T_est, T_gt)
+            if len(keep) > 1:
+                rel = rpe(T_est, T_gt, delta=1)
+                row.rpe_m, row.rpe_deg = rel.trans_rmse_m, rel.rot_mean_deg
+    row.s_per_window = float(np.median(run.window_times_s)) if run.window_times_s else float("nan")
+    row.n_windows = len(run.window_times_s)
+    row.n_map_points = int(len(run.points_world))
+    return row
+
+
+# ---- the whole benchmark -------------------------------------------------------------------------
+@dataclass
+class BenchmarkResults:
+    """Rows of the object-scale and vehicle-scale runs, plus how they were produced."""
+
+    object_rows: list[Row]
+    vehicle_rows: list[Row]
+    config: BenchmarkConfig
+    pending: dict[str, str]
+    wall_s: float
+    machine: str
+
+
+def machine_description() -> str:
+    """One line: CPU model, logical cores, Python, torch threads."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    threads = "n/a"
+    try:
+        import torch
+
+        threads = str(torch.get_num_threads())
+    except ImportError:
+        pass
+    return (f"{cpu}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}, "
+            f"Python {platform.python_version()}, torch threads {threads}")
+
+
+def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = None,
+                  capture_loader: Callable[..., EvalCapture] | None = None) -> BenchmarkResults:
+    """Run every (object, seed, sensor, odometry, method) and the vehicle table; see module doc."""
+    config.validate()
+    say = log or (lambda _msg: None)
+    loader = capture_loader or load_hpmb_capture
+    t_start = time.perf_counter()
+    pending: dict[str, str] = {}
+    usable: list[str] = []
+    for method in config.methods:
+        ok, why = backend_available(method, OBJECT_OPTIONS[METHOD_BACKENDS[method]])
+        if ok:
+            usable.append(method)
+        else:
+            pending[method] = why
+            say(f"[benchmark] {method}: pending ({why})")
+    object_rows: list[Row] = []
+    for object_name in config.objects:
+        for seed in config.seeds:
+            for sensor in config.sensors:
+                for odometry in config.odometries:
+                    t0 = time.perf_counter()
+                    capture = loader(object_name, seed, sensor, odometry, config.n_groups, config.sim_seed)
+                    say(f"[benchmark] {capture.name}: {len(capture.points_sensor)} frames simulated in "
+                        f"{time.perf_counter() - t0:.1f} s")
+                    for method in config.methods:
+                        row = Row(object_name, seed, sensor, odometry, method)
+                        if method in pending:
+                            row.status = "pending"
+                        else:
+                            options = OBJECT_OPTIONS[METHOD_BACKENDS[method]]
+                            run = run_method(capture, method, options, config.pipeline)
+                            score(capture, run, row)
+                            say(f"[benchmark]   {method:7s} F@1% {row.fscore:.3f}  CD-L1 {row.cd_l1_mm:6.1f} mm  "
+                                f"E_R {row.E_R_deg:.2f} deg  E_t {row.E_t_mm:.1f} mm  "
+                                f"{row.s_per_window:.3f} s/window")
+                        object_rows.append(row)
+    vehicle_rows: list[Row] = []
+    if config.vehicle:
+        t0 = time.perf_counter()
+        capture = load_vehicle_capture(config.vehicle_sensor, config.vehicle_odometry, config.vehicle_frames,
+                                       config.vehicle_seed, config.sim_seed)
+        say(f"[benchmark] {capture.name}: {len(capture.points_sensor)} frames simulated in "
+            f"{time.perf_counter() - t0:.1f} s")
+        for method in config.methods:
+            row = Row("vehicle", config.vehicle_seed, config.vehicle_sensor, config.vehicle_odometry, method)
+            if method in pending:
+                row.status = "pending"
+            else:
+                run = run_method(capture, method, VEHICLE_OPTIONS[METHOD_BACKENDS[method]], config.vehicle_pipeline)
+                score(capture, run, row, with_trajectory=True)
+                say(f"[benchmark]   {method:7s} ATE {row.ate_m:.3f} m  RPE {row.rpe_m:.3f} m / {row.rpe_deg:.2f} deg  "
+                    f"map F@1% {row.fscore:.3f}  {row.s_per_window:.3f} s/window")
+            vehicle_rows.append(row)
+    return BenchmarkResults(object_rows, vehicle_rows, config, pending, time.perf_counter() - t_start,
+                            machine_description())
+
+
+# ---- tables --------------------------------------------------------------------------------------
+_SUMMARY_FIELDS = ("fscore", "cd_l1_mm", "E_R_deg", "E_t_mm", "s_per_window")
+
+
+def summarize(rows: Sequence[Row]) -> dict[tuple[str, str, str], dict[str, float]]:
+    """Mean over objects and seeds of each (sensor, odometry, method): {field: value, 'n': count}."""
+    groups: dict[tuple[str, str, str], list[Row]] = {}
+    for row in rows:
+        groups.setdefault((row.sensor, row.odometry, row.method), []).append(row)
+    out: dict[tuple[str, str, str], dict[str, float]] = {}
+    for key, members in groups.items():
+        ok = [r for r in members if r.status == "ok"]
+        stats: dict[str, float] = {"n": float(len(ok))}
+        for name in _SUMMARY_FIELDS:
+            values = [getattr(r, name) for r in ok if np.isfinite(getattr(r, name))]
+            stats[name] = float(np.mean(values)) if values else float("nan")
+        out[key] = stats
+    return out
+
+
+def claim_check(summary: dict[tuple[str, str, str], dict[str, float]]) -> list[dict[str, Any]]:
+    """The paper's claim per (sensor, odometry): DSMNet F >= 2x best classical (and >= 0.5 on VLP-16)."""
+    checks = []
+    for sensor, odometry in sorted({(s, o) for s, o, _ in summary}):
+        classical = {m: summary[(sensor, odometry, m)]["fscore"] for m in CLASSICAL if (sensor, odometry, m) in summary}
+        finite = {m: f for m, f in classical.items() if np.isfinite(f)}
+        best_method = max(finite, key=finite.get) if finite else ""
+        best = finite.get(best_method, float("nan"))
+        dsm = summary.get((sensor, odometry, "dsmnet"), {}).get("fscore", float("nan"))
+        if not np.isfinite(dsm):
+            verdict = "pending (DSMNet not run)"
+        else:
+            ratio_ok = dsm >= 2.0 * best
+            abs_ok = dsm >= 0.5 if sensor == "vlp16" else True
+            verdict = "met" if ratio_ok and abs_ok else "NOT met"
+        checks.append({"sensor": sensor, "odometry": odometry, "best_classical": best_method,
+                       "best_classical_f": best, "dsmnet_f": dsm,
+                       "ratio": dsm / best if np.isfinite(dsm) and best > 0 else float("nan"),
+                       "verdict": verdict})
+    return checks
+
+
+def _fmt(value: float, digits: int) -> str:
+    return "-" if not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def object_table_markdown(results: BenchmarkResults) -> str:
+    summary = summarize(results.object_rows)
+    lines = ["| sensor | preprocessing | post-processing | F-score@1% | CD-L1 (mm) | E_R (deg) | E_t (mm) "
+             "| s / window | n |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for sensor in results.config.sensors:
+        for odometry in results.config.odometries:
+            for method in results.config.methods:
+                stats = summary.get((sensor, odometry, method))
+                if stats is None:
+                    continue
+                if method in results.pending:
+                    lines.append(f"| {sensor} | {odometry} | {method} | pending | pending | pending | pending "
+                                 f"| pending | 0 |")
+                    continue
+                lines.append(
+                    f"| {sensor} | {odometry} | {method} | {_fmt(stats['fscore'], 3)} | {_fmt(stats['cd_l1_mm'], 1)} "
+                    f"| {_fmt(stats['E_R_deg'], 3)} | {_fmt(stats['E_t_mm'], 1)} | {_fmt(stats['s_per_window'], 3)} "
+                    f"| {int(stats['n'])} |")
+    return "\n".join(lines)
+
+
+def per_object_table_markdown(results: BenchmarkResults) -> str:
+    lines = ["| object | seed | sensor | preprocessing | " + " | ".join(f"F {m}" for m in results.config.methods) + " |",
+             "|---|---|---|---|" + "---|" * len(results.config.methods)]
+    keyed: dict[tuple[str, int, str, str], dict[str, Row]] = {}
+    for row in results.object_rows:
+        keyed.setdefault((row.object, row.seed, row.sensor, row.odometry), {})[row.method] = row
+    for (obj, seed, sensor, odometry), by_method in keyed.items():
+        cells = []
+        for method in results.config.methods:
+            row = by_method.get(method)
+            cells.append("pending" if row is None or row.status == "pending" else _fmt(row.fscore, 3))
+        lines.append(f"| {obj} | {seed} | {sensor} | {odometry} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def vehicle_table_markdown(results: BenchmarkResults) -> str:
+    lines = ["| sensor | odometry | post-processing | ATE RMSE (m) | RPE trans (m) | RPE rot (deg) | map F-score@1% "
+             "| CD-L1 (mm) | s / window |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for row in results.vehicle_rows:
+        if row.status == "pending":
+            lines.append(f"| {row.sensor} | {row.odometry} | {row.method} | pending | pending | pending | pending "
+                         f"| pending | pending |")
+            continue
+        lines.append(f"| {row.sensor} | {row.odometry} | {row.method} | {_fmt(row.ate_m, 3)} | {_fmt(row.rpe_m, 3)} "
+                     f"| {_fmt(row.rpe_deg, 3)} | {_fmt(row.fscore, 3)} | {_fmt(row.cd_l1_mm, 0)} "
+                     f"| {_fmt(row.s_per_window, 3)} |")
+    return "\n".join(lines)
+
+
+def claim_table_markdown(results: BenchmarkResults) -> str:
+    lines = ["| sensor | preprocessing | best classical (F) | DSMNet F | ratio | target | verdict |",
+             "|---|---|---|---|---|---|---|"]
+    for c in claim_check(summarize(results.object_rows)):
+        target = ">= 2x and >= 0.5" if c["sensor"] == "vlp16" else ">= 2x"
+        lines.append(f"| {c['sensor']} | {c['odometry']} | {c['best_classical']} ({_fmt(c['best_classical_f'], 3)}) "
+                     f"| {_fmt(c['dsmnet_f'], 3)} | {_fmt(c['ratio'], 2)} | {target} | {c['verdict']} |")
+    return "\n".join(lines)
+
+
+def results_markdown(results: BenchmarkResults, command: str, chart_name: str | None = None) -> str:
+    """The benchmark section of docs/RESULTS.md."""
+    cfg = results.config
+    parts = [
+        "## HPMB-like object benchmark (simulated)",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Machine: {results.machine}. Wall time {results.wall_s / 60:.1f} min.",
+        "",
+        f"Objects {', '.join(cfg.objects)} with held-out seeds {', '.join(map(str, cfg.seeds))}; "
+        f"{cfg.n_groups} rail groups x 5 turntable steps; sensors {', '.join(cfg.sensors)}; "
+        f"window K={cfg.pipeline.window_size}, stride {cfg.pipeline.window_stride}; map voxel "
+        f"{cfg.pipeline.map_voxel_m * 1000:.0f} mm. Means over objects (n = objects x seeds).",
+        "",
+        object_table_markdown(results),
+        "",
+    ]
+    if chart_name:
+        parts += [f"![F-score@1% by preprocessing and post-processing]({chart_name})", ""]
+    parts += ["### Paper claim (DSMNet F-score@1% >= 2x the best classical, and >= 0.5 on VLP-16)", "",
+              claim_table_markdown(results), ""]
+    if results.pending:
+        parts += ["Pending methods (their backend could not be built when this ran):", ""]
+        parts += [f"- `{m}`: {why}" for m, why in results.pending.items()]
+        parts += [""]
+    parts += ["### Per object (F-score@1%)", "", per_object_table_markdown(results), ""]
+    if results.vehicle_rows:
+        parts += ["## Vehicle-scale (KITTI-like, simulated)", "",
+                  f"{cfg.vehicle_frames} frames of a {cfg.vehicle_sensor} on a simulated street, "
+                  f"{cfg.vehicle_odometry} odometry, keyframes every {cfg.vehicle_pipeline.keyframe_min_translation_m} m, "
+                  f"window K={cfg.vehicle_pipeline.window_size}, map voxel {cfg.vehicle_pipeline.map_voxel_m} m. "
+                  "ATE without alignment; RPE at a delta of 1 keyframe.", "",
+                  vehicle_table_markdown(results), ""]
+    return "\n".join(parts)
+
+
+def plot_fscore_bars(results: BenchmarkResults, path: str | os.PathLike[str]) -> None:
+    """Grouped bar chart of mean F-score@1%: one panel per sensor, groups = preprocessing."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dsmnet_ros.io.atomic import atomic_path
+
+    summary = summarize(results.object_rows)
+    cfg = results.config
+    fig, axes = plt.subplots(1, len(cfg.sensors), figsize=(5.0 * len(cfg.sensors), 3.6), squeeze=False)
+    width = 0.8 / max(len(cfg.methods), 1)
+    for ax, sensor in zip(axes[0], cfg.sensors):
+        x = np.arange(len(cfg.odometries))
+        for j, method in enumerate(cfg.methods):
+            values = [summary.get((sensor, o, method), {}).get("fscore", float("nan")) for o in cfg.odometries]
+            heights = [v if np.isfinite(v) else 0.0 for v in values]
+            bars = ax.bar(x + (j - (len(cfg.methods) - 1) / 2) * width, heights, width, label=method)
+            for bar, v in zip(bars, values):
+                if not np.isfinite(v):
+                    ax.text(bar.get_x() + bar.get_width() / 2, 0.01, "pending", rotation=90, ha="center",
+                            va="bottom", fontsize=7)
+        ax.set_xticks(x, cfg.odometries)
+        ax.set_title(f"{sensor}: F-score@1% (mean over objects)")
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("preprocessing (odometry)")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0][0].set_ylabel("F-score@1%")
+    axes[0][-1].legend(title="post-processing", fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def rows_as_dicts(rows: Sequence[Row]) -> list[dict[str, Any]]:
+    return [dataclasses.asdict(r) for r in rows]

@@ -1,0 +1,96 @@
+"""``dsmnet benchmark``: DSMNet vs classical post-processing on simulated HPMB-like captures.
+
+Examples::
+
+    dsmnet benchmark                      # the default set (docs/RESULTS.md), <= 30 min here
+    dsmnet benchmark --preset quick       # ~1 min smoke run
+    dsmnet benchmark --objects chair lamp --sensors vlp16 --odometries gicp --methods none mls
+
+The logic lives in :mod:`dsmnet_ros.eval.benchmark`; this module only parses arguments, prints
+the tables and writes the files (atomically).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from dsmnet_ros.eval import benchmark as bench
+from dsmnet_ros.eval.results_doc import update_section
+from dsmnet_ros.io.atomic import atomic_write_text
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", choices=("default", "quick"), default="default",
+                        help="base set of objects/sensors/odometries (default: the RESULTS.md set)")
+    parser.add_argument("--objects", nargs="+", help="object names (dsmnet_ros.sim.objects)")
+    parser.add_argument("--seeds", nargs="+", type=int, help="held-out object seeds (EVAL_SEEDS)")
+    parser.add_argument("--sensors", nargs="+", choices=bench.SENSORS)
+    parser.add_argument("--odometries", nargs="+", choices=bench.ODOMETRIES, help="preprocessing")
+    parser.add_argument("--methods", nargs="+", choices=bench.METHODS, help="post-processing")
+    parser.add_argument("--n-groups", type=int, help="rail groups of the HPMB protocol (18 in the paper)")
+    parser.add_argument("--no-vehicle", action="store_true", help="skip the vehicle-scale table")
+    parser.add_argument("--vehicle-frames", type=int, help="frames of the vehicle-scale sequence")
+    parser.add_argument("--results", type=Path, default=Path("docs/RESULTS.md"),
+                        help="markdown file whose benchmark section is (re)written (default: docs/RESULTS.md)")
+    parser.add_argument("--chart", type=Path, default=None,
+                        help="PNG bar chart (default: benchmark_fscore.png beside --results)")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="raw rows as JSON (default: benchmark_results.json beside --results)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--quiet", action="store_true", help="print only the final tables")
+
+
+def config_from_args(args: argparse.Namespace) -> bench.BenchmarkConfig:
+    config = bench.preset(args.preset)
+    if args.objects:
+        config.objects = list(args.objects)
+    if args.seeds:
+        config.seeds = list(args.seeds)
+    if args.sensors:
+        config.sensors = list(args.sensors)
+    if args.odometries:
+        config.odometries = list(args.odometries)
+    if args.methods:
+        config.methods = list(args.methods)
+    if args.n_groups is not None:
+        config.n_groups = args.n_groups
+    if args.no_vehicle:
+        config.vehicle = False
+    if args.vehicle_frames is not None:
+        config.vehicle_frames = args.vehicle_frames
+    return config.validate()
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        import torch
+
+        torch.set_num_threads(max(1, args.threads))
+    except ImportError:
+        pass
+    config = config_from_args(args)
+    log = None if args.quiet else (lambda msg: print(msg, flush=True))
+    results = bench.run_benchmark(config, log=log)
+    command = "dsmnet benchmark " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 \
+        else "dsmnet benchmark"
+    results_path: Path = args.results
+    chart = args.chart or results_path.with_name("benchmark_fscore.png")
+    raw = args.json or results_path.with_name("benchmark_results.json")
+    bench.plot_fscore_bars(results, chart)
+    update_section(results_path, "benchmark", bench.results_markdown(results, command.strip(), chart.name))
+    atomic_write_text(raw, json.dumps({
+        "command": command.strip(), "machine": results.machine, "wall_s": results.wall_s,
+        "pending": results.pending, "object_rows": bench.rows_as_dicts(results.object_rows),
+        "vehicle_rows": bench.rows_as_dicts(results.vehicle_rows)}, indent=1, default=float) + "\n")
+    print()
+    print(bench.object_table_markdown(results))
+    print()
+    print(bench.claim_table_markdown(results))
+    if results.vehicle_rows:
+        print()
+        print(bench.vehicle_table_markdown(results))
+    print(f"\nwrote {results_path}, {chart}, {raw} ({results.wall_s / 60:.1f} min)")
+    return 0
