@@ -1,0 +1,97 @@
+"""Benchmark engine: runs methods through the real RefinerCore, scores them, writes the tables."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dsmnet_ros.errors import DsmnetError
+from dsmnet_ros.eval import benchmark as bench
+from dsmnet_ros.eval.results_doc import read_section, update_section
+from dsmnet_ros.geometry.se3 import exp_se3, invert, transform_points
+
+
+def _sphere_capture(object_name: str, seed: int, sensor: str, odometry: str, n_groups: int, sim_seed: int):
+    """A small synthetic capture: a noisy 0.5 m sphere seen from 6 perturbed poses."""
+    rng = np.random.default_rng(seed + sim_seed)
+    K = 6
+    T_gt = np.stack([exp_se3([0, 0, 0.2 * k, 0.02 * k, 0, 0]) for k in range(K)])
+    T_odom = np.stack([exp_se3(np.concatenate([rng.normal(scale=0.003, size=3), rng.normal(scale=0.01, size=3)]))
+                       @ T for T in T_gt])
+    T_odom[0] = T_gt[0]
+    gt = rng.normal(size=(20000, 3))
+    gt = 0.5 * gt / np.linalg.norm(gt, axis=1, keepdims=True)
+    clouds = []
+    for T in T_gt:
+        d = rng.normal(size=(1500, 3))
+        world = d / np.linalg.norm(d, axis=1, keepdims=True) * (0.5 + rng.normal(scale=0.01, size=(1500, 1)))
+        clouds.append(transform_points(invert(T), world).astype(np.float32))
+    return bench.EvalCapture(f"{object_name}#{seed}/{sensor}/{odometry}",
+                             1_000_000_000 + np.arange(K, dtype=np.int64) * 100_000_000, clouds, T_odom, T_gt,
+                             gt.astype(np.float32))
+
+
+def test_run_benchmark_scores_every_method_and_writes_tables(tmp_path):
+    config = bench.BenchmarkConfig(objects=["sphere"], seeds=[10_000], sensors=["vlp16"], odometries=["gicp"],
+                                   methods=["none", "mls", "balm", "dsmnet"], vehicle=False)
+    config.pipeline.map_voxel_m = 0.004
+    results = bench.run_benchmark(config, capture_loader=_sphere_capture)
+    rows = {r.method: r for r in results.object_rows}
+    assert set(rows) == {"none", "mls", "balm", "dsmnet"}
+    for method in ("none", "mls", "balm"):
+        row = rows[method]
+        assert row.status == "ok"
+        assert 0.0 < row.fscore <= 1.0 and row.cd_l1_mm > 0 and row.n_windows >= 1
+    # poses unchanged by passthrough and MLS: their pose errors equal the odometry's
+    assert rows["none"].E_t_mm == pytest.approx(rows["mls"].E_t_mm)
+    assert rows["none"].E_t_mm > 1.0
+    # MLS smooths 1 cm noise on a sphere: a closer surface than the raw map
+    assert rows["mls"].cd_l1_mm < rows["none"].cd_l1_mm
+    # whether the dsmnet backend is built here or not, the row says so
+    if "dsmnet" in results.pending:
+        assert rows["dsmnet"].status == "pending" and np.isnan(rows["dsmnet"].fscore)
+    md = bench.results_markdown(results, "dsmnet benchmark --test", "chart.png")
+    assert "| vlp16 | gicp | mls |" in md and "dsmnet benchmark --test" in md
+    checks = bench.claim_check(bench.summarize(results.object_rows))
+    assert len(checks) == 1 and checks[0]["best_classical"] in bench.CLASSICAL
+    chart = tmp_path / "chart.png"
+    bench.plot_fscore_bars(results, chart)
+    assert chart.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    json.dumps(bench.rows_as_dicts(results.object_rows), default=float)
+
+
+def test_claim_check_verdicts():
+    def stats(f):
+        return {"fscore": f, "n": 1.0}
+
+    summary = {("vlp16", "icp", "none"): stats(0.1), ("vlp16", "icp", "mls"): stats(0.2),
+               ("vlp16", "icp", "balm"): stats(0.15), ("vlp16", "icp", "dsmnet"): stats(0.45),
+               ("xt32", "icp", "none"): stats(0.2), ("xt32", "icp", "dsmnet"): stats(0.41)}
+    checks = {(c["sensor"], c["odometry"]): c for c in bench.claim_check(summary)}
+    # 0.45 >= 2 x 0.2 but < 0.5 absolute on VLP-16
+    assert checks[("vlp16", "icp")]["verdict"] == "NOT met"
+    assert checks[("vlp16", "icp")]["best_classical"] == "mls"
+    assert checks[("xt32", "icp")]["verdict"] == "met"
+    summary[("vlp16", "icp", "dsmnet")] = stats(float("nan"))
+    assert bench.claim_check(summary)[0]["verdict"].startswith("pending")
+
+
+def test_results_sections_are_replaced_in_place(tmp_path):
+    doc = tmp_path / "RESULTS.md"
+    update_section(doc, "benchmark", "first")
+    update_section(doc, "demo", "demo table")
+    text = doc.read_text() + "\nhand-written note\n"
+    doc.write_text(text)
+    update_section(doc, "benchmark", "second")
+    assert read_section(doc, "benchmark") == "second"
+    assert read_section(doc, "demo") == "demo table"
+    assert "hand-written note" in doc.read_text() and "first" not in doc.read_text()
+
+
+@pytest.mark.parametrize("change", [{"methods": ["nope"]}, {"sensors": ["hdl128"]}, {"odometries": ["loam"]},
+                                    {"seeds": [3]}])
+def test_bad_config_is_rejected(change):
+    config = bench.BenchmarkConfig(**change)
+    with pytest.raises(DsmnetError):
+        config.validate()
