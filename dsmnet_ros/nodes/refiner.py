@@ -1,44 +1,416 @@
-"""The ``refiner`` node (minimal foundation version; the pipeline issue fills in the work).
+"""The ``refiner`` node: attaches DSMNet-style map refinement to any LiDAR odometry stack.
 
-Subscribes to ``points`` (sensor_msgs/PointCloud2) and ``odom`` (nav_msgs/Odometry), both
-remappable, and follows the Jazzy ``main()`` idiom so that SIGINT exits cleanly with status 0.
+Inputs (remappable): ``points`` (sensor_msgs/PointCloud2, sensor or odom frame) and ``odom``
+(nav_msgs/Odometry), sensor-data QoS with configurable reliability.
+
+Outputs: ``~/cloud`` (refined window cloud, map frame), ``~/map`` (voxel-fused global map,
+transient-local, every ``map.publish_period_s``), ``~/odometry`` (every input odometry message
+with ``T_map_odom`` applied, at the input rate), ``~/path`` (refined keyframe poses),
+``/diagnostics``, and TF map->odom when ``tf2_ros`` imports (otherwise a one-time warning).
+
+Services (std_srvs/Trigger): ``~/save_map`` (map.ply + trajectory.tum into ``output.output_dir``,
+atomically) and ``~/reset``. Parameters mirror :class:`dsmnet_ros.config.RefinerConfig` with
+dotted names (``ros2 param list`` shows them with descriptions and ranges); see docs/NODE.md.
+
+Threading: the subscription callbacks only convert and enqueue into bounded drop-oldest queues
+(:mod:`dsmnet_ros.nodes.queues`); one worker thread drives :class:`RefinerCore` and publishes its
+results; timers and services run in their own callback groups on a MultiThreadedExecutor, so the
+node stays responsive while a window is being refined.
 """
 from __future__ import annotations
 
+import collections
 import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
 
+import numpy as np
 import rclpy
-from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry, Path as PathMsg
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from dsmnet_ros.config import RefinerConfig
+from dsmnet_ros.errors import DsmnetError
+from dsmnet_ros.geometry.se3 import xyz_quat_from_T
+from dsmnet_ros.io.ply import write_ply
+from dsmnet_ros.io.trajectory import write_tum
+from dsmnet_ros.nodes import messages
+from dsmnet_ros.nodes.parameters import config_from_parameters, declare_config_parameters
+from dsmnet_ros.nodes.queues import InputQueues, QueueItem
+from dsmnet_ros.pipeline.core import RefinerCore, WindowOutput
+
+NODE_NAME = "refiner"
+#: window latencies kept for the p50/p95 in /diagnostics
+LATENCY_HISTORY = 200
+
+
+class _Throttle:
+    """At most one log line per kind every ``period_s``, with the number suppressed since."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self._last: dict[str, float] = {}
+        self._suppressed: collections.Counter[str] = collections.Counter()
+
+    def __call__(self, kind: str) -> tuple[bool, int]:
+        now = time.monotonic()
+        if now - self._last.get(kind, -1e18) >= self.period_s:
+            self._last[kind] = now
+            suppressed, self._suppressed[kind] = self._suppressed[kind], 0
+            return True, suppressed
+        self._suppressed[kind] += 1
+        return False, 0
 
 
 class RefinerNode(Node):
-    def __init__(self) -> None:
-        super().__init__("refiner")
-        self.frames_in = 0
-        self.odom_in = 0
-        self.create_subscription(PointCloud2, "points", self._on_points, qos_profile_sensor_data)
-        self.create_subscription(Odometry, "odom", self._on_odom, qos_profile_sensor_data)
-        self.get_logger().info("refiner ready: listening on 'points' and 'odom'")
+    """See the module docstring."""
+
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        for note in declare_config_parameters(self, RefinerConfig()):
+            self.get_logger().info(note)
+        self.config = config_from_parameters(self)
+        self.core = RefinerCore(self.config)
+        self._core_lock = threading.Lock()
+        self._pending_config: RefinerConfig | None = None
+        self._throttle = _Throttle(self.config.output.log_throttle_s)
+        self._counts_lock = threading.Lock()
+        self._node_drops: collections.Counter[str] = collections.Counter()
+        self._clouds_received = 0
+        self._latencies_s: collections.deque[float] = collections.deque(maxlen=LATENCY_HISTORY)
+        self._T_map_odom = np.eye(4)  # swapped atomically by the worker, read by the odom callback
+        self._odom_frame_seen = ""
+        self._map_dirty = False
+        self._stamp_ns = 0
+        self._queues = InputQueues(self.config.input.cloud_queue_size, self.config.input.odom_queue_size)
+
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
+
+        qos_in = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=self.config.input.qos_depth,
+            reliability=(ReliabilityPolicy.RELIABLE if self.config.input.reliability == "reliable"
+                         else ReliabilityPolicy.BEST_EFFORT),
+            durability=DurabilityPolicy.VOLATILE)
+        qos_map = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        inputs = MutuallyExclusiveCallbackGroup()
+        odom_group = MutuallyExclusiveCallbackGroup()
+        timers = MutuallyExclusiveCallbackGroup()
+        services = MutuallyExclusiveCallbackGroup()
+
+        self.pub_cloud = self.create_publisher(PointCloud2, "~/cloud", 10)
+        self.pub_map = self.create_publisher(PointCloud2, "~/map", qos_map)
+        self.pub_odom = self.create_publisher(Odometry, "~/odometry", 50)
+        self.pub_path = self.create_publisher(PathMsg, "~/path", 10)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(PointCloud2, "points", self._on_points, qos_in, callback_group=inputs)
+        self.create_subscription(Odometry, "odom", self._on_odom, qos_in, callback_group=odom_group)
+        self.create_service(Trigger, "~/save_map", self._on_save_map, callback_group=services)
+        self.create_service(Trigger, "~/reset", self._on_reset, callback_group=services)
+        self._map_timer = None
+        self._diag_timer = None
+        self._make_timers(timers)
+
+        self._tf_broadcaster = None
+        if self.config.output.publish_tf:
+            try:
+                from tf2_ros import TransformBroadcaster  # not on PyPI: optional
+
+                self._tf_broadcaster = TransformBroadcaster(self)
+            except ImportError:
+                self.get_logger().warning(
+                    "tf2_ros is not importable: map->odom is not broadcast on /tf "
+                    "(use ~/odometry, or install tf2_ros)")
+
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._work, name="refiner-worker", daemon=True)
+        self._worker.start()
+        c = self.config
+        self.get_logger().info(
+            f"refiner ready: backend={c.backend.name} ({self.core.backend.device}), K={c.window.size}, "
+            f"stride={c.window.stride}, inputs 'points'+'odom' ({c.input.reliability}), "
+            f"frames {c.frames.map_frame}<-{c.frames.odom_frame}")
+
+    def _make_timers(self, group: MutuallyExclusiveCallbackGroup) -> None:
+        if self.config.map.publish_period_s > 0:
+            self._map_timer = self.create_timer(self.config.map.publish_period_s, self._publish_map,
+                                                callback_group=group)
+        if self.config.output.diagnostics_period_s > 0:
+            self._diag_timer = self.create_timer(self.config.output.diagnostics_period_s,
+                                                 self._publish_diagnostics, callback_group=group)
+
+    # ---- callbacks: convert and enqueue only ---------------------------------------------------
+    def _count_drop(self, reason: str) -> None:
+        with self._counts_lock:
+            self._node_drops[reason] += 1
+
+    def _warn(self, kind: str, message: str) -> None:
+        with self._counts_lock:
+            show, suppressed = self._throttle(kind)
+        if show:
+            more = f" ({suppressed} more since the last report)" if suppressed else ""
+            self.get_logger().warning(message + more)
 
     def _on_points(self, msg: PointCloud2) -> None:
-        self.frames_in += 1
+        self._clouds_received += 1  # only this callback (one mutually exclusive group) writes it
+        try:
+            stamp_ns = messages.stamp_ns_from_header(msg.header)
+            points = messages.read_xyz(msg, skip_nans=False)
+            times = messages.read_point_times(msg) if self.config.input.deskew else None
+        except (ValueError, TypeError, AttributeError) as err:
+            self._count_drop("malformed")
+            self._warn("malformed", f"dropped a malformed PointCloud2 on 'points': {err}")
+            return
+        frame = self.config.frames.cloud_frame
+        if frame == "auto":
+            odom_frame = self.config.frames.odom_frame or self._odom_frame_seen
+            frame = "odom" if msg.header.frame_id and msg.header.frame_id == odom_frame else "sensor"
+        dropped = self._queues.put(QueueItem("cloud", (stamp_ns, points, times, frame)))
+        if dropped is not None:
+            self._count_drop("queue_full")
+            self._warn("queue_full", f"worker is behind: dropped the oldest queued cloud "
+                       f"(input.cloud_queue_size={self.config.input.cloud_queue_size})")
 
     def _on_odom(self, msg: Odometry) -> None:
-        self.odom_in += 1
+        try:
+            stamp_ns = messages.stamp_ns_from_header(msg.header)
+            T_odom_sensor = messages.T_from_odometry(msg)
+        except (ValueError, TypeError, AttributeError) as err:
+            self._count_drop("malformed")
+            self._warn("malformed", f"dropped a malformed Odometry on 'odom': {err}")
+            return
+        self._odom_frame_seen = msg.header.frame_id
+        out = Odometry()
+        out.header.frame_id = self.config.frames.map_frame
+        out.header.stamp = msg.header.stamp
+        out.child_frame_id = self.config.frames.sensor_frame or msg.child_frame_id
+        messages.fill_pose(out.pose.pose, self._T_map_odom @ T_odom_sensor)
+        out.pose.covariance = msg.pose.covariance
+        out.twist = msg.twist  # body-frame twist: unchanged by a map correction
+        self.pub_odom.publish(out)
+        dropped = self._queues.put(QueueItem("odom", (stamp_ns, T_odom_sensor)))
+        if dropped is not None:
+            self._count_drop("queue_full")
+            self._warn("queue_full", "worker is behind: dropped the oldest queued odometry "
+                       f"(input.odom_queue_size={self.config.input.odom_queue_size})")
+
+    # ---- parameters --------------------------------------------------------------------------
+    def _on_set_parameters(self, params: list) -> SetParametersResult:
+        overrides = {p.name: p.value for p in params}
+        try:
+            config_from_parameters(self, overrides)
+        except DsmnetError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, params: list) -> None:
+        try:
+            config = config_from_parameters(self)
+        except DsmnetError as err:  # validated just before; kept defensive
+            self.get_logger().error(f"parameters not applied: {err}")
+            return
+        self._queues.set_capacity(config.input.cloud_queue_size, config.input.odom_queue_size)
+        self._throttle.period_s = config.output.log_throttle_s
+        self._pending_config = config
+        self._queues.put(QueueItem("command", "config"))
+
+    # ---- worker ------------------------------------------------------------------------------
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            item = self._queues.get(timeout_s=0.1)
+            if item is None:
+                continue
+            try:
+                self._handle(item)
+            except Exception as err:  # noqa: BLE001 - the worker must survive anything
+                self._count_drop("worker_error")
+                self.get_logger().error(f"worker: {type(err).__name__}: {err}")
+
+    def _handle(self, item: QueueItem) -> None:
+        with self._core_lock:
+            if item.kind == "command":
+                if item.payload == "config" and self._pending_config is not None:
+                    config, self._pending_config = self._pending_config, None
+                    self.core.set_config(config)
+                    self.config = config
+                    self.get_logger().info(f"parameters applied (backend={config.backend.name})")
+                elif item.payload == "reset":
+                    self.core.reset("~/reset service")
+                outputs = []
+            elif item.kind == "odom":
+                outputs = self.core.add_odometry(*item.payload)
+            else:
+                stamp_ns, points, times, frame = item.payload
+                outputs = self.core.add_cloud(stamp_ns, points, point_times_s=times, frame=frame)
+            events = self.core.drain_events()
+            self._T_map_odom = self.core.T_map_odom
+            stamps, poses = self.core.trajectory() if outputs else (None, None)
+        for kind, message in events:
+            if kind == "reset":
+                self.get_logger().info(message)
+            else:
+                self._warn(kind, message)
+        for output in outputs:
+            self._latencies_s.append(time.monotonic() - item.received_s)
+            self._publish_window(output, stamps, poses)
+        if item.kind == "command" and item.payload == "reset":
+            self._map_dirty = True
+
+    def _publish_window(self, output: WindowOutput, stamps: np.ndarray, poses: np.ndarray) -> None:
+        frames = self.config.frames
+        self._stamp_ns = output.stamp_ns
+        self.pub_cloud.publish(messages.cloud_message(PointCloud2, Header, frames.map_frame,
+                                                      output.stamp_ns, output.points_map))
+        self.pub_path.publish(messages.path_message(PathMsg, PoseStamped, frames.map_frame,
+                                                    output.stamp_ns, stamps, poses))
+        self._map_dirty = True
+        if self._tf_broadcaster is not None:
+            from geometry_msgs.msg import TransformStamped
+
+            tf = TransformStamped()
+            tf.header.frame_id = frames.map_frame
+            messages.set_header_stamp(tf.header, output.stamp_ns)
+            tf.child_frame_id = frames.odom_frame or self._odom_frame_seen or "odom"
+            xyz, q = xyz_quat_from_T(output.T_map_odom)
+            tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = map(float, xyz)
+            (tf.transform.rotation.x, tf.transform.rotation.y, tf.transform.rotation.z,
+             tf.transform.rotation.w) = map(float, q)
+            self._tf_broadcaster.sendTransform(tf)
+
+    # ---- timers ------------------------------------------------------------------------------
+    def _publish_map(self) -> None:
+        with self._core_lock:
+            points = self.core.map_points()
+        self.pub_map.publish(messages.cloud_message(PointCloud2, Header, self.config.frames.map_frame,
+                                                    self._stamp_ns or self.get_clock().now().nanoseconds,
+                                                    points))
+        self._map_dirty = False
+
+    def counters(self) -> dict[str, Any]:
+        """Merged core + node counters (what /diagnostics reports)."""
+        with self._core_lock:
+            c = self.core.counters.copy()
+            pending = self.core.pending_clouds
+            map_size = len(self.core.map)
+        drops = dict(c.drops)
+        with self._counts_lock:
+            node_drops = dict(self._node_drops)
+        for reason, count in node_drops.items():
+            drops[reason] = drops.get(reason, 0) + count
+        depth = self._queues.depth()
+        latencies = np.array(self._latencies_s, dtype=np.float64)
+        return {
+            "frames_in": self._clouds_received, "frames_processed": c.frames_in, "odom_in": c.odom_in,
+            "keyframes": c.keyframes, "windows": c.windows, "resets": c.resets,
+            "clouds_with_nan": c.clouds_with_nan, "dropped": sum(drops.values()), "drops": drops,
+            "queue_depth_clouds": depth["cloud"], "queue_depth_odom": depth["odom"],
+            "pending_clouds": pending, "map_voxels": map_size,
+            "window_latency_p50_s": float(np.percentile(latencies, 50)) if len(latencies) else 0.0,
+            "window_latency_p95_s": float(np.percentile(latencies, 95)) if len(latencies) else 0.0,
+        }
+
+    def _publish_diagnostics(self) -> None:
+        counts = self.counters()
+        status = DiagnosticStatus()
+        status.name = f"{self.get_name()}: pipeline"
+        status.hardware_id = "dsmnet_ros"
+        busy = counts["queue_depth_clouds"] >= self.config.input.cloud_queue_size
+        status.level = DiagnosticStatus.WARN if busy else DiagnosticStatus.OK
+        status.message = "worker behind (queue full)" if busy else "ok"
+        values = {k: v for k, v in counts.items() if k != "drops"}
+        values.update({f"drops.{reason}": n for reason, n in counts["drops"].items()})
+        values["backend"] = self.config.backend.name
+        values["device"] = self.core.backend.device
+        status.values = [KeyValue(key=k, value=(f"{v:.6f}" if isinstance(v, float) else str(v)))
+                         for k, v in values.items()]
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status = [status]
+        self.pub_diag.publish(msg)
+
+    # ---- services ----------------------------------------------------------------------------
+    def save(self, directory: str | None = None) -> tuple[Path, Path]:
+        """Write map.ply and trajectory.tum (atomically) into ``directory`` / output.output_dir."""
+        out_dir = Path(directory or self.config.output.output_dir).expanduser()
+        with self._core_lock:
+            points = self.core.map_points()
+            counts = self.core.map.counts().astype(np.uint32)
+            stamps, poses = self.core.trajectory()
+        ply = write_ply(out_dir / "map.ply", points, count=counts)
+        tum = write_tum(out_dir / "trajectory.tum", stamps, poses)
+        return ply, tum
+
+    def _on_save_map(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        try:
+            ply, tum = self.save()
+        except (OSError, DsmnetError) as err:
+            response.success = False
+            response.message = f"save failed: {err}"
+            self.get_logger().error(response.message)
+            return response
+        response.success = True
+        response.message = f"wrote {ply} and {tum}"
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self._queues.put(QueueItem("command", "reset"))
+        response.success = True
+        response.message = "reset queued"
+        return response
+
+    # ---- shutdown ----------------------------------------------------------------------------
+    def stop_worker(self, timeout_s: float = 5.0) -> None:
+        """Stop and join the worker thread (before the executor and rclpy go down)."""
+        self._stop.set()
+        self._queues.close()
+        if self._worker.is_alive():
+            self._worker.join(timeout=timeout_s)
+
+    def finish(self) -> None:
+        """End of run: flush the pipeline; write the files when ``output.save_on_shutdown``."""
+        with self._core_lock:
+            self.core.flush()
+        if self.config.output.save_on_shutdown:
+            try:
+                ply, tum = self.save()
+                self.get_logger().info(f"save_on_shutdown: wrote {ply} and {tum}")
+            except (OSError, DsmnetError) as err:
+                self.get_logger().error(f"save_on_shutdown failed: {err}")
 
 
 def main(argv: list[str] | None = None) -> int:
     rclpy.init(args=argv if argv is not None else sys.argv)
-    node = RefinerNode()
     try:
-        rclpy.spin(node)
+        node = RefinerNode()
+    except (DsmnetError, ParameterException) as err:
+        rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {err}")
+        rclpy.try_shutdown()
+        return 2
+    executor = MultiThreadedExecutor(num_threads=4)
+    executor.add_node(node)
+    try:
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        node.stop_worker()
+        executor.shutdown(timeout_sec=5.0)
+        node.finish()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -1,0 +1,87 @@
+"""ROS parameters mirroring :class:`dsmnet_ros.config.RefinerConfig` with dotted names.
+
+Every config leaf becomes one parameter declared with a ``ParameterDescriptor`` (description,
+read-only flag, integer/floating-point range). Backend options become
+``backend.<name>.<field>`` for every backend whose module imports. Values are validated by
+building a candidate config and calling its ``validate()``, the one place config checks live.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.node import Node
+
+from dsmnet_ros.config import RefinerConfig, apply_flat, iter_leaves
+from dsmnet_ros.pipeline.backend import available_backends, backend_options_cls
+
+_TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
+          float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
+
+
+def _descriptor(name: str, default: Any, meta: dict[str, Any]) -> ParameterDescriptor:
+    description = meta.get("help", "")
+    if meta.get("choices"):
+        description += f" (one of: {', '.join(meta['choices'])})"
+    desc = ParameterDescriptor(name=name, type=_TYPES[type(default)], description=description,
+                               read_only=bool(meta.get("read_only", False)))
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and hi is not None:
+        if isinstance(default, bool):
+            pass
+        elif isinstance(default, int):
+            desc.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
+        elif isinstance(default, float):
+            desc.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    return desc
+
+
+def parameter_specs(defaults: RefinerConfig) -> tuple[dict[str, tuple[Any, ParameterDescriptor]], list[str]]:
+    """{dotted name: (default, descriptor)} and the notes about skipped backend options."""
+    specs: dict[str, tuple[Any, ParameterDescriptor]] = {}
+    notes: list[str] = []
+    for name, value, f in iter_leaves(defaults):
+        specs[name] = (value, _descriptor(name, value, dict(f.metadata)))
+    for backend in available_backends():
+        try:
+            options_cls = backend_options_cls(backend)
+        except Exception as err:  # noqa: BLE001 - a backend that cannot load has no parameters
+            notes.append(f"backend {backend!r} unavailable ({type(err).__name__}: {err})")
+            continue
+        if not dataclasses.is_dataclass(options_cls):
+            continue
+        options = options_cls()
+        for f in dataclasses.fields(options_cls):
+            value = getattr(options, f.name)
+            pname = f"backend.{backend}.{f.name}"
+            if type(value) not in _TYPES:
+                notes.append(f"{pname} ({type(value).__name__}) is not a scalar: not a ROS parameter")
+                continue
+            meta = {"help": f"option {f.name!r} of the {backend} backend "
+                            f"(see {options_cls.__module__}.{options_cls.__name__})"}
+            specs[pname] = (value, _descriptor(pname, value, meta))
+    return specs, notes
+
+
+def declare_config_parameters(node: Node, defaults: RefinerConfig) -> list[str]:
+    """Declare every parameter on ``node``; returns notes worth logging."""
+    specs, notes = parameter_specs(defaults)
+    node.declare_parameters("", [(name, default, desc) for name, (default, desc) in specs.items()])
+    return notes
+
+
+def config_from_parameters(node: Node, overrides: dict[str, Any] | None = None) -> RefinerConfig:
+    """Build and validate a config from the node's parameters (plus not-yet-set ``overrides``)."""
+    flat: dict[str, Any] = {}
+    for name, param in node.get_parameters_by_prefix("").items():
+        if name.split(".")[0] in ("frames", "input", "sync", "keyframes", "window", "map", "output",
+                                  "backend"):
+            flat[name] = param.value
+    flat.update(overrides or {})
+    config = RefinerConfig()
+    apply_flat(config, flat)
+    config.validate()
+    for name in {key.split(".")[1] for key in overrides or {} if key.count(".") == 2 and key.startswith("backend.")}:
+        config.backend.options_for(name)  # a changed option of another backend is checked too
+    return config

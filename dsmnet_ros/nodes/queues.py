@@ -1,0 +1,78 @@
+"""Bounded, drop-oldest input queues shared by the subscription callbacks and the worker.
+
+Clouds and odometry have separate bounds (a cloud is ~100x an odometry message) but one arrival
+sequence: :meth:`InputQueues.get` hands items to the worker in the order the callbacks enqueued
+them, so the core sees the same interleaving as the wire. No rclpy import here.
+"""
+from __future__ import annotations
+
+import collections
+import itertools
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class QueueItem:
+    """One converted message: ``kind`` is 'cloud', 'odom' or 'command'; ``payload`` its data."""
+
+    kind: str
+    payload: Any
+    seq: int = 0
+    received_s: float = field(default_factory=time.monotonic)
+
+
+class InputQueues:
+    """Two bounded FIFOs with drop-oldest overflow, consumed in global arrival order."""
+
+    def __init__(self, cloud_capacity: int, odom_capacity: int) -> None:
+        self._cond = threading.Condition()
+        self._queues: dict[str, collections.deque[QueueItem]] = {
+            "cloud": collections.deque(), "odom": collections.deque(), "command": collections.deque()}
+        self._capacity = {"cloud": int(cloud_capacity), "odom": int(odom_capacity), "command": 1000}
+        self._seq = itertools.count()
+        self.dropped = {"cloud": 0, "odom": 0, "command": 0}
+        self._closed = False
+
+    def set_capacity(self, cloud_capacity: int, odom_capacity: int) -> None:
+        with self._cond:
+            self._capacity["cloud"], self._capacity["odom"] = int(cloud_capacity), int(odom_capacity)
+
+    def put(self, item: QueueItem) -> QueueItem | None:
+        """Enqueue; returns the item dropped to make room (the oldest of its kind), if any."""
+        with self._cond:
+            item.seq = next(self._seq)
+            queue = self._queues[item.kind]
+            queue.append(item)
+            dropped = None
+            while len(queue) > self._capacity[item.kind]:
+                dropped = queue.popleft()
+                self.dropped[item.kind] += 1
+            self._cond.notify()
+            return dropped
+
+    def get(self, timeout_s: float) -> QueueItem | None:
+        """The oldest item over all kinds, waiting up to ``timeout_s``; None on timeout or close."""
+        with self._cond:
+            deadline = time.monotonic() + timeout_s
+            while not self._closed:
+                heads = [q[0] for q in self._queues.values() if q]
+                if heads:
+                    first = min(heads, key=lambda it: it.seq)
+                    return self._queues[first.kind].popleft()
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+            return None
+
+    def depth(self) -> dict[str, int]:
+        with self._cond:
+            return {k: len(q) for k, q in self._queues.items()}
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
