@@ -22,6 +22,7 @@ from msgs_adapters.point_cloud2_read import (
     read_points_numpy,
     read_xyz,
     structured_to_plain,
+    xyz_view,
 )
 from msgs_adapters.point_cloud2_write import (
     VELODYNE_PACKED_DTYPE,
@@ -85,5 +86,5 @@ __all__ = [
     "pose_with_covariance_stamped_from_T", "poses_from_path", "quaternion_from_rotation", "read_point_times",
     "read_points", "read_points_numpy", "read_xyz", "rotation_from_quaternion", "set_header_stamp",
     "split_stamp_ns", "stamp_ns_from_header", "structured_to_plain", "time_from_ns", "transform_from_T",
-    "transform_stamped_from_T", "twist_from_odometry",
+    "transform_stamped_from_T", "twist_from_odometry", "xyz_view",
 ]

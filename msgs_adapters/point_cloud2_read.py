@@ -17,6 +17,7 @@ import numpy as np
 from msgs_adapters.errors import PointCloudLayoutError
 from msgs_adapters.point_fields import (
     DATATYPE_TO_DTYPE,
+    FIELDS_METADATA_KEY,
     FieldSpec,
     dtype_from_fields,
     expanded_names,
@@ -95,10 +96,14 @@ def _select_dtype(full_dtype: np.dtype, layout: CloudLayout, field_names: Iterab
         else:
             raise PointCloudLayoutError(
                 f"field_names contains {name!r}, not a field of the cloud (fields: {list(expansion)})")
+    chosen = set(selected)
+    kept_specs = tuple(spec for spec, sub_names in zip(layout.specs, expansion.values(), strict=True)
+                       if chosen.issuperset(sub_names))
     return np.dtype({"names": selected,
                      "formats": [full_dtype.fields[n][0] for n in selected],
                      "offsets": [full_dtype.fields[n][1] for n in selected],
-                     "itemsize": full_dtype.itemsize})
+                     "itemsize": full_dtype.itemsize},
+                    metadata={FIELDS_METADATA_KEY: kept_specs})
 
 
 def _grid_view(cloud: Any, layout: CloudLayout, dtype: np.dtype) -> np.ndarray:

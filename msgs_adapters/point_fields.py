@@ -30,6 +30,10 @@ DATATYPE_NAMES = {INT8: "INT8", UINT8: "UINT8", INT16: "INT16", UINT16: "UINT16"
                   UINT32: "UINT32", FLOAT32: "FLOAT32", FLOAT64: "FLOAT64"}
 
 
+#: ``dtype.metadata`` key under which :func:`dtype_from_fields` records the source PointFields.
+FIELDS_METADATA_KEY = "msgs_adapters.point_fields"
+
+
 class FieldSpec(NamedTuple):
     """A PointField as plain values (flavour-free)."""
 
@@ -124,14 +128,41 @@ def dtype_from_fields(fields: Iterable[Any], point_step: int | None = None, *,
             names.append(sub_name)
             formats.append(scalar)
             offsets.append(spec.offset + k * scalar.itemsize)
-    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step},
+                    metadata={FIELDS_METADATA_KEY: tuple(specs)})
+
+
+def _specs_from_metadata(dtype: np.dtype) -> list[FieldSpec] | None:
+    """The PointFields recorded by :func:`dtype_from_fields`, if they still describe ``dtype``
+    exactly (same expanded names, offsets and datatypes); else None."""
+    specs = (dtype.metadata or {}).get(FIELDS_METADATA_KEY)
+    if not specs:
+        return None
+    expected: dict[str, tuple[int, int]] = {}
+    for spec, sub_names in zip(specs, expanded_names(specs).values(), strict=True):
+        if spec.name == "" or spec.datatype not in DATATYPE_TO_DTYPE:
+            return None
+        size = DATATYPE_TO_DTYPE[spec.datatype].itemsize
+        for k, sub_name in enumerate(sub_names):
+            expected[sub_name] = (spec.offset + k * size, spec.datatype)
+    if set(expected) != set(dtype.names):
+        return None
+    for name in dtype.names:
+        field_dtype, offset = dtype.fields[name][:2]
+        code = _KIND_SIZE_TO_DATATYPE.get((field_dtype.kind, field_dtype.itemsize))
+        if field_dtype.subdtype is not None or expected[name] != (offset, code):
+            return None
+    return list(specs)
 
 
 def specs_from_dtype(dtype: np.dtype) -> tuple[list[FieldSpec], bool]:
     """PointFields for a structured dtype, and whether its multi-byte fields are big-endian.
 
-    Sub-array fields (``('ring', 'u2', (2,))``) become one field with ``count``. Mixed byte order
-    raises (convert the array first); single-byte fields take any order.
+    Sub-array fields (``('ring', 'u2', (2,))``) become one field with ``count``. A dtype made by
+    :func:`dtype_from_fields` (so any array from ``read_points``) carries its PointFields in
+    ``dtype.metadata``: when they still match, a ``count > 1`` field expanded to ``name_<k>``
+    comes back as the one original field, so decode -> encode is exact. Mixed byte order raises
+    (convert the array first); single-byte fields take any order.
 
     Returns:
         ``(specs, is_bigendian)``.
@@ -155,4 +186,4 @@ def specs_from_dtype(dtype: np.dtype) -> tuple[list[FieldSpec], bool]:
         specs.append(FieldSpec(name, int(offset), code, count))
     if len(orders) > 1:
         raise PointCloudLayoutError(f"dtype={dtype} mixes byte orders; PointCloud2 has one is_bigendian")
-    return specs, bool(orders and orders.pop())
+    return _specs_from_metadata(dtype) or specs, bool(orders and orders.pop())
