@@ -1,0 +1,360 @@
+"""``dsmnet refine-bag IN --out OUT``: refine a whole bag offline with the node's pipeline core.
+
+Every cloud and odometry message of the bag goes, in record-time order and with nothing dropped
+for lack of time, through :class:`dsmnet_ros.pipeline.core.RefinerCore`, the entry point the
+``refiner`` node's worker drives; messages are converted with the same :mod:`msgs_adapters`
+functions the node uses, so the refined poses and map equal the node's for the same input
+(``test/test_parity.py``). The only drops are the core's own, by policy (malformed or empty
+clouds, clouds without odometry, ...); they are counted and reported.
+
+Outputs (each complete or absent; nothing is left behind when the run fails or is interrupted):
+
+* ``OUT`` -- an MCAP (one ``.mcap`` file, or a rosbag2 directory if OUT has no ``.mcap`` suffix)
+  with the node's output topics under ``--namespace`` (default ``/refiner``): ``cloud`` (each
+  refined window cloud, map frame), ``path`` (refined keyframe poses after each window),
+  ``odometry`` (every input odometry pose moved into the map frame) and ``map`` (the final
+  voxel-fused map, once); with ``--copy-input`` the input topics too;
+* ``--map`` -- the map as binary PLY (x, y, z, count per voxel), as the node's ``~/save_map``;
+* ``--trajectory`` -- the refined keyframe poses ``T_map_sensor`` in TUM format.
+
+Topic detection: with one PointCloud2 and one Odometry topic in the bag they are taken; with
+several, the error lists the candidates for ``--points-topic`` / ``--odom-topic``.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dsmnet_ros.config import RefinerConfig, apply_flat, load_config
+from dsmnet_ros.errors import DsmnetError, InputFileError
+from dsmnet_ros.io.bags import BagReader, BagWriter, open_bag
+from dsmnet_ros.io.ply import write_ply
+from dsmnet_ros.io.trajectory import write_tum
+
+CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
+ODOM_TYPE = "nav_msgs/msg/Odometry"
+PATH_TYPE = "nav_msgs/msg/Path"
+
+
+class RefineBagError(DsmnetError):
+    """refine-bag cannot run as asked (topic choice, output path, options)."""
+
+
+@dataclass
+class RefineSummary:
+    """What one refine-bag run read, produced and dropped."""
+
+    points_topic: str
+    odom_topic: str
+    clouds: int = 0
+    odometry: int = 0
+    keyframes: int = 0
+    windows: int = 0
+    map_points: int = 0
+    drops: dict[str, int] = field(default_factory=dict)
+    wall_s: float = 0.0
+    outputs: list[Path] = field(default_factory=list)
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.clouds / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def detect_topics(bag: BagReader, points_topic: str | None = None,
+                  odom_topic: str | None = None) -> tuple[str, str]:
+    """The (cloud, odometry) topics to refine: the given ones (checked) or the only candidates."""
+    return (_pick_topic(bag, points_topic, CLOUD_TYPE, "--points-topic"),
+            _pick_topic(bag, odom_topic, ODOM_TYPE, "--odom-topic"))
+
+
+def _pick_topic(bag: BagReader, chosen: str | None, msgtype: str, option: str) -> str:
+    topics = bag.topics
+    if chosen is not None:
+        if chosen not in topics:
+            raise RefineBagError(f"bag {str(bag.path)!r} has no topic {chosen!r} ({option}); "
+                                 f"its {msgtype} topics: {', '.join(bag.topics_of_type(msgtype)) or 'none'}")
+        if topics[chosen].msgtype != msgtype:
+            raise RefineBagError(f"{option} {chosen!r} is a {topics[chosen].msgtype} topic, not {msgtype}")
+        return chosen
+    candidates = bag.topics_of_type(msgtype)
+    if not candidates:
+        raise RefineBagError(f"bag {str(bag.path)!r} has no {msgtype} topic "
+                             f"(topics: {', '.join(f'{t} [{s.msgtype}]' for t, s in topics.items()) or 'none'})")
+    if len(candidates) > 1:
+        listing = ", ".join(f"{t} ({topics[t].count} msgs)" for t in candidates)
+        raise RefineBagError(f"bag {str(bag.path)!r} has {len(candidates)} {msgtype} topics: {listing}; "
+                             f"choose one with {option}")
+    return candidates[0]
+
+
+def cloud_input_frame(config: RefinerConfig, cloud_frame_id: str, odom_frame_seen: str) -> str:
+    """'sensor' or 'odom': how the core must read a cloud, by the same rule as the node.
+
+    ``frames.cloud_frame='auto'`` means odom when the cloud's frame_id equals the odometry frame
+    (``frames.odom_frame``, or the last odometry message's frame_id when that is empty).
+    """
+    frame = config.frames.cloud_frame
+    if frame != "auto":
+        return frame
+    odom_frame = config.frames.odom_frame or odom_frame_seen
+    return "odom" if cloud_frame_id and cloud_frame_id == odom_frame else "sensor"
+
+
+def default_side_paths(out_path: Path) -> tuple[Path, Path]:
+    """Default map PLY and TUM paths beside OUT: ``<stem>_map.ply``, ``<stem>_trajectory.tum``."""
+    stem = out_path.name[: -len(".mcap")] if out_path.name.endswith(".mcap") else out_path.name
+    return out_path.with_name(f"{stem}_map.ply"), out_path.with_name(f"{stem}_trajectory.tum")
+
+
+class _OutputTopics:
+    """Builds the refined messages (rosbags classes of the writer's typestore) and writes them."""
+
+    def __init__(self, writer: BagWriter, namespace: str, config: RefinerConfig) -> None:
+        self.writer = writer
+        self.types = writer.typestore.types
+        self.typestore = writer.typestore
+        self.config = config
+        ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+        self.cloud_topic, self.path_topic = f"{ns}/cloud", f"{ns}/path"
+        self.odom_topic, self.map_topic = f"{ns}/odometry", f"{ns}/map"
+        for topic, msgtype in ((self.cloud_topic, CLOUD_TYPE), (self.path_topic, PATH_TYPE),
+                               (self.odom_topic, ODOM_TYPE), (self.map_topic, CLOUD_TYPE)):
+            writer.add_topic(topic, msgtype)
+
+    def cloud(self, record_ns: int, stamp_ns: int, points_map: np.ndarray, topic: str | None = None) -> None:
+        from msgs_adapters import create_cloud_xyz32, header_from
+
+        header = header_from(self.config.frames.map_frame, int(stamp_ns), self.types[CLOUD_TYPE],
+                             typestore=self.typestore)
+        msg = create_cloud_xyz32(header, np.asarray(points_map, dtype=np.float32),
+                                 msg_cls=self.types[CLOUD_TYPE], typestore=self.typestore)
+        self.writer.write(topic or self.cloud_topic, record_ns, msg)
+
+    def path(self, record_ns: int, stamp_ns: int, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
+        from msgs_adapters import path_from_poses
+
+        msg = path_from_poses(zip((int(s) for s in stamps_ns), poses), frame_id=self.config.frames.map_frame,
+                              msg_cls=self.types[PATH_TYPE], typestore=self.typestore, stamp_ns=int(stamp_ns))
+        self.writer.write(self.path_topic, record_ns, msg)
+
+    def odometry(self, record_ns: int, input_msg: Any, T_map_sensor: np.ndarray) -> None:
+        from msgs_adapters import odometry_from_T, stamp_ns_from_header, twist_from_odometry
+
+        stamp_ns = stamp_ns_from_header(input_msg.header)
+        child = self.config.frames.sensor_frame or input_msg.child_frame_id
+        msg = odometry_from_T(T_map_sensor, stamp_ns=stamp_ns, frame_id=self.config.frames.map_frame,
+                              child_frame_id=child, msg_cls=self.types[ODOM_TYPE], typestore=self.typestore,
+                              covariance=np.asarray(input_msg.pose.covariance, dtype=np.float64),
+                              twist=twist_from_odometry(input_msg),  # body-frame twist: unchanged
+                              twist_covariance=np.asarray(input_msg.twist.covariance, dtype=np.float64))
+        self.writer.write(self.odom_topic, record_ns, msg)
+
+
+def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str], *,
+               config: RefinerConfig | None = None, points_topic: str | None = None,
+               odom_topic: str | None = None, map_path: str | os.PathLike[str] | None = None,
+               trajectory_path: str | os.PathLike[str] | None = None, namespace: str = "/refiner",
+               copy_input: bool = False, overwrite: bool = False, progress: bool = False) -> RefineSummary:
+    """Refine the bag at ``in_path`` and write OUT, the PLY map and the TUM trajectory.
+
+    ``config``: the refiner configuration (default :class:`RefinerConfig`, i.e. what the node
+    uses without a params file). Returns the :class:`RefineSummary`. Raises
+    :class:`~dsmnet_ros.errors.DsmnetError` subclasses for every user error; on any failure
+    no output remains.
+    """
+    from msgs_adapters import MsgsAdapterError, T_from_odometry, read_point_times, read_xyz, stamp_ns_from_header
+
+    from dsmnet_ros.pipeline.core import RefinerCore
+
+    started = time.perf_counter()
+    config = (config or RefinerConfig()).validate()
+    in_path, out_path = Path(in_path), Path(out_path)
+    default_map, default_traj = default_side_paths(out_path)
+    map_path = Path(map_path) if map_path is not None else default_map
+    trajectory_path = Path(trajectory_path) if trajectory_path is not None else default_traj
+    outputs = [out_path, map_path, trajectory_path]
+    if len({p.resolve() for p in outputs}) != 3:
+        raise RefineBagError(f"--out, --map and --trajectory must be three different paths, got "
+                             f"{', '.join(map(str, outputs))}")
+    if in_path.resolve() in {p.resolve() for p in outputs}:
+        raise RefineBagError(f"an output path equals the input bag {str(in_path)!r}")
+    if not overwrite:
+        existing = [str(p) for p in outputs if p.exists()]
+        if existing:
+            raise RefineBagError(f"output exists already: {', '.join(existing)} (pass --overwrite)")
+
+    core = RefinerCore(config)
+    written: list[Path] = []
+    with open_bag(in_path) as bag:
+        points_topic, odom_topic = detect_topics(bag, points_topic, odom_topic)
+        summary = RefineSummary(points_topic, odom_topic)
+        topics = bag.topics
+        total = topics[points_topic].count + topics[odom_topic].count
+        read_topics = list(topics) if copy_input else [points_topic, odom_topic]
+        bar = _progress_bar(total, progress)
+        try:
+            with BagWriter(out_path, overwrite=overwrite) as writer:
+                out = _OutputTopics(writer, namespace, config)
+                copied: set[str] = set()
+                odom_frame_seen = ""
+                last_record_ns = bag.start_ns
+                for record in bag.messages(topics=read_topics):
+                    last_record_ns = record.stamp_ns
+                    if copy_input:
+                        if record.topic not in copied:
+                            writer.add_topic(record.topic, record.msgtype,
+                                             topics[record.topic].qos or None,
+                                             msgdef=None if bag.ros2_msgtype_known(record.msgtype)
+                                             else bag.msgdef(record.msgtype))
+                            copied.add(record.topic)
+                        writer.write(record.topic, record.stamp_ns, record.cdr)
+                    if record.topic == odom_topic:
+                        summary.odometry += 1
+                        msg = record.message
+                        try:
+                            stamp_ns = stamp_ns_from_header(msg.header)
+                            T_odom_sensor = T_from_odometry(msg)
+                        except (MsgsAdapterError, ValueError, TypeError, AttributeError):
+                            core.counters.drops["malformed"] += 1
+                            bar.update(1)
+                            continue
+                        odom_frame_seen = msg.header.frame_id
+                        out.odometry(record.stamp_ns, msg, core.correct(T_odom_sensor))
+                        windows = core.add_odometry(stamp_ns, T_odom_sensor)
+                    elif record.topic == points_topic:
+                        summary.clouds += 1
+                        msg = record.message
+                        try:
+                            stamp_ns = stamp_ns_from_header(msg.header)
+                            points = read_xyz(msg, skip_nans=False)
+                            times = read_point_times(msg) if config.input.deskew else None
+                        except (MsgsAdapterError, ValueError, TypeError, AttributeError):
+                            core.counters.drops["malformed"] += 1
+                            bar.update(1)
+                            continue
+                        frame = cloud_input_frame(config, msg.header.frame_id, odom_frame_seen)
+                        windows = core.add_cloud(stamp_ns, points, point_times_s=times, frame=frame)
+                    else:
+                        continue
+                    bar.update(1)
+                    _write_windows(out, core, windows, record.stamp_ns)
+                _write_windows(out, core, core.flush(), last_record_ns)
+                map_points = core.map_points()
+                final_stamp = int(core.trajectory()[0][-1]) if core.counters.keyframes else last_record_ns
+                out.cloud(last_record_ns, final_stamp, map_points, topic=out.map_topic)
+                # the side files are written inside the bag's 'with', so a failure removes all three
+                stamps, poses = core.trajectory()
+                write_ply(map_path, map_points, count=core.map.counts().astype(np.uint32))
+                written.append(map_path)
+                write_tum(trajectory_path, stamps, poses)
+                written.append(trajectory_path)
+        except BaseException:
+            for path in written:
+                with contextlib.suppress(OSError):
+                    path.unlink()
+            raise
+        finally:
+            bar.close()
+    counters = core.counters
+    summary.keyframes = counters.keyframes
+    summary.windows = counters.windows
+    summary.map_points = int(len(map_points))
+    summary.drops = {k: v for k, v in counters.drops.items() if v}
+    summary.wall_s = time.perf_counter() - started
+    summary.outputs = outputs
+    return summary
+
+
+def _write_windows(out: _OutputTopics, core: Any, windows: Sequence[Any], record_ns: int) -> None:
+    if not windows:
+        return
+    stamps, poses = core.trajectory()
+    for window in windows:
+        out.cloud(record_ns, window.stamp_ns, window.points_map)
+        # the path as the node publishes it: every keyframe so far, refined where refined
+        upto = int(np.searchsorted(stamps, window.stamp_ns, side="right"))
+        out.path(record_ns, window.stamp_ns, stamps[:upto], poses[:upto])
+
+
+class _NoBar:
+    def update(self, n: int = 1) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress_bar(total: int, enabled: bool) -> Any:
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="msg", desc="refine-bag", file=sys.stderr, mininterval=0.5,
+                dynamic_ncols=True)
+
+
+def config_from_args(args: argparse.Namespace) -> RefinerConfig:
+    """--config FILE, then --set key=value overrides, then --backend."""
+    import yaml
+
+    config = load_config(args.config) if args.config else RefinerConfig()
+    overrides: dict[str, Any] = {}
+    for item in args.set:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise RefineBagError(f"--set expects KEY=VALUE (dotted config name), got {item!r}")
+        try:
+            overrides[key.strip()] = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise RefineBagError(f"--set {key}: value {text!r} is not valid YAML") from err
+    if args.backend:
+        overrides["backend.name"] = args.backend
+    apply_flat(config, overrides)
+    return config.validate()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("bag", help="input bag: rosbag2 directory, .db3, .mcap or ROS 1 .bag")
+    parser.add_argument("-o", "--out", required=True,
+                        help="output MCAP: a .mcap file, or a rosbag2 directory (MCAP storage) otherwise")
+    parser.add_argument("--map", default=None, help="map PLY (default: <out>_map.ply beside OUT)")
+    parser.add_argument("--trajectory", default=None,
+                        help="refined keyframe trajectory, TUM (default: <out>_trajectory.tum)")
+    parser.add_argument("--points-topic", default=None, help="PointCloud2 topic (auto-detected when unique)")
+    parser.add_argument("--odom-topic", default=None, help="nav_msgs/Odometry topic (auto-detected when unique)")
+    parser.add_argument("--config", default=None,
+                        help="refiner YAML (plain or ros__parameters form, e.g. config/refiner.yaml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one config value, e.g. --set window.size=7 (repeatable)")
+    parser.add_argument("--backend", default=None, help="shortcut for --set backend.name=NAME")
+    parser.add_argument("--namespace", default="/refiner", help="namespace of the output topics (default /refiner)")
+    parser.add_argument("--copy-input", action="store_true", help="copy every input topic into OUT as well")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    try:
+        summary = refine_bag(args.bag, args.out, config=config, points_topic=args.points_topic,
+                             odom_topic=args.odom_topic, map_path=args.map, trajectory_path=args.trajectory,
+                             namespace=args.namespace, copy_input=args.copy_input, overwrite=args.overwrite,
+                             progress=not args.quiet)
+    except OSError as err:
+        raise InputFileError(f"cannot write outputs: {err}") from err
+    drops = ", ".join(f"{k} {v}" for k, v in sorted(summary.drops.items())) or "none"
+    print(f"refine-bag: {summary.clouds} clouds ({summary.points_topic}) + {summary.odometry} odometry "
+          f"({summary.odom_topic}) -> {summary.keyframes} keyframes, {summary.windows} windows, "
+          f"map {summary.map_points} points in {summary.wall_s:.1f} s ({summary.frames_per_s:.1f} frames/s); "
+          f"dropped by policy: {drops}")
+    print("refine-bag: wrote " + ", ".join(str(p) for p in summary.outputs))
+    return 0
