@@ -49,8 +49,10 @@ CLASSICAL: tuple[str, ...] = ("none", "mls", "balm")
 OBJECT_OPTIONS: dict[str, dict[str, Any]] = {
     "passthrough": {"voxel_size_m": 0.0},
     "mls": {"search_radius": 0.04, "polynomial_order": 2, "max_neighbors": 40},
-    "balm": {"voxel_size": 0.2, "max_depth": 2, "min_points_per_voxel": 8, "planarity_ratio": 0.1,
-             "max_points_per_frame": 3000},
+    # object scale: few points per voxel and 1-3 cm range noise, so large voxels, many points
+    # per plane and a tight prior (tuned on a training-seed chair; see docs/RESULTS.md)
+    "balm": {"voxel_size": 0.25, "max_depth": 1, "min_points_per_voxel": 30, "planarity_ratio": 0.1,
+             "plane_sigma_m": 0.03, "prior_sigma_m": 0.02, "prior_sigma_deg": 1.0, "max_points_per_frame": 3000},
     "dsmnet": {},
 }
 VEHICLE_OPTIONS: dict[str, dict[str, Any]] = {

@@ -47,6 +47,11 @@ class BalmOptions:
         max_iterations: LM iterations per association.
         outer_iterations: re-associations (voxelise again with the refined poses).
         initial_damping: initial LM damping factor (relative to diag(H)).
+        plane_sigma_m: expected point-to-plane noise; plane residuals are divided by it.
+        prior_sigma_m: translation prior: how far (1 sigma) a pose may move from its prior.
+        prior_sigma_deg: rotation prior, the same in degrees.
+        max_step_m: an LM step translating any pose farther than this is shrunk.
+        max_step_deg: an LM step rotating any pose more than this is shrunk.
         seed: seed of the subsampling.
     """
 
@@ -58,6 +63,11 @@ class BalmOptions:
     max_iterations: int = 15
     outer_iterations: int = 2
     initial_damping: float = 1e-3
+    plane_sigma_m: float = 0.02
+    prior_sigma_m: float = 0.05
+    prior_sigma_deg: float = 2.0
+    max_step_m: float = 0.05
+    max_step_deg: float = 2.0
     seed: int = 0
 
     def validate(self) -> None:
@@ -77,6 +87,10 @@ class BalmOptions:
             raise ConfigError(f"backend.balm.outer_iterations must be >= 1, got {self.outer_iterations}")
         if not (np.isfinite(self.initial_damping) and self.initial_damping > 0):
             raise ConfigError(f"backend.balm.initial_damping must be > 0, got {self.initial_damping}")
+        for name in ("plane_sigma_m", "prior_sigma_m", "prior_sigma_deg", "max_step_m", "max_step_deg"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ConfigError(f"backend.balm.{name} must be > 0, got {value}")
 
 
 @dataclass
@@ -171,23 +185,49 @@ def _world_points(features: PlaneFeatures, T_world_sensor: np.ndarray) -> np.nda
     return np.einsum("pij,pj->pi", R, features.points_sensor) + t
 
 
-def bundle_adjust(features: PlaneFeatures, T_world_sensor: np.ndarray, n_fixed: int, options: BalmOptions
-                  ) -> tuple[np.ndarray, dict[str, float]]:
-    """Levenberg-Marquardt on the eigenvalue cost; returns refined poses (K, 4, 4) and diagnostics."""
+def _prior_deviation(poses: np.ndarray, priors: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """(F, 6) (omega, v) such that ``_apply_increment(priors, dev, origin) == poses``."""
+    dev = np.zeros((len(poses), 6))
+    for k, (T, T0) in enumerate(zip(poses, priors)):
+        D = T @ np.linalg.inv(T0)
+        dev[k, :3] = Rotation.from_matrix(D[:3, :3]).as_rotvec()
+        dev[k, 3:] = D[:3, 3] - origin + D[:3, :3] @ origin
+    return dev
+
+
+def bundle_adjust(features: PlaneFeatures, T_world_sensor: np.ndarray, n_fixed: int, options: BalmOptions,
+                  T_prior: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float]]:
+    """Levenberg-Marquardt on the eigenvalue cost; returns refined poses (K, 4, 4) and diagnostics.
+
+    The minimised cost is ``plane_cost / plane_sigma^2 + sum_f |omega_f / prior_sigma_rad|^2 +
+    |v_f / prior_sigma_m|^2``, where (omega_f, v_f) is free frame f's deviation from its prior
+    pose ``T_prior`` (default: the input poses). The prior keeps directions the planes leave
+    unconstrained (sliding along a single plane) at the odometry's estimate.
+    """
     K = len(T_world_sensor)
     poses = np.array(T_world_sensor, dtype=np.float64, copy=True)
+    priors = poses.copy() if T_prior is None else np.asarray(T_prior, dtype=np.float64)
     free = np.arange(n_fixed, K)
     info = {"cost_initial": 0.0, "cost_final": 0.0, "iterations": 0, "accepted": 0}
     if features.n_voxels == 0 or len(free) == 0:
         return poses, info
     world = _world_points(features, poses)
     origin = world.mean(axis=0)
-    cost = plane_cost(world, features.voxel, features.n_voxels)
-    info["cost_initial"] = cost
+    inv_plane_var = 1.0 / options.plane_sigma_m**2
+    prior_scale = np.concatenate([np.full(3, 1.0 / np.radians(options.prior_sigma_deg)),
+                                  np.full(3, 1.0 / options.prior_sigma_m)])
+    max_step_rad = np.radians(options.max_step_deg)
+
+    def total_cost(trial_poses: np.ndarray, trial_world: np.ndarray) -> tuple[float, float]:
+        plane = plane_cost(trial_world, features.voxel, features.n_voxels)
+        dev = _prior_deviation(trial_poses[free], priors[free], origin) * prior_scale
+        return plane * inv_plane_var + float(np.sum(dev**2)), plane
+
+    cost, plane = total_cost(poses, world)
+    info["cost_initial"] = plane
     damping = options.initial_damping
     col_of_frame = np.full(K, -1, dtype=np.int64)
     col_of_frame[free] = np.arange(len(free))
-    n_par = 6 * len(free)
     point_free = col_of_frame[features.frame] >= 0
     for _ in range(options.max_iterations):
         info["iterations"] += 1
@@ -206,10 +246,14 @@ def bundle_adjust(features: PlaneFeatures, T_world_sensor: np.ndarray, n_fixed: 
         cols = 6 * col_of_frame[features.frame[rows]]
         for a in range(6):
             J[rows, cols + a] += g[rows, a]
-        H = J.T @ J
-        grad = J.T @ residual
+        # plane term plus the prior term (its Jacobian is ~ diag(prior_scale) for small deviations)
+        prior_res = (_prior_deviation(poses[free], priors[free], origin) * prior_scale).reshape(-1)
+        prior_diag = np.tile(prior_scale**2, len(free))
+        H = inv_plane_var * (J.T @ J) + np.diag(prior_diag)
+        grad = inv_plane_var * (J.T @ residual) + np.tile(prior_scale, len(free)) * prior_res
         diag = np.maximum(np.diag(H), 1e-12)
         improved = False
+        relative_drop = 0.0
         for _attempt in range(8):
             try:
                 step = np.linalg.solve(H + damping * np.diag(diag), -grad)
@@ -218,13 +262,18 @@ def bundle_adjust(features: PlaneFeatures, T_world_sensor: np.ndarray, n_fixed: 
                 continue
             delta = np.zeros((K, 6))
             delta[free] = step.reshape(len(free), 6)
+            # trust region on each pose's motion per iteration
+            rot = np.linalg.norm(delta[:, :3], axis=1)
+            trans = np.linalg.norm(delta[:, 3:], axis=1)
+            shrink = np.minimum(1.0, np.minimum(max_step_rad / np.maximum(rot, 1e-15),
+                                                options.max_step_m / np.maximum(trans, 1e-15)))
+            delta *= shrink[:, None]
             trial = _apply_increment(poses, delta, origin)
             trial_world = _world_points(features, trial)
-            trial_cost = plane_cost(trial_world, features.voxel, features.n_voxels)
+            trial_cost, trial_plane = total_cost(trial, trial_world)
             if trial_cost < cost:
-                poses, world = trial, trial_world
                 relative_drop = (cost - trial_cost) / max(cost, 1e-300)
-                cost = trial_cost
+                poses, world, cost, plane = trial, trial_world, trial_cost, trial_plane
                 damping = max(damping / 3.0, 1e-9)
                 improved = True
                 info["accepted"] += 1
@@ -232,7 +281,7 @@ def bundle_adjust(features: PlaneFeatures, T_world_sensor: np.ndarray, n_fixed: 
             damping *= 4.0
         if not improved or relative_drop < 1e-7:
             break
-    info["cost_final"] = cost
+    info["cost_final"] = plane
     return poses, info
 
 
@@ -255,6 +304,7 @@ class BalmBackend(Backend):
         sampled = [p if len(p) <= opts.max_points_per_frame
                    else p[rng.choice(len(p), opts.max_points_per_frame, replace=False)] for p in full]
         poses = np.array(window.T_world_sensor, dtype=np.float64, copy=True)
+        priors = poses.copy()
         n_fixed = min(max(1, int(window.n_fixed)), len(window))
         info: dict[str, float] = {"n_fixed": n_fixed, "iterations": 0, "accepted": 0}
         t_assoc = t_lm = 0.0
@@ -262,7 +312,7 @@ class BalmBackend(Backend):
             ta = time.perf_counter()
             features = extract_planes(sampled, poses, opts)
             tb = time.perf_counter()
-            poses, round_info = bundle_adjust(features, poses, n_fixed, opts)
+            poses, round_info = bundle_adjust(features, poses, n_fixed, opts, T_prior=priors)
             t_assoc += tb - ta
             t_lm += time.perf_counter() - tb
             if outer == 0:
