@@ -20,20 +20,15 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
+from msgs_adapters import XYZIRT_DTYPE
 
 from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.sim.sensors import SensorModel, get_sensor
 
 
 def xyzirt_dtype() -> np.dtype:
-    """The PointCloud2 XYZIRT record layout shared with msgs_adapters (x, y, z, intensity, ring, time)."""
-    try:
-        from msgs_adapters import XYZIRT_DTYPE  # the single source of truth once it exists
-
-        return np.dtype(XYZIRT_DTYPE)
-    except ImportError:
-        return np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
-                         ("ring", "<u2"), ("time", "<f4")])
+    """The PointCloud2 XYZIRT record layout of msgs_adapters (x, y, z, intensity, ring, pad, time)."""
+    return XYZIRT_DTYPE
 
 
 class RayScene:

@@ -1,0 +1,87 @@
+"""A vehicle-scale street scene (ground, buildings, parked cars, poles, trees) for KITTI-like sequences.
+
+The road follows a gently curving centreline ``y = A sin(2 pi x / P)`` along +x. Buildings line
+both sides 10 to 18 m from the centreline, parked cars stand at 4 to 5 m, poles and trees on the
+pavement at 6 to 8 m. Everything is seeded and deterministic.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from dsmnet_ros.errors import ConfigError
+from dsmnet_ros.sim.objects import _box, _ellipsoid, _rod
+
+
+@dataclass
+class StreetScene:
+    """mesh: the scene in the world frame; centreline_xy: (P, 2) road centreline; reflectivity: (F,)."""
+
+    mesh: trimesh.Trimesh
+    centreline_xy: np.ndarray
+    reflectivity: np.ndarray
+    counts: dict
+
+
+def make_street_scene(*, seed: int = 0, length_m: float = 120.0) -> StreetScene:
+    """Build a street of ``length_m`` metres (>= 20) along +x starting at x = -10."""
+    if length_m < 20:
+        raise ConfigError(f"length_m={length_m} must be >= 20")
+    rng = np.random.default_rng([0x57EE7, int(seed)])
+    amplitude = rng.uniform(2.0, 6.0)
+    period = rng.uniform(80.0, 160.0)
+    xs = np.linspace(-10.0, length_m + 10.0, int(length_m) + 21)
+    centre = np.stack([xs, amplitude * np.sin(2 * np.pi * xs / period)], axis=1)
+    heading = np.arctan2(np.gradient(centre[:, 1]), np.gradient(centre[:, 0]))
+    normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
+
+    parts: list[tuple[trimesh.Trimesh, float]] = []
+    ground = _box([length_m + 60.0, 120.0, 0.2], [length_m / 2, 0.0, -0.1])
+    parts.append((ground, 0.3))
+    counts = {"buildings": 0, "cars": 0, "poles": 0, "trees": 0}
+
+    def at(s: float, offset: float) -> tuple[np.ndarray, float]:
+        i = int(np.clip(np.searchsorted(xs, s), 0, len(xs) - 1))
+        return centre[i] + normal[i] * offset, float(np.degrees(heading[i]))
+
+    for side in (-1, 1):
+        s = -5.0
+        while s < length_m + 5:  # building blocks with gaps (alleys)
+            width = rng.uniform(8.0, 20.0)
+            depth, height = rng.uniform(8.0, 15.0), rng.uniform(5.0, 20.0)
+            xy, yaw = at(s + width / 2, side * (rng.uniform(10.0, 14.0) + depth / 2))
+            parts.append((_box([width, depth, height], [xy[0], xy[1], height / 2], yaw_deg=yaw), 0.6))
+            counts["buildings"] += 1
+            s += width + rng.uniform(1.0, 6.0)
+        s = rng.uniform(0.0, 10.0)
+        while s < length_m:
+            xy, yaw = at(s, side * rng.uniform(4.0, 5.0))
+            L, W, H = rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.9), rng.uniform(0.9, 1.1)
+            parts.append((_box([L, W, H], [xy[0], xy[1], 0.35 + H / 2], yaw_deg=yaw), 0.8))
+            parts.append((_box([L * 0.5, W * 0.9, 0.5], [xy[0], xy[1], 0.35 + H + 0.25], yaw_deg=yaw), 0.2))
+            for dx in (-L * 0.32, L * 0.32):
+                for dy in (-W / 2, W / 2):
+                    c = xy + np.array([np.cos(np.radians(yaw)) * dx - np.sin(np.radians(yaw)) * dy,
+                                       np.sin(np.radians(yaw)) * dx + np.cos(np.radians(yaw)) * dy])
+                    parts.append((_box([0.65, 0.25, 0.65], [c[0], c[1], 0.33], yaw_deg=yaw), 0.1))
+            counts["cars"] += 1
+            s += rng.uniform(6.0, 25.0)
+        s = rng.uniform(0.0, 8.0)
+        while s < length_m:
+            xy, _ = at(s, side * rng.uniform(6.0, 7.0))
+            if rng.random() < 0.5:
+                h = rng.uniform(4.0, 8.0)
+                parts.append((_rod([xy[0], xy[1], 0.0], [xy[0], xy[1], h], rng.uniform(0.06, 0.12), sections=10), 0.7))
+                counts["poles"] += 1
+            else:
+                trunk = rng.uniform(2.0, 3.5)
+                parts.append((_rod([xy[0], xy[1], 0.0], [xy[0], xy[1], trunk], rng.uniform(0.12, 0.25), sections=10), 0.4))
+                r = rng.uniform(1.2, 2.5)
+                parts.append((_ellipsoid([r, r, r * 1.2], [xy[0], xy[1], trunk + r], subdivisions=2), 0.3))
+                counts["trees"] += 1
+            s += rng.uniform(8.0, 20.0)
+    mesh = trimesh.util.concatenate([m for m, _ in parts])
+    reflectivity = np.concatenate([np.full(len(m.faces), r) for m, r in parts])
+    return StreetScene(mesh=mesh, centreline_xy=centre, reflectivity=reflectivity, counts=counts)
