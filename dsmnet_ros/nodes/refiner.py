@@ -30,7 +30,6 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry, Path as PathMsg
-from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
@@ -275,8 +274,8 @@ class RefinerNode(Node):
         self._stamp_ns = output.stamp_ns
         self.pub_cloud.publish(messages.cloud_message(PointCloud2, Header, frames.map_frame,
                                                       output.stamp_ns, output.points_map))
-        self.pub_path.publish(messages.path_message(PathMsg, PoseStamped, frames.map_frame,
-                                                    output.stamp_ns, stamps, poses))
+        self.pub_path.publish(messages.path_message(PathMsg, frames.map_frame, output.stamp_ns,
+                                                    stamps, poses))
         self._map_dirty = True
         if self._tf_broadcaster is not None:
             from geometry_msgs.msg import TransformStamped
