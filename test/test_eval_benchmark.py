@@ -12,14 +12,11 @@ from dsmnet_ros.eval.results_doc import read_section, update_section
 from dsmnet_ros.geometry.se3 import exp_se3, invert, transform_points
 
 
-def _sphere_capture(object_name: str, seed: int, sensor: str, odometry: str, n_groups: int, sim_seed: int):
-    """A small synthetic capture: a noisy 0.5 m sphere seen from 6 perturbed poses."""
-    rng = np.random.default_rng(seed + sim_seed)
+def _sphere_capture(object_name: str, seed: int, sensor: str, n_groups: int):
+    """A small synthetic capture: a noisy 0.5 m sphere seen from 6 poses."""
+    rng = np.random.default_rng(seed)
     K = 6
     T_gt = np.stack([exp_se3([0, 0, 0.2 * k, 0.02 * k, 0, 0]) for k in range(K)])
-    T_odom = np.stack([exp_se3(np.concatenate([rng.normal(scale=0.003, size=3), rng.normal(scale=0.01, size=3)]))
-                       @ T for T in T_gt])
-    T_odom[0] = T_gt[0]
     gt = rng.normal(size=(20000, 3))
     gt = 0.5 * gt / np.linalg.norm(gt, axis=1, keepdims=True)
     clouds = []
@@ -27,16 +24,27 @@ def _sphere_capture(object_name: str, seed: int, sensor: str, odometry: str, n_g
         d = rng.normal(size=(1500, 3))
         world = d / np.linalg.norm(d, axis=1, keepdims=True) * (0.5 + rng.normal(scale=0.01, size=(1500, 1)))
         clouds.append(transform_points(invert(T), world).astype(np.float32))
-    return bench.EvalCapture(f"{object_name}#{seed}/{sensor}/{odometry}",
-                             1_000_000_000 + np.arange(K, dtype=np.int64) * 100_000_000, clouds, T_odom, T_gt,
+    return bench.EvalCapture(f"{object_name}#{seed}/{sensor}",
+                             1_000_000_000 + np.arange(K, dtype=np.int64) * 100_000_000, clouds, T_gt.copy(), T_gt,
                              gt.astype(np.float32))
+
+
+def _noisy_odometry(capture: bench.EvalCapture, odometry: str) -> np.ndarray:
+    """Ground truth perturbed by a seeded 3 mrad / 1 cm error per frame ('diverge': NaNs)."""
+    rng = np.random.default_rng(7)
+    T = np.stack([exp_se3(np.concatenate([rng.normal(scale=0.003, size=3), rng.normal(scale=0.01, size=3)])) @ T
+                  for T in capture.T_world_sensor_gt])
+    T[0] = capture.T_world_sensor_gt[0]
+    if odometry == "kiss":
+        T[3:] = np.nan
+    return T
 
 
 def test_run_benchmark_scores_every_method_and_writes_tables(tmp_path):
     config = bench.BenchmarkConfig(objects=["sphere"], seeds=[10_000], sensors=["vlp16"], odometries=["gicp"],
                                    methods=["none", "mls", "balm", "dsmnet"], vehicle=False)
     config.pipeline.map_voxel_m = 0.004
-    results = bench.run_benchmark(config, capture_loader=_sphere_capture)
+    results = bench.run_benchmark(config, capture_loader=_sphere_capture, odometry_runner=_noisy_odometry)
     rows = {r.method: r for r in results.object_rows}
     assert set(rows) == {"none", "mls", "balm", "dsmnet"}
     for method in ("none", "mls", "balm"):
@@ -59,6 +67,18 @@ def test_run_benchmark_scores_every_method_and_writes_tables(tmp_path):
     bench.plot_fscore_bars(results, chart)
     assert chart.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     json.dumps(bench.rows_as_dicts(results.object_rows), default=float)
+
+
+def test_diverged_odometry_is_reported_not_scored():
+    config = bench.BenchmarkConfig(objects=["sphere"], seeds=[10_000], sensors=["vlp16"], odometries=["gicp", "kiss"],
+                                   methods=["none", "mls"], vehicle=False)
+    results = bench.run_benchmark(config, capture_loader=_sphere_capture, odometry_runner=_noisy_odometry)
+    by_key = {(r.odometry, r.method): r for r in results.object_rows}
+    assert by_key[("gicp", "none")].status == "ok"
+    assert by_key[("kiss", "none")].status.startswith("error: odometry diverged")
+    assert np.isnan(by_key[("kiss", "mls")].fscore)
+    md = bench.results_markdown(results, "cmd")
+    assert "| vlp16 | kiss | none | failed |" in md and "odometry diverged" in md
 
 
 def test_claim_check_verdicts():

@@ -161,7 +161,6 @@ class BenchmarkConfig:
     vehicle_pipeline: PipelineSettings = field(default_factory=lambda: PipelineSettings(
         window_size=5, window_stride=2, keyframe_min_translation_m=0.5, keyframe_min_rotation_deg=5.0,
         keyframe_voxel_m=0.1, map_voxel_m=0.1))
-    sim_seed: int = 0
 
     def validate(self) -> BenchmarkConfig:
         for method in self.methods:
@@ -195,32 +194,50 @@ def preset(name: str) -> BenchmarkConfig:
 
 
 # ---- captures -----------------------------------------------------------------------------------
-def load_hpmb_capture(object_name: str, seed: int, sensor: str, odometry: str, n_groups: int,
-                      sim_seed: int = 0) -> EvalCapture:
-    """Simulate an HPMB-protocol capture (dsmnet_ros.sim) and adapt it to :class:`EvalCapture`."""
+def load_hpmb_capture(object_name: str, seed: int, sensor: str, n_groups: int) -> EvalCapture:
+    """Simulate an HPMB-protocol capture (dsmnet_ros.sim) with ground-truth odometry.
+
+    The frames do not depend on the odometry source (the simulator draws them from their own
+    random stream), so one simulation serves every preprocessing; see :func:`run_odometry`.
+    """
     from dsmnet_ros.sim.capture import simulate_hpmb
 
-    capture = simulate_hpmb(object_name, sensor=sensor, seed=seed, odometry=odometry, n_groups=n_groups,
-                            noise_seed=sim_seed)
-    return _adapt(capture, f"{object_name}#{seed}/{sensor}/{odometry}")
+    capture = simulate_hpmb(object_name, sensor=sensor, seed=seed, odometry="gt", n_groups=n_groups)
+    return _adapt(capture, f"{object_name}#{seed}/{sensor}")
 
 
-def load_vehicle_capture(sensor: str, odometry: str, n_frames: int, seed: int, sim_seed: int = 0) -> EvalCapture:
-    """Simulate a vehicle-scale (KITTI-like) sequence and adapt it to :class:`EvalCapture`."""
+def load_vehicle_capture(sensor: str, n_frames: int, seed: int) -> EvalCapture:
+    """Simulate a vehicle-scale (KITTI-like) street sequence with ground-truth odometry."""
     from dsmnet_ros.sim.capture import simulate_vehicle
 
-    capture = simulate_vehicle(sensor=sensor, seed=seed, odometry=odometry, n_frames=n_frames, noise_seed=sim_seed)
-    return _adapt(capture, f"vehicle#{seed}/{sensor}/{odometry}")
+    capture = simulate_vehicle(sensor=sensor, seed=seed, odometry="gt", n_frames=n_frames)
+    return _adapt(capture, f"vehicle#{seed}/{sensor}")
+
+
+def run_odometry(capture: EvalCapture, odometry: str) -> np.ndarray:
+    """(F, 4, 4) poses of odometry ``odometry`` on the capture's frames, started at the first
+    ground-truth pose (so odometry and ground truth share the world frame, as in the simulator)."""
+    from dsmnet_ros.odometry import run_odometry as _run
+
+    return np.asarray(_run([p.astype(np.float64) for p in capture.points_sensor], capture.stamps_ns, odometry,
+                           initial=capture.T_world_sensor_gt[0]), dtype=np.float64)
+
+
+def with_odometry(capture: EvalCapture, odometry: str, T_world_sensor_odom: np.ndarray) -> EvalCapture:
+    """A copy of ``capture`` whose priors are ``T_world_sensor_odom`` (F, 4, 4)."""
+    return dataclasses.replace(capture, name=f"{capture.name}/{odometry}",
+                               T_world_sensor_odom=np.asarray(T_world_sensor_odom, dtype=np.float64))
 
 
 def _adapt(capture: Any, name: str) -> EvalCapture:
+    """dsmnet_ros.sim.capture.Capture -> EvalCapture (xyz only, float32)."""
     return EvalCapture(
         name=name,
         stamps_ns=np.asarray(capture.stamps_ns, dtype=np.int64),
-        points_sensor=[np.asarray(p, dtype=np.float32) for p in capture.points_sensor],
+        points_sensor=[np.asarray(p, dtype=np.float32) for p in capture.frames_xyz()],
         T_world_sensor_odom=np.asarray(capture.T_world_sensor_odom, dtype=np.float64),
         T_world_sensor_gt=np.asarray(capture.T_world_sensor_gt, dtype=np.float64),
-        gt_points=np.asarray(capture.gt_points, dtype=np.float32),
+        gt_points=np.asarray(capture.gt_surface, dtype=np.float32),
     )
 
 
@@ -335,60 +352,78 @@ def machine_description() -> str:
             f"Python {platform.python_version()}, torch threads {threads}")
 
 
+def _odometry_failure(T_world_sensor_odom: np.ndarray) -> str:
+    bad = ~np.isfinite(T_world_sensor_odom).all(axis=(1, 2))
+    return f"error: odometry diverged ({int(bad.sum())} non-finite poses)" if bad.any() else ""
+
+
 def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = None,
-                  capture_loader: Callable[..., EvalCapture] | None = None) -> BenchmarkResults:
-    """Run every (object, seed, sensor, odometry, method) and the vehicle table; see module doc."""
+                  capture_loader: Callable[[str, int, str, int], EvalCapture] | None = None,
+                  odometry_runner: Callable[[EvalCapture, str], np.ndarray] | None = None) -> BenchmarkResults:
+    """Run every (object, seed, sensor, odometry, method) and the vehicle table; see module doc.
+
+    ``capture_loader(object, seed, sensor, n_groups)`` and ``odometry_runner(capture, odometry)``
+    default to the simulator and the project's odometry; tests pass small synthetic ones.
+    """
     config.validate()
     say = log or (lambda _msg: None)
     loader = capture_loader or load_hpmb_capture
+    odometry_fn = odometry_runner or run_odometry
     t_start = time.perf_counter()
     pending: dict[str, str] = {}
-    usable: list[str] = []
     for method in config.methods:
         ok, why = backend_available(method, OBJECT_OPTIONS[METHOD_BACKENDS[method]])
-        if ok:
-            usable.append(method)
-        else:
+        if not ok:
             pending[method] = why
             say(f"[benchmark] {method}: pending ({why})")
+
+    def run_all(capture: EvalCapture, make_row: Callable[[str], Row], options: dict[str, dict[str, Any]],
+                settings: PipelineSettings, trajectory: bool) -> list[Row]:
+        rows = []
+        failure = _odometry_failure(capture.T_world_sensor_odom)
+        for method in config.methods:
+            row = make_row(method)
+            if method in pending:
+                row.status = "pending"
+            elif failure:
+                row.status = failure
+            else:
+                run = run_method(capture, method, options[METHOD_BACKENDS[method]], settings)
+                score(capture, run, row, with_trajectory=trajectory)
+                say(f"[benchmark]   {method:7s} F@1% {row.fscore:.3f}  CD-L1 {row.cd_l1_mm:6.1f} mm  "
+                    f"E_R {row.E_R_deg:.2f} deg  E_t {row.E_t_mm:.1f} mm  ATE {row.ate_m:.3f} m  "
+                    f"{row.s_per_window:.3f} s/window")
+            rows.append(row)
+        if failure:
+            say(f"[benchmark]   {capture.name}: {failure}")
+        return rows
+
     object_rows: list[Row] = []
     for object_name in config.objects:
         for seed in config.seeds:
             for sensor in config.sensors:
+                t0 = time.perf_counter()
+                base = loader(object_name, seed, sensor, config.n_groups)
+                say(f"[benchmark] {base.name}: {len(base.points_sensor)} frames, "
+                    f"{int(np.median([len(p) for p in base.points_sensor]))} points/frame (median), "
+                    f"simulated in {time.perf_counter() - t0:.1f} s")
                 for odometry in config.odometries:
                     t0 = time.perf_counter()
-                    capture = loader(object_name, seed, sensor, odometry, config.n_groups, config.sim_seed)
-                    say(f"[benchmark] {capture.name}: {len(capture.points_sensor)} frames simulated in "
-                        f"{time.perf_counter() - t0:.1f} s")
-                    for method in config.methods:
-                        row = Row(object_name, seed, sensor, odometry, method)
-                        if method in pending:
-                            row.status = "pending"
-                        else:
-                            options = OBJECT_OPTIONS[METHOD_BACKENDS[method]]
-                            run = run_method(capture, method, options, config.pipeline)
-                            score(capture, run, row)
-                            say(f"[benchmark]   {method:7s} F@1% {row.fscore:.3f}  CD-L1 {row.cd_l1_mm:6.1f} mm  "
-                                f"E_R {row.E_R_deg:.2f} deg  E_t {row.E_t_mm:.1f} mm  "
-                                f"{row.s_per_window:.3f} s/window")
-                        object_rows.append(row)
+                    capture = with_odometry(base, odometry, odometry_fn(base, odometry))
+                    say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
+                    object_rows += run_all(
+                        capture, lambda m, o=object_name, s=seed, se=sensor, od=odometry: Row(o, s, se, od, m),
+                        OBJECT_OPTIONS, config.pipeline, trajectory=False)
     vehicle_rows: list[Row] = []
     if config.vehicle:
         t0 = time.perf_counter()
-        capture = load_vehicle_capture(config.vehicle_sensor, config.vehicle_odometry, config.vehicle_frames,
-                                       config.vehicle_seed, config.sim_seed)
-        say(f"[benchmark] {capture.name}: {len(capture.points_sensor)} frames simulated in "
+        base = load_vehicle_capture(config.vehicle_sensor, config.vehicle_frames, config.vehicle_seed)
+        capture = with_odometry(base, config.vehicle_odometry, odometry_fn(base, config.vehicle_odometry))
+        say(f"[benchmark] {capture.name}: {len(capture.points_sensor)} frames simulated and odometry in "
             f"{time.perf_counter() - t0:.1f} s")
-        for method in config.methods:
-            row = Row("vehicle", config.vehicle_seed, config.vehicle_sensor, config.vehicle_odometry, method)
-            if method in pending:
-                row.status = "pending"
-            else:
-                run = run_method(capture, method, VEHICLE_OPTIONS[METHOD_BACKENDS[method]], config.vehicle_pipeline)
-                score(capture, run, row, with_trajectory=True)
-                say(f"[benchmark]   {method:7s} ATE {row.ate_m:.3f} m  RPE {row.rpe_m:.3f} m / {row.rpe_deg:.2f} deg  "
-                    f"map F@1% {row.fscore:.3f}  {row.s_per_window:.3f} s/window")
-            vehicle_rows.append(row)
+        vehicle_rows = run_all(
+            capture, lambda m: Row("vehicle", config.vehicle_seed, config.vehicle_sensor, config.vehicle_odometry, m),
+            VEHICLE_OPTIONS, config.vehicle_pipeline, trajectory=True)
     return BenchmarkResults(object_rows, vehicle_rows, config, pending, time.perf_counter() - t_start,
                             machine_description())
 
@@ -454,6 +489,10 @@ def object_table_markdown(results: BenchmarkResults) -> str:
                     lines.append(f"| {sensor} | {odometry} | {method} | pending | pending | pending | pending "
                                  f"| pending | 0 |")
                     continue
+                if stats["n"] == 0:
+                    lines.append(f"| {sensor} | {odometry} | {method} | failed | failed | failed | failed "
+                                 f"| failed | 0 |")
+                    continue
                 lines.append(
                     f"| {sensor} | {odometry} | {method} | {_fmt(stats['fscore'], 3)} | {_fmt(stats['cd_l1_mm'], 1)} "
                     f"| {_fmt(stats['E_R_deg'], 3)} | {_fmt(stats['E_t_mm'], 1)} | {_fmt(stats['s_per_window'], 3)} "
@@ -471,7 +510,10 @@ def per_object_table_markdown(results: BenchmarkResults) -> str:
         cells = []
         for method in results.config.methods:
             row = by_method.get(method)
-            cells.append("pending" if row is None or row.status == "pending" else _fmt(row.fscore, 3))
+            if row is None or row.status == "pending":
+                cells.append("pending")
+            else:
+                cells.append(_fmt(row.fscore, 3) if row.status == "ok" else "failed")
         lines.append(f"| {obj} | {seed} | {sensor} | {odometry} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -481,9 +523,10 @@ def vehicle_table_markdown(results: BenchmarkResults) -> str:
              "| CD-L1 (mm) | s / window |",
              "|---|---|---|---|---|---|---|---|---|"]
     for row in results.vehicle_rows:
-        if row.status == "pending":
-            lines.append(f"| {row.sensor} | {row.odometry} | {row.method} | pending | pending | pending | pending "
-                         f"| pending | pending |")
+        if row.status != "ok":
+            word = "pending" if row.status == "pending" else "failed"
+            lines.append(f"| {row.sensor} | {row.odometry} | {row.method} | {word} | {word} | {word} | {word} "
+                         f"| {word} | {word} |")
             continue
         lines.append(f"| {row.sensor} | {row.odometry} | {row.method} | {_fmt(row.ate_m, 3)} | {_fmt(row.rpe_m, 3)} "
                      f"| {_fmt(row.rpe_deg, 3)} | {_fmt(row.fscore, 3)} | {_fmt(row.cd_l1_mm, 0)} "
@@ -526,6 +569,12 @@ def results_markdown(results: BenchmarkResults, command: str, chart_name: str | 
     if results.pending:
         parts += ["Pending methods (their backend could not be built when this ran):", ""]
         parts += [f"- `{m}`: {why}" for m, why in results.pending.items()]
+        parts += [""]
+    failures = sorted({(r.object, r.seed, r.sensor, r.odometry, r.status) for r in results.object_rows
+                       + results.vehicle_rows if r.status not in ("ok", "pending")})
+    if failures:
+        parts += ["Failed runs (no figures; means above are over the runs that succeeded):", ""]
+        parts += [f"- {o}#{s} {se} {od}: {st}" for o, s, se, od, st in failures]
         parts += [""]
     parts += ["### Per object (F-score@1%)", "", per_object_table_markdown(results), ""]
     if results.vehicle_rows:
