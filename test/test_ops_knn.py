@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from dsmnet_ros.geometry.chamfer import chamfer_distance, chamfer_naive
-from dsmnet_ros.geometry.knn import KnnError, ball_query, ball_query_naive, knn_naive, knn_points
+from dsmnet_ros.geometry.knn import (KnnError, ball_query, ball_query_naive, knn_naive, knn_points,
+                                     knn_points_dense)
 
 torch.set_num_threads(1)
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
@@ -23,6 +24,18 @@ def test_knn_matches_naive():
     res = knn_points(torch.from_numpy(query)[None], torch.from_numpy(points)[None], 8)
     np.testing.assert_array_equal(res.idx[0].numpy(), i_ref)
     np.testing.assert_allclose(res.dists_sq[0].numpy(), d_ref, atol=1e-5)
+    dense = knn_points_dense(torch.from_numpy(query)[None], torch.from_numpy(points)[None], 8)
+    np.testing.assert_array_equal(dense.idx[0].numpy(), i_ref)
+    np.testing.assert_allclose(dense.dists_sq[0].numpy(), d_ref, atol=1e-5)
+
+
+def test_knn_distances_carry_gradients():
+    points, query = _pair(5)
+    q = torch.from_numpy(query)[None].double().requires_grad_(True)
+    res = knn_points(q, torch.from_numpy(points)[None].double(), 1)
+    res.dists_sq.sum().backward()
+    nearest = points[res.idx[0, :, 0].numpy()]
+    np.testing.assert_allclose(q.grad[0].numpy(), 2 * (query - nearest), atol=1e-5)
 
 
 def test_ball_query_matches_naive():

@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from dsmnet_ros.errors import DsmnetError
 
@@ -48,14 +49,33 @@ def pairwise_sq_dists(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def knn_points(query: torch.Tensor, points: torch.Tensor, k: int) -> KnnResult:
     """Exact kNN of every query point among ``points``.
 
+    On CPU the indices come from a scipy k-d tree (O(M log N)); on other devices from chunked
+    dense distances (:func:`knn_points_dense`). Either way the distances are recomputed from
+    the gathered points, so they carry gradients to both inputs.
+
     Args:
         query: (B, M, 3).
         points: (B, N, 3).
         k: neighbours per query.
     Returns:
-        KnnResult with (B, M, k) ascending squared distances and indices. Distances carry
-        gradients to both inputs.
+        KnnResult with (B, M, k) ascending squared distances and indices.
     """
+    _check(query, points, k)
+    if query.device.type != "cpu":
+        return knn_points_dense(query, points, k)
+    q_np = query.detach().to(torch.float64).numpy()
+    p_np = points.detach().to(torch.float64).numpy()
+    idx = np.empty((query.shape[0], query.shape[1], k), dtype=np.int64)
+    for b in range(query.shape[0]):
+        _, found = cKDTree(p_np[b]).query(q_np[b], k=k)
+        idx[b] = found.reshape(query.shape[1], k)
+    idx_t = torch.from_numpy(idx)
+    dists = (gather_points(points, idx_t) - query[:, :, None, :]).pow(2).sum(-1)
+    return KnnResult(dists, idx_t)
+
+
+def knn_points_dense(query: torch.Tensor, points: torch.Tensor, k: int) -> KnnResult:
+    """:func:`knn_points` by chunked dense distances + ``torch.topk`` (any device)."""
     _check(query, points, k)
     dists, idxs = [], []
     for start in range(0, query.shape[1], _CHUNK):

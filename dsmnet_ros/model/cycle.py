@@ -1,0 +1,217 @@
+"""The DSMNet cycle over one window (paper Sec. 3.3), on torch tensors in the world frame.
+
+Iteration t = 1..T:
+1. PCR registers every non-anchor frame to the current target: the anchor frames in t = 1, the
+   previous PCS output O afterwards. Source correspondences are weighted by the S map of the
+   previous PCS output (all ones in t = 1).
+2. PCS samples the union of the registered frames into O. Its input is weighted by R * D from
+   this iteration's PCR (all ones in t = 1): a density pre-selection by weighted FPS, and an input
+   channel of the network.
+3. S(p) = min_o |p - o|^2 is computed for every frame point; O becomes the next PCR target.
+
+Corrections are world-frame left multiplications: T_world_sensor_new = C_k @ T_world_sensor.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import torch
+
+from dsmnet_ros.geometry.fps import farthest_point_sample
+from dsmnet_ros.geometry.knn import gather_points, knn_points
+from dsmnet_ros.model.maps import d_weights, distribution_d, r_weights, s_weights, significance_s
+from dsmnet_ros.model.network import DSMNet
+
+
+@dataclass
+class CycleSettings:
+    """iterations: T. n_output: size of O (None: the config's pcs.n_output; patch mode: total).
+    patch_extent: a union whose bounding-box diagonal exceeds this (metres) is sampled in spatial
+    patches of pcs.n_input points. patch_batch: patches per PCS forward."""
+
+    iterations: int = 2
+    n_output: int | None = None
+    patch_extent: float = 8.0
+    patch_batch: int = 8
+
+
+class Normaliser(NamedTuple):
+    centre: torch.Tensor  # (3,)
+    scale: float
+
+    @staticmethod
+    def of(points: torch.Tensor) -> Normaliser:
+        centre = points.mean(0)
+        scale = float((points - centre).pow(2).sum(-1).mean().sqrt().clamp_min(1e-6))
+        return Normaliser(centre, scale)
+
+    def apply(self, points: torch.Tensor) -> torch.Tensor:
+        return (points - self.centre) / self.scale
+
+    def undo(self, points: torch.Tensor) -> torch.Tensor:
+        return points * self.scale + self.centre
+
+    def transform_to_world(self, T_norm: torch.Tensor) -> torch.Tensor:
+        """(4, 4) transform between normalised clouds -> the same transform in world units."""
+        T = torch.eye(4, dtype=torch.float64, device=T_norm.device)
+        R = T_norm[:3, :3].double()
+        c = self.centre.double()
+        T[:3, :3] = R
+        T[:3, 3] = c - R @ c + self.scale * T_norm[:3, 3].double()
+        return T
+
+
+class CycleOutput(NamedTuple):
+    """corrections: (K, 4, 4) float64 world-frame corrections. points: (S, 3) refined surface O.
+    confidence: (S,). maps: dict of (N_union,) tensors R, D, S and frame (frame index of each
+    point), over the input frames concatenated in order (values from each frame's PCR subset,
+    carried to every point by nearest neighbour). timings_s: per stage (summed over iterations)."""
+
+    corrections: torch.Tensor
+    points: torch.Tensor
+    confidence: torch.Tensor
+    maps: dict[str, torch.Tensor]
+    timings_s: dict[str, float]
+
+
+def _apply(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    return points @ T[:3, :3].T.to(points.dtype) + T[:3, 3].to(points.dtype)
+
+
+def _downsample(points: torch.Tensor, n: int) -> torch.Tensor:
+    if points.shape[0] <= n:
+        return points
+    return points[farthest_point_sample(points, n)]
+
+
+def _propagate(values: torch.Tensor, subset: torch.Tensor, full: torch.Tensor) -> torch.Tensor:
+    """Per-point values (n,) on a frame's PCR subset (n, 3) -> (N,) on the full frame (N, 3)
+    through each full point's nearest subset point (same frame, so no transform needed)."""
+    if subset.shape[0] == full.shape[0] and torch.equal(subset, full):
+        return values
+    nearest = knn_points(full[None], subset[None], 1).idx[0, :, 0]
+    return values[nearest]
+
+
+def fixed_size_torch(points: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """(N, 3) -> (n, 3) like :func:`dsmnet_ros.model.data.fixed_size`: distinct points, FPS down
+    to n, or padded with random repeats (deterministic for a given generator)."""
+    unique = torch.unique(points, dim=0)
+    if unique.shape[0] >= n:
+        return _downsample(unique, n)
+    extra = torch.randint(unique.shape[0], (n - unique.shape[0],), generator=generator).to(points.device)
+    return torch.cat([unique, unique[extra]])
+
+
+@torch.no_grad()
+def sample_surface(model: DSMNet, union: torch.Tensor, weights: torch.Tensor, *,
+                   n_output: int | None, settings: CycleSettings) -> tuple[torch.Tensor, torch.Tensor]:
+    """PCS over a union (N, 3) world with weights (N,) -> (O (S, 3), confidence (S,)).
+
+    Object-level unions are pre-selected to pcs.n_input points (weighted FPS) and sampled in one
+    patch; larger ones are cut into FPS-seeded kNN patches, sampled as batches and merged by
+    keeping each output point only in the patch whose seed is nearest to it.
+    """
+    cfg = model.config.pcs
+    n_out = int(n_output or cfg.n_output)
+    diag = float((union.amax(0) - union.amin(0)).norm())
+    uniform = bool(torch.all(weights == weights[0]))
+    if diag <= settings.patch_extent or union.shape[0] <= cfg.n_input:
+        n_in = max(cfg.n_input, n_out)
+        if union.shape[0] > n_in:
+            sel = farthest_point_sample(union, n_in, weights=None if uniform else weights + 1e-3)
+        else:  # pad with repeats, as the training sets are
+            gen = torch.Generator().manual_seed(union.shape[0])
+            extra = torch.randint(union.shape[0], (n_in - union.shape[0],), generator=gen).to(union.device)
+            sel = torch.cat([torch.arange(union.shape[0], device=union.device), extra])
+        union, weights = union[sel], weights[sel]
+        norm = Normaliser.of(union)
+        out = model.pcs(norm.apply(union)[None], weights[None], n_output=min(n_out, union.shape[0]))
+        return norm.undo(out.points[0]), out.confidence[0]
+    n_patches = max(2, math.ceil(union.shape[0] / cfg.n_input * 1.5))
+    per_patch = max(16, math.ceil(n_out / n_patches))
+    seeds = union[farthest_point_sample(union, n_patches)]
+    members = knn_points(seeds[None], union[None], min(cfg.n_input, union.shape[0])).idx[0]  # (P, n_in)
+    outs, confs = [], []
+    for start in range(0, n_patches, settings.patch_batch):
+        idx = members[start:start + settings.patch_batch]
+        pts = union[idx]  # (b, n_in, 3)
+        centre = pts.mean(1, keepdim=True)
+        scale = (pts - centre).pow(2).sum(-1).mean(1).sqrt().clamp_min(1e-6)[:, None, None]
+        res = model.pcs((pts - centre) / scale, weights[idx], n_output=min(per_patch, pts.shape[1]))
+        world = res.points * scale + centre
+        owner = knn_points(world, seeds[None].expand(world.shape[0], -1, -1), 1).idx[..., 0]
+        own = owner == torch.arange(start, start + world.shape[0], device=union.device)[:, None]
+        outs.append(world[own])
+        confs.append(res.confidence[own])
+    return torch.cat(outs), torch.cat(confs)
+
+
+@torch.no_grad()
+def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int = 0,
+              settings: CycleSettings | None = None, generator: torch.Generator | None = None
+              ) -> CycleOutput:
+    """Run T PCR+PCS iterations over K frames (each (N_k, 3), world frame, prior poses applied).
+
+    The first max(n_fixed, 1) frames are anchors and keep an identity correction.
+    """
+    settings = settings or CycleSettings()
+    model.eval()
+    pcr_cfg = model.config.pcr
+    K = len(frames_world)
+    device = frames_world[0].device
+    n_anchor = min(max(n_fixed, 1), K)
+    n_pcr = model.config.pcr.n_points
+    frames = [fixed_size_torch(f, n_pcr, generator) for f in frames_world]
+    corrections = torch.eye(4, dtype=torch.float64, device=device).repeat(K, 1, 1)
+    ones = [torch.ones(f.shape[0], dtype=f.dtype, device=device) for f in frames]
+    s_w = list(ones)
+    rd_w = list(ones)
+    r_map, d_map, s_map = list(ones), [torch.zeros_like(o) for o in ones], [torch.zeros_like(o) for o in ones]
+    target = torch.cat(frames[:n_anchor])
+    timings = {"pcr": 0.0, "maps": 0.0, "pcs": 0.0}
+    out_points = out_conf = None
+    for iteration in range(max(settings.iterations, 1)):
+        t0 = time.perf_counter()
+        movable = list(range(n_anchor, K))
+        if movable:
+            norm = Normaliser.of(target)
+            target_n = norm.apply(fixed_size_torch(target, n_pcr, generator))[None]
+            sources = torch.stack([norm.apply(_apply(corrections[k], frames[k])) for k in movable])
+            weights = torch.stack([s_w[k] for k in movable])
+            reg, enc_s = model.pcr.register(sources, target_n, source_weights=weights, generator=generator)
+            for i, k in enumerate(movable):
+                corrections[k] = norm.transform_to_world(reg.T_target_source[i]) @ corrections[k]
+            t1 = time.perf_counter()
+            timings["pcr"] += t1 - t0
+            mid = len(enc_s.local_mu) // 2
+            d_raw = distribution_d(enc_s.local_mu[mid], enc_s.local_logvar[mid], enc_s.global_mu,
+                                   enc_s.global_logvar, pcr_cfg.d_map_samples, generator=generator)
+            r_w = r_weights(reg.significance)
+            d_w = d_weights(d_raw)
+            for i, k in enumerate(movable):
+                r_map[k], d_map[k] = reg.significance[i], d_raw[i]
+                rd_w[k] = (r_w[i] * d_w[i]) if iteration > 0 else ones[k]
+            timings["maps"] += time.perf_counter() - t1
+        t2 = time.perf_counter()
+        full_registered = [_apply(corrections[k], frames_world[k]) for k in range(K)]
+        union = torch.cat(full_registered)
+        union_w = torch.cat([_propagate(rd_w[k], frames[k], frames_world[k]) for k in range(K)])
+        out_points, out_conf = sample_surface(model, union, union_w, n_output=settings.n_output,
+                                              settings=settings)
+        t3 = time.perf_counter()
+        timings["pcs"] += t3 - t2
+        for k in range(K):
+            s_map[k] = significance_s(_apply(corrections[k], frames[k])[None], out_points[None])[0]
+            s_w[k] = s_weights(s_map[k][None])[0]
+        target = out_points
+        timings["maps"] += time.perf_counter() - t3
+    frame_index = torch.cat([torch.full((f.shape[0],), k, dtype=torch.long, device=device)
+                             for k, f in enumerate(frames_world)])
+    maps = {name: torch.cat([_propagate(values[k], frames[k], frames_world[k]) for k in range(K)])
+            for name, values in (("R", r_map), ("D", d_map), ("S", s_map))}
+    maps["frame"] = frame_index
+    return CycleOutput(corrections, out_points, out_conf.clamp(0, 1), maps, timings)

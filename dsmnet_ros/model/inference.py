@@ -1,0 +1,132 @@
+"""The inference API the pipeline calls: K frames + prior poses in, corrected poses and a refined
+surface (with per-point confidence and the weighting maps) out.
+
+    model = DSMNetInference.from_weights()            # shipped weights, CPU, T = 2
+    out = model.refine(points_sensor, T_world_sensor, n_fixed=1)
+    out.T_world_sensor, out.points_world, out.confidence, out.maps, out.timings_s
+
+Object-level windows run as one patch; windows whose union spans more than ``patch_extent``
+metres are sampled in spatial patches (see :func:`dsmnet_ros.model.cycle.sample_surface`), and
+PCR always runs on ``pcr.n_points`` points per frame.
+"""
+from __future__ import annotations
+
+import os
+import time
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from dsmnet_ros.errors import ConfigError, DsmnetError
+from dsmnet_ros.model.cycle import CycleSettings, run_cycle
+from dsmnet_ros.model.network import DSMNet
+from dsmnet_ros.model.weights import load_weights, resolve_device
+
+
+class RefineInputError(DsmnetError):
+    """Frames or poses handed to :meth:`DSMNetInference.refine` are malformed."""
+
+
+class RefineOutput(NamedTuple):
+    """T_world_sensor: (K, 4, 4) float64 corrected poses. points_world: (M, 3) float32 refined
+    surface (world frame). confidence: (M,) float32 in [0, 1]. maps: per input point, frames
+    concatenated in order: 'R', 'D', 'S' (float32) and 'frame' (int64). timings_s: per stage."""
+
+    T_world_sensor: np.ndarray
+    points_world: np.ndarray
+    confidence: np.ndarray
+    maps: dict[str, np.ndarray]
+    timings_s: dict[str, float]
+
+
+class DSMNetInference:
+    """A loaded DSMNet in eval mode, ready to refine windows."""
+
+    def __init__(self, model: DSMNet, *, device: str | torch.device = "cpu", iterations: int = 2,
+                 num_threads: int | None = None, patch_extent: float = 8.0, patch_batch: int = 8,
+                 seed: int = 0, meta: dict | None = None) -> None:
+        if int(iterations) < 1:
+            raise ConfigError(f"iterations must be >= 1, got {iterations}")
+        if num_threads is not None and int(num_threads) < 1:
+            raise ConfigError(f"num_threads must be >= 1, got {num_threads}")
+        self.device = device if isinstance(device, torch.device) else resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.iterations = int(iterations)
+        self.num_threads = num_threads
+        self.patch_extent = float(patch_extent)
+        self.patch_batch = int(patch_batch)
+        self.seed = int(seed)
+        self.meta = meta or {}
+
+    @classmethod
+    def from_weights(cls, path: str | os.PathLike[str] | None = None, *, device: str = "cpu",
+                     iterations: int = 2, num_threads: int | None = None, **kwargs) -> DSMNetInference:
+        """Load weights (None: the shipped ones) with ``weights_only=True`` on ``device``."""
+        dev = resolve_device(device)
+        model, meta = load_weights(path, device=dev)
+        return cls(model, device=dev, iterations=iterations, num_threads=num_threads, meta=meta, **kwargs)
+
+    def refine(self, points_sensor: list[np.ndarray], T_world_sensor: np.ndarray, *, n_fixed: int = 0,
+               n_output: int | None = None) -> RefineOutput:
+        """Refine one window.
+
+        Args:
+            points_sensor: K arrays (N_k, 3) float32, each in its sensor frame (N_k >= 3).
+            T_world_sensor: (K, 4, 4) float64 prior poses.
+            n_fixed: the first n_fixed frames are anchors (their poses are returned unchanged);
+                with 0, frame 0 is the anchor of the registration but still counts as free.
+            n_output: size of the refined surface (None: the model's pcs.n_output; for patched
+                windows the approximate total).
+        Returns:
+            RefineOutput.
+        """
+        t_start = time.perf_counter()
+        K = len(points_sensor)
+        poses = np.asarray(T_world_sensor, dtype=np.float64)
+        if K < 1 or poses.shape != (K, 4, 4):
+            raise RefineInputError(f"refine: {K} frames but T_world_sensor has shape {poses.shape}")
+        if not np.all(np.isfinite(poses)):
+            raise RefineInputError("refine: T_world_sensor has non-finite entries")
+        if not 0 <= n_fixed <= K:
+            raise RefineInputError(f"refine: n_fixed={n_fixed} must be in [0, {K}]")
+        if n_output is not None and int(n_output) < 1:
+            raise RefineInputError(f"refine: n_output={n_output} must be >= 1")
+        frames_world = []
+        for k, pts in enumerate(points_sensor):
+            arr = np.asarray(pts, dtype=np.float32)
+            if arr.ndim != 2 or arr.shape[1] != 3 or len(arr) < 3:
+                raise RefineInputError(f"refine: points_sensor[{k}] must be (N>=3, 3), got {arr.shape}")
+            finite = np.all(np.isfinite(arr), axis=1)
+            arr = arr[finite]
+            if len(arr) < 3:
+                raise RefineInputError(f"refine: points_sensor[{k}] has < 3 finite points")
+            world = arr.astype(np.float64) @ poses[k, :3, :3].T + poses[k, :3, 3]
+            frames_world.append(world)
+        # work in a window-local frame: float32 world coordinates of a vehicle-scale map (km)
+        # would lose millimetres
+        origin = np.mean([f.mean(0) for f in frames_world], axis=0)
+        frames_t = [torch.from_numpy((f - origin).astype(np.float32)).to(self.device) for f in frames_world]
+        previous_threads = torch.get_num_threads()
+        if self.num_threads is not None:
+            torch.set_num_threads(self.num_threads)
+        try:
+            generator = torch.Generator().manual_seed(self.seed)
+            settings = CycleSettings(iterations=self.iterations, n_output=n_output, patch_extent=self.patch_extent,
+                                     patch_batch=self.patch_batch)
+            with torch.inference_mode():
+                out = run_cycle(self.model, frames_t, n_fixed=n_fixed, settings=settings, generator=generator)
+        finally:
+            if self.num_threads is not None:
+                torch.set_num_threads(previous_threads)
+        C_local = out.corrections.cpu().numpy()
+        # C acts in window-local coordinates x_l = x_w - origin: C_world = Sh C_local Sh^-1
+        C_world = C_local.copy()
+        C_world[:, :3, 3] = C_local[:, :3, 3] + origin - np.einsum("kij,j->ki", C_local[:, :3, :3], origin)
+        refined = np.einsum("kij,kjl->kil", C_world, poses)
+        refined[:n_fixed] = poses[:n_fixed]
+        points_world = (out.points.cpu().numpy().astype(np.float64) + origin).astype(np.float32)
+        maps = {k: v.cpu().numpy().astype(np.int64 if k == "frame" else np.float32) for k, v in out.maps.items()}
+        timings = dict(out.timings_s)
+        timings["total"] = time.perf_counter() - t_start
+        return RefineOutput(refined, points_world, out.confidence.cpu().numpy().astype(np.float32), maps, timings)
