@@ -1,0 +1,119 @@
+"""Bad input never stops the refiner: malformed messages, out-of-order stamps, a bag loop; plus
+parameters (descriptors, range checks, live backend switch) and use_sim_time with /clock."""
+from __future__ import annotations
+
+import numpy as np
+from node_harness import Driver, cloud_xyz, odometry
+from pipeline_scene import make_capture
+from rcl_interfaces.srv import DescribeParameters, SetParameters
+from rclpy.parameter import Parameter
+from ros_helpers import interrupt, start_refiner
+
+import msgs_adapters as ma
+
+NS = 1_000_000_000
+
+
+def _set(driver: Driver, client, name: str, value) -> tuple[bool, str]:
+    request = SetParameters.Request()
+    request.parameters = [Parameter(name, value=value).to_parameter_msg()]
+    future = client.call_async(request)
+    assert driver.wait(future.done, 10.0), f"set_parameters({name}) did not answer"
+    result = future.result().results[0]
+    return result.successful, result.reason
+
+
+def test_malformed_input_is_dropped_counted_and_outputs_continue(tmp_path):
+    capture = make_capture(30, seed=5)
+    log_path = tmp_path / "refiner.log"
+    proc = start_refiner("-p", "input.reliability:=reliable", "-p", "backend.name:=passthrough",
+                         "-p", "keyframes.min_translation_m:=0.3", "-p", "use_sim_time:=true",
+                         "-p", "output.diagnostics_period_s:=0.1", "-p", "output.log_throttle_s:=0.0",
+                         log_path=log_path)
+    driver = Driver()
+    set_client = driver.node.create_client(SetParameters, "/refiner/set_parameters")
+    describe_client = driver.node.create_client(DescribeParameters, "/refiner/describe_parameters")
+    try:
+        assert driver.wait_connected()
+        s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
+        n_injected = {"malformed": 0, "empty": 0}
+        for i in range(len(s)):
+            driver.publish_clock(s[i])
+            driver.pub_odom.publish(odometry(T[i], s[i]))
+            driver.pub_points.publish(cloud_xyz(clouds[i], s[i]))
+            if i % 5 == 2:  # between good frames: the whole zoo
+                truncated = cloud_xyz(clouds[i], s[i] + 1)
+                truncated.data = truncated.data[:-7]
+                no_z = cloud_xyz(clouds[i], s[i] + 2)
+                no_z.fields = no_z.fields[:2]
+                bad_quaternion = odometry(T[i], s[i] + 3)
+                q = bad_quaternion.pose.pose.orientation
+                q.x = q.y = q.z = q.w = 0.0
+                for msg in (truncated, no_z):
+                    driver.pub_points.publish(msg)
+                driver.pub_odom.publish(bad_quaternion)
+                n_injected["malformed"] += 3
+                driver.pub_points.publish(cloud_xyz(np.full((100, 3), np.nan, np.float32), s[i] + 4))
+                driver.pub_points.publish(cloud_xyz(np.zeros((0, 3), np.float32), s[i] + 5))
+                n_injected["empty"] += 2
+            driver.pace(0.02)
+        # out of order by 50 ms, then the capture again from its start (a bag loop)
+        driver.pub_points.publish(cloud_xyz(clouds[-1], s[-1] - NS // 20))
+        for i in range(20):
+            driver.publish_clock(s[i])
+            driver.pub_odom.publish(odometry(T[i], s[i]))
+            driver.pub_points.publish(cloud_xyz(clouds[i], s[i]))
+            driver.pace(0.02)
+        clock_ns = [int(s[19])]
+
+        def ticking(predicate):
+            """With use_sim_time the diagnostics timer runs on /clock: keep the clock moving."""
+            def check() -> bool:
+                clock_ns[0] = min(clock_ns[0] + NS // 20, int(s[-1]))
+                driver.publish_clock(clock_ns[0])
+                driver.pace(0.02)
+                return predicate()
+            return check
+
+        assert driver.wait(ticking(lambda: driver.diagnostics().get("resets") == "1"
+                                   and int(driver.diagnostics().get("frames_in", 0)) == 30 + 20 + 1 + 24), 20.0), \
+            driver.diagnostics()
+        diag = driver.diagnostics()
+        assert int(diag["drops.malformed"]) == n_injected["malformed"]
+        assert int(diag["drops.empty"]) == n_injected["empty"]
+        assert int(diag["drops.out_of_order"]) >= 1
+        assert int(diag["windows"]) >= 5 and len(driver.received["cloud"]) >= 5
+        # outputs kept coming after the loop: a path restarted at the first stamp
+        last_path = driver.received["path"][-1]
+        assert ma.stamp_ns_from_header(last_path.poses[0].header) == s[0]
+        assert len(driver.received["odometry"]) == 30 + 20  # the zero-quaternion ones are dropped
+        # use_sim_time: diagnostics are stamped with /clock, not with the wall clock
+        diag_stamp = ma.stamp_ns_from_header(driver.received["diagnostics"][-1].header)
+        assert s[0] <= diag_stamp <= s[-1], diag_stamp
+
+        # parameters: descriptors with ranges, range checks, read-only, cross-field checks, live switch
+        assert set_client.wait_for_service(timeout_sec=10.0)
+        future = describe_client.call_async(DescribeParameters.Request(names=["keyframes.min_translation_m",
+                                                                              "backend.gicp.max_iterations"]))
+        assert driver.wait(future.done, 10.0)
+        translation, gicp_iterations = future.result().descriptors
+        assert "moved" in translation.description and translation.floating_point_range[0].to_value == 1000.0
+        assert "gicp" in gicp_iterations.description
+        ok, reason = _set(driver, set_client, "window.size", 0)
+        assert not ok and "window.size" in reason
+        ok, reason = _set(driver, set_client, "window.stride", 9)
+        assert not ok and "window.stride=9" in reason
+        ok, reason = _set(driver, set_client, "input.reliability", "best_effort")
+        assert not ok
+        ok, reason = _set(driver, set_client, "backend.name", "nonexistent")
+        assert not ok and "nonexistent" in reason
+        ok, reason = _set(driver, set_client, "backend.name", "gicp")
+        assert ok, reason
+        assert driver.wait(ticking(lambda: driver.diagnostics().get("backend") == "gicp"), 10.0)
+    finally:
+        driver.close()
+        rc, _ = interrupt(proc, timeout_s=10.0)
+        proc.communicate()
+    log = log_path.read_text(errors="replace")
+    assert rc == 0, log
+    assert "malformed PointCloud2" in log and "state reset" in log
