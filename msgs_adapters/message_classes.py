@@ -107,27 +107,35 @@ class ClassResolver:
             f"message type {type_name!r} not found beside msg_cls={self.reference_cls!r}: pass "
             "typestore=get_typestore(Stores.ROS2_JAZZY) (or the typestore that defines it)")
 
-    def make(self, type_name: str, **fields: Any) -> Any:
-        """Construct ``type_name`` with keyword ``fields`` (all of them, for rosbags)."""
+    def make(self, type_name: str, *, uint8_fields: dict[str, np.ndarray] | None = None,
+             owned: bool = False, **fields: Any) -> Any:
+        """Construct ``type_name`` with keyword ``fields`` (all of them, for rosbags).
+
+        ``uint8_fields`` (name -> contiguous uint8 array) are byte payloads such as
+        ``PointCloud2.data``, stored in the flavour's container with at most one copy: rclpy gets
+        an ``array.array('B')`` filled in place after construction (its constructor and setter
+        would copy again, element by element when ``ROS_PYTHON_CHECK_FIELDS`` is off); rosbags
+        gets a numpy uint8 array, the given one itself when ``owned`` (made for this message)
+        and a copy otherwise, so the message never aliases the caller's data.
+        """
         cls = self.get(type_name)
+        payloads = uint8_fields or {}
+        if self.flavour == ROSBAGS:
+            fields.update({name: (data if owned else data.copy()) for name, data in payloads.items()})
         try:
-            return cls(**fields)
+            msg = cls(**fields)
         except (TypeError, AssertionError) as err:
             raise MessageClassError(
                 f"cannot construct {type_name} ({cls!r}) with fields {sorted(fields)}: {err}") from err
-
-    def uint8_data(self, flat_bytes: np.ndarray, *, owned: bool) -> Any:
-        """A contiguous uint8 array in the container this flavour expects for ``uint8[]`` fields.
-
-        rclpy: ``array.array('B')`` (one copy; its setter would copy anything else element by
-        element); rosbags: a numpy uint8 array, ``flat_bytes`` itself when ``owned`` (the caller
-        made it for this message), else a copy so the message never aliases the caller's data.
-        """
         if self.flavour == RCLPY:
-            buffer = array.array("B")
-            buffer.frombytes(memoryview(flat_bytes))
-            return buffer
-        return flat_bytes if owned else flat_bytes.copy()
+            for name, data in payloads.items():
+                buffer = getattr(msg, name)
+                if not isinstance(buffer, array.array) or buffer.typecode != "B":
+                    raise MessageClassError(
+                        f"{type_name}.{name} is {type(buffer).__name__}, not array.array('B')")
+                del buffer[:]
+                buffer.frombytes(memoryview(data))
+        return msg
 
     def float64_array(self, values: Any, length: int) -> np.ndarray:
         """A float64 fixed-size array (e.g. a covariance): both flavours take numpy."""

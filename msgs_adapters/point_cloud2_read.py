@@ -235,12 +235,31 @@ def xyz_view(cloud: Any, layout: CloudLayout | None = None) -> np.ndarray:
                                                       for a in "xyz"]))
 
 
+def _xyz_rows_take(cloud: Any, layout: CloudLayout) -> np.ndarray | None:
+    """Fast (N, 3) copy when each point is a whole number of x's scalars: view the buffer as
+    (N, point_step / size) rows and ``take`` three columns (about 2x faster than copying the
+    strided (N, 3) view, whose inner loop is only 3 long). None when the layout does not allow it."""
+    x, y, z = _xyz_specs(layout)
+    size = DATATYPE_TO_DTYPE[x.datatype].itemsize
+    n_points = layout.height * layout.width
+    if not (x.datatype == y.datatype == z.datatype and y.offset == x.offset + size
+            and z.offset == y.offset + size and n_points
+            and layout.row_step == layout.width * layout.point_step
+            and layout.point_step % size == 0 and x.offset % size == 0):
+        return None
+    scalar = DATATYPE_TO_DTYPE[x.datatype].newbyteorder(">" if layout.is_bigendian else "<")
+    rows = np.ndarray(shape=(n_points, layout.point_step // size), dtype=scalar, buffer=_data_bytes(cloud.data))
+    first = x.offset // size
+    return rows.take(np.arange(first, first + 3), axis=1)
+
+
 def finite_xyz_mask(cloud: Any) -> np.ndarray:
     """(H*W,) bool: True where x, y and z are all finite (the points ``read_xyz`` keeps)."""
     xyz = xyz_view(cloud)
     if xyz.dtype.kind != "f":
         return np.ones(xyz.shape[0], dtype=bool)
-    return np.isfinite(xyz).all(axis=1)
+    finite = np.isfinite(xyz)
+    return finite[:, 0] & finite[:, 1] & finite[:, 2]
 
 
 def read_xyz(cloud: Any, skip_nans: bool = True, dtype: np.dtype | type = np.float32) -> np.ndarray:
@@ -255,12 +274,16 @@ def read_xyz(cloud: Any, skip_nans: bool = True, dtype: np.dtype | type = np.flo
         A new array (never a view of the message), rows in row-major point order.
     """
     layout = cloud_layout(cloud)
-    xyz = xyz_view(cloud, layout)
-    if skip_nans and xyz.dtype.kind == "f":
-        finite = np.isfinite(xyz).all(axis=1)
-        if not finite.all():
-            return np.ascontiguousarray(xyz[finite], dtype=dtype)  # boolean indexing already copied
-    return np.array(xyz, dtype=dtype, order="C", copy=True)
+    xyz = _xyz_rows_take(cloud, layout)
+    if xyz is None:
+        xyz = np.array(xyz_view(cloud, layout), dtype=dtype, order="C", copy=True)
+    else:
+        xyz = xyz.astype(dtype, copy=False)
+    if skip_nans and xyz.dtype.kind == "f" and not np.isfinite(xyz).all():
+        # Per-column AND: np.all(axis=1) over a length-3 axis is several times slower.
+        finite = np.isfinite(xyz)
+        xyz = xyz[finite[:, 0] & finite[:, 1] & finite[:, 2]]
+    return xyz
 
 
 __all__ = ["CloudLayout", "cloud_layout", "finite_xyz_mask", "read_points",

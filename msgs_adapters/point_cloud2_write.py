@@ -109,10 +109,9 @@ def _cloud_from_array(resolver: ClassResolver, header: Any, specs: Sequence[Fiel
     owned = owned or contiguous is not points
     flat_bytes = contiguous.reshape(-1).view(np.uint8)
     return resolver.make(
-        "sensor_msgs/msg/PointCloud2",
+        "sensor_msgs/msg/PointCloud2", uint8_fields={"data": flat_bytes}, owned=owned,
         header=header, height=int(height), width=int(width), fields=_fields_for(resolver, specs),
         is_bigendian=bool(is_bigendian), point_step=int(point_step), row_step=int(point_step * width),
-        data=resolver.uint8_data(flat_bytes, owned=owned),
         is_dense=bool(_is_dense(contiguous) if is_dense is None else is_dense))
 
 

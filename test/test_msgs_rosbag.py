@@ -185,17 +185,20 @@ def test_rclpy_built_messages_serialize_and_match_rosbags_built_ones():
 
 def test_mcap_ros2_dynamic_messages_decode_by_duck_typing(tmp_path):
     """A third flavour: mcap_ros2's dynamically generated classes (``data`` is ``bytes``)."""
-    from mcap_ros2.reader import read_ros2_messages
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
 
     bag = tmp_path / "bag"
     written = write_bag(bag, StoragePlugin.MCAP)
     points = written["points"]
     finite = np.isfinite(points["x"])
     seen = set()
-    for message in read_ros2_messages(str(next(bag.glob("*.mcap"))), topics=["/points", "/odom"]):
-        msg = message.ros_msg
-        seen.add(message.channel.topic)
-        if message.channel.topic == "/points":
+    with next(bag.glob("*.mcap")).open("rb") as stream:
+        decoded = list(make_reader(stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=["/points", "/odom"]))
+    for _schema, channel, _message, msg in decoded:
+        seen.add(channel.topic)
+        if channel.topic == "/points":
             assert isinstance(msg.data, bytes)
             np.testing.assert_array_equal(ma.read_xyz(msg), np.stack([points[a] for a in "xyz"], axis=1)[finite])
             np.testing.assert_allclose(ma.read_point_times(msg), points["time"].astype(np.float64))

@@ -123,3 +123,38 @@ def _rclpy_header_cls() -> type:
     from std_msgs.msg import Header
 
     return Header
+
+
+@st.composite
+def xyz_clouds(draw: st.DrawFn) -> tuple[Layout, list[dict]]:
+    """Layouts with x, y, z of one datatype, adjacent or with gaps, after a random prefix."""
+    datatype = draw(st.sampled_from([7, 8, 3, 5]))
+    size = SIZES[datatype]
+    offset = draw(st.sampled_from([0, size, 2 * size, 3]))
+    fields = []
+    for axis in "xyz":
+        fields.append((axis, offset, datatype, 1))
+        offset += size + draw(st.sampled_from([0, 0, 1, size]))
+    layout = Layout(fields=fields, point_step=offset + draw(st.sampled_from([0, 0, size, 2, 5])),
+                    height=draw(st.integers(1, 3)), width=draw(st.integers(1, 5)),
+                    row_padding=draw(st.sampled_from([0, 0, 3])), is_bigendian=draw(st.booleans()))
+    value = scalar(datatype) if datatype in INT_RANGES else st.floats(
+        width=32 if datatype == 7 else 64, allow_nan=True, allow_infinity=True)
+    points = [{axis: [draw(value)] for axis in "xyz"} for _ in range(layout.height * layout.width)]
+    return layout, points
+
+
+@settings(max_examples=150, deadline=None)
+@given(case=xyz_clouds(), flavour=st.sampled_from(FLAVOURS), skip_nans=st.booleans())
+def test_read_xyz_matches_reference_on_random_layouts(case, flavour, skip_nans):
+    layout, points = case
+    data = pack_points(layout, points)
+    cloud = make_cloud(flavour, layout, data)
+    want = np.array([[p[a][0] for a in "xyz"] for p in reference_decode(data, layout)], dtype=np.float64)
+    if skip_nans:
+        want = want[np.isfinite(want).all(axis=1)]
+    got = ma.read_xyz(cloud, skip_nans=skip_nans, dtype=np.float64)
+    assert got.shape == want.shape and got.flags.c_contiguous
+    np.testing.assert_array_equal(got, want)
+    assert ma.finite_xyz_mask(cloud).sum() == np.isfinite(
+        np.array([[p[a][0] for a in "xyz"] for p in points], dtype=np.float64)).all(axis=1).sum()
