@@ -115,6 +115,7 @@ class MethodRun:
     T_world_sensor: np.ndarray
     points_world: np.ndarray
     window_times_s: list[float]
+    backend_errors: int = 0
 
 
 @dataclass
@@ -156,7 +157,7 @@ class BenchmarkConfig:
     vehicle: bool = True
     vehicle_frames: int = 60
     vehicle_sensor: str = "hdl64"
-    vehicle_odometry: str = "kiss"
+    vehicle_odometries: list[str] = field(default_factory=lambda: ["gicp", "kiss"])
     vehicle_seed: int = 10_000
     vehicle_pipeline: PipelineSettings = field(default_factory=lambda: PipelineSettings(
         window_size=5, window_stride=2, keyframe_min_translation_m=0.5, keyframe_min_rotation_deg=5.0,
@@ -169,7 +170,7 @@ class BenchmarkConfig:
         for sensor in self.sensors:
             if sensor not in SENSORS:
                 raise BenchmarkError(f"sensor={sensor!r} is unknown (choose from {', '.join(SENSORS)})")
-        for odometry in self.odometries:
+        for odometry in [*self.odometries, *self.vehicle_odometries]:
             if odometry not in ODOMETRIES:
                 raise BenchmarkError(f"odometry={odometry!r} is unknown (choose from {', '.join(ODOMETRIES)})")
         from dsmnet_ros.sim.splits import EVAL_SEEDS
@@ -243,12 +244,20 @@ def _adapt(capture: Any, name: str) -> EvalCapture:
 
 # ---- one method on one capture -------------------------------------------------------------------
 def backend_available(method: str, options: dict[str, Any] | None = None) -> tuple[bool, str]:
-    """Whether the method's backend can be built here (the dsmnet one needs its weights)."""
-    from dsmnet_ros.pipeline.backend import make_backend
+    """Whether the method's backend can be built and refine a tiny window here.
 
+    Backends may load lazily (the dsmnet one reads its weights on the first window), so building
+    is not enough: a two-frame window of a small plane is refined and any error means pending.
+    """
+    from dsmnet_ros.pipeline.backend import Window, make_backend
+
+    rng = np.random.default_rng(0)
+    plane = np.column_stack([rng.uniform(-0.5, 0.5, (256, 2)), np.zeros(256)]).astype(np.float32)
+    probe = Window(stamps_ns=np.array([0, 100_000_000], dtype=np.int64), points_sensor=[plane, plane.copy()],
+                   T_world_sensor=np.stack([np.eye(4), np.eye(4)]))
     try:
-        make_backend(METHOD_BACKENDS[method], dict(options or {}))
-    except (DsmnetError, ImportError, FileNotFoundError, OSError, RuntimeError) as err:
+        make_backend(METHOD_BACKENDS[method], dict(options or {})).refine(probe)
+    except Exception as err:  # noqa: BLE001 - any failure (missing weights, import, runtime) means pending
         return False, f"{type(err).__name__}: {err}"
     return True, ""
 
@@ -288,11 +297,16 @@ def run_method(capture: EvalCapture, method: str, options: dict[str, Any], setti
     times = [float(out.process_s) for out in outputs]
     stamps_ns, T_world_sensor = core.trajectory()
     return MethodRun(np.asarray(stamps_ns, dtype=np.int64), np.asarray(T_world_sensor, dtype=np.float64),
-                     np.asarray(core.map_points(), dtype=np.float32), times)
+                     np.asarray(core.map_points(), dtype=np.float32), times,
+                     backend_errors=int(core.counters.drops.get("backend_error", 0)))
 
 
 def score(capture: EvalCapture, run: MethodRun, row: Row, *, with_trajectory: bool = False) -> Row:
     """Fill ``row`` with surface, pose and time figures of ``run`` against ``capture``'s truth."""
+    if run.backend_errors:
+        # the core keeps the priors of a window whose backend raised: those are not its figures
+        row.status = f"error: backend failed on {run.backend_errors} window(s)"
+        return row
     if len(run.points_world) == 0:
         row.status = "error: empty map"
         return row
@@ -418,12 +432,14 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
     if config.vehicle:
         t0 = time.perf_counter()
         base = load_vehicle_capture(config.vehicle_sensor, config.vehicle_frames, config.vehicle_seed)
-        capture = with_odometry(base, config.vehicle_odometry, odometry_fn(base, config.vehicle_odometry))
-        say(f"[benchmark] {capture.name}: {len(capture.points_sensor)} frames simulated and odometry in "
-            f"{time.perf_counter() - t0:.1f} s")
-        vehicle_rows = run_all(
-            capture, lambda m: Row("vehicle", config.vehicle_seed, config.vehicle_sensor, config.vehicle_odometry, m),
-            VEHICLE_OPTIONS, config.vehicle_pipeline, trajectory=True)
+        say(f"[benchmark] {base.name}: {len(base.points_sensor)} frames simulated in {time.perf_counter() - t0:.1f} s")
+        for odometry in config.vehicle_odometries:
+            t0 = time.perf_counter()
+            capture = with_odometry(base, odometry, odometry_fn(base, odometry))
+            say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
+            vehicle_rows += run_all(
+                capture, lambda m, od=odometry: Row("vehicle", config.vehicle_seed, config.vehicle_sensor, od, m),
+                VEHICLE_OPTIONS, config.vehicle_pipeline, trajectory=True)
     return BenchmarkResults(object_rows, vehicle_rows, config, pending, time.perf_counter() - t_start,
                             machine_description())
 
@@ -580,7 +596,7 @@ def results_markdown(results: BenchmarkResults, command: str, chart_name: str | 
     if results.vehicle_rows:
         parts += ["## Vehicle-scale (KITTI-like, simulated)", "",
                   f"{cfg.vehicle_frames} frames of a {cfg.vehicle_sensor} on a simulated street, "
-                  f"{cfg.vehicle_odometry} odometry, keyframes every {cfg.vehicle_pipeline.keyframe_min_translation_m} m, "
+                  f"{', '.join(cfg.vehicle_odometries)} odometry, keyframes every {cfg.vehicle_pipeline.keyframe_min_translation_m} m, "
                   f"window K={cfg.vehicle_pipeline.window_size}, map voxel {cfg.vehicle_pipeline.map_voxel_m} m. "
                   "ATE without alignment; RPE at a delta of 1 keyframe.", "",
                   vehicle_table_markdown(results), ""]

@@ -33,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-groups", type=int, help="rail groups of the HPMB protocol (18 in the paper)")
     parser.add_argument("--no-vehicle", action="store_true", help="skip the vehicle-scale table")
     parser.add_argument("--vehicle-frames", type=int, help="frames of the vehicle-scale sequence")
+    parser.add_argument("--vehicle-odometries", nargs="+", choices=bench.ODOMETRIES, help="vehicle-scale odometries")
     parser.add_argument("--results", type=Path, default=Path("docs/RESULTS.md"),
                         help="markdown file whose benchmark section is (re)written (default: docs/RESULTS.md)")
     parser.add_argument("--chart", type=Path, default=None,
@@ -61,6 +62,8 @@ def config_from_args(args: argparse.Namespace) -> bench.BenchmarkConfig:
         config.vehicle = False
     if args.vehicle_frames is not None:
         config.vehicle_frames = args.vehicle_frames
+    if args.vehicle_odometries:
+        config.vehicle_odometries = list(args.vehicle_odometries)
     return config.validate()
 
 
