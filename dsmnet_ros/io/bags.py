@@ -160,6 +160,8 @@ class BagReader:
         self._fallback_typestore = typestore or default_typestore()
         self._reader: AnyReader | None = None
         self._converters: dict[str, Any] = {}
+        self._typestore: Typestore | None = None   # set by open(), kept after close()
+        self._is2: bool | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> BagReader:
@@ -171,6 +173,9 @@ class BagReader:
                            f"{_one_line(err)}") from err
         self._reader = reader
         self._add_missing_types()
+        # kept past close(), so BagMessages read earlier can still be decoded
+        self._typestore = reader.typestore
+        self._is2 = reader.is2
         return self
 
     def close(self) -> None:
@@ -293,12 +298,16 @@ class BagReader:
 
     def deserialize(self, rawdata: bytes | memoryview, msgtype: str) -> Any:
         """Deserialize one message's bytes (CDR, or ROS 1 for a .bag) into a rosbags dataclass."""
-        reader = self._require_open()
-        if msgtype not in reader.typestore.fielddefs:
+        typestore = self._typestore
+        if typestore is None:
+            self._require_open()
+        if msgtype not in typestore.fielddefs:
             raise BagError(f"bag {str(self.path)!r}: unknown message type {msgtype!r} "
                            "(not defined in the bag nor in the ROS 2 Jazzy typestore)")
         try:
-            return reader.deserialize(rawdata, msgtype)
+            if self._is2:
+                return typestore.deserialize_cdr(rawdata, msgtype)
+            return typestore.deserialize_ros1(rawdata, msgtype)
         except Exception as err:  # noqa: BLE001
             raise BagError(f"bag {str(self.path)!r}: a {msgtype} message cannot be decoded "
                            f"(corrupt?): {_one_line(err)}") from err
@@ -309,7 +318,9 @@ class BagReader:
         ROS 1 messages map onto the ROS 2 Jazzy type of the same name when it exists (dropping
         ``Header.seq`` and the like); other types are converted field for field.
         """
-        if not self.is_ros1:
+        if self._is2 is None:
+            self._require_open()
+        if self._is2:
             return bytes(rawdata)
         converter = self._converters.get(msgtype)
         if converter is None:
@@ -324,7 +335,7 @@ class BagReader:
     def _make_ros1_converter(self, msgtype: str) -> Any:
         from rosbags.convert.converter import is_same_wireformat, migrate_bytes
 
-        source = self.typestore
+        source = self._typestore
         target = self._fallback_typestore
         if msgtype not in source.fielddefs:
             raise BagError(f"bag {str(self.path)!r}: unknown message type {msgtype!r}")
