@@ -53,6 +53,8 @@ def test_gicp_refinement_beats_drifting_odometry(capture):
     c = core.counters
     assert c.frames_in == 40 and c.keyframes == len(stamps) and c.windows == len(outputs) >= 3
     assert c.dropped == 0
+    R = T_map_sensor[:, :3, :3]
+    assert np.max(np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3))) < 1e-12, "refined poses stay rigid"
     # the correction maps the newest odometry pose onto its refined pose
     newest = np.searchsorted(capture.stamps_ns, stamps[-1])
     np.testing.assert_allclose(core.correct(capture.T_odom_sensor[newest]), T_map_sensor[-1], atol=1e-9)

@@ -88,6 +88,7 @@ class RefinerNode(Node):
         self._counts_lock = threading.Lock()
         self._node_drops: collections.Counter[str] = collections.Counter()
         self._clouds_received = 0
+        self._callback_s: collections.deque[float] = collections.deque(maxlen=LATENCY_HISTORY * 5)
         self._latencies_s: collections.deque[float] = collections.deque(maxlen=LATENCY_HISTORY)
         self._T_map_odom = np.eye(4)  # swapped atomically by the worker, read by the odom callback
         self._odom_frame_seen = ""
@@ -165,7 +166,14 @@ class RefinerNode(Node):
             self.get_logger().warning(message + more)
 
     def _on_points(self, msg: PointCloud2) -> None:
+        t0 = time.perf_counter()
         self._clouds_received += 1  # only this callback (one mutually exclusive group) writes it
+        try:
+            self._convert_points(msg)
+        finally:
+            self._callback_s.append(time.perf_counter() - t0)
+
+    def _convert_points(self, msg: PointCloud2) -> None:
         try:
             stamp_ns = messages.stamp_ns_from_header(msg.header)
             points = messages.read_xyz(msg, skip_nans=False)
@@ -312,6 +320,7 @@ class RefinerNode(Node):
             drops[reason] = drops.get(reason, 0) + count
         depth = self._queues.depth()
         latencies = np.array(self._latencies_s, dtype=np.float64)
+        callbacks_ms = 1e3 * np.array(self._callback_s, dtype=np.float64)
         return {
             "frames_in": self._clouds_received, "frames_processed": c.frames_in, "odom_in": c.odom_in,
             "keyframes": c.keyframes, "windows": c.windows, "resets": c.resets,
@@ -320,6 +329,9 @@ class RefinerNode(Node):
             "pending_clouds": pending, "map_voxels": map_size,
             "window_latency_p50_s": float(np.percentile(latencies, 50)) if len(latencies) else 0.0,
             "window_latency_p95_s": float(np.percentile(latencies, 95)) if len(latencies) else 0.0,
+            "cloud_callback_p50_ms": float(np.percentile(callbacks_ms, 50)) if len(callbacks_ms) else 0.0,
+            "cloud_callback_p95_ms": float(np.percentile(callbacks_ms, 95)) if len(callbacks_ms) else 0.0,
+            "cloud_callback_max_ms": float(callbacks_ms.max()) if len(callbacks_ms) else 0.0,
         }
 
     def _publish_diagnostics(self) -> None:
