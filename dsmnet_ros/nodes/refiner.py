@@ -140,8 +140,13 @@ class RefinerNode(Node):
         self._worker = threading.Thread(target=self._work, name="refiner-worker", daemon=True)
         self._worker.start()
         c = self.config
+        if self._backend_device().startswith("unavailable"):
+            self.get_logger().warning(
+                f"backend {c.backend.name!r} cannot run: {self._backend_device()}; every window will "
+                "keep its odometry priors (counted as drops.backend_error). Pick another backend "
+                "with -p backend.name:=gicp")
         self.get_logger().info(
-            f"refiner ready: backend={c.backend.name} ({self.core.backend.device}), K={c.window.size}, "
+            f"refiner ready: backend={c.backend.name} ({self._backend_device()}), K={c.window.size}, "
             f"stride={c.window.stride}, inputs 'points'+'odom' ({c.input.reliability}), "
             f"frames {c.frames.map_frame}<-{c.frames.odom_frame}")
 
@@ -345,13 +350,20 @@ class RefinerNode(Node):
         values = {k: v for k, v in counts.items() if k != "drops"}
         values.update({f"drops.{reason}": n for reason, n in counts["drops"].items()})
         values["backend"] = self.config.backend.name
-        values["device"] = self.core.backend.device
+        values["device"] = self._backend_device()
         status.values = [KeyValue(key=k, value=(f"{v:.6f}" if isinstance(v, float) else str(v)))
                          for k, v in values.items()]
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.status = [status]
         self.pub_diag.publish(msg)
+
+    def _backend_device(self) -> str:
+        """The backend's device; a backend that cannot load (e.g. no weights) says why."""
+        try:
+            return str(self.core.backend.device)
+        except Exception as err:  # noqa: BLE001 - reported in diagnostics, windows count backend_error
+            return f"unavailable ({type(err).__name__}: {err})"
 
     # ---- services ----------------------------------------------------------------------------
     def save(self, directory: str | None = None) -> tuple[Path, Path]:

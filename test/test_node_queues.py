@@ -1,0 +1,36 @@
+"""The node's bounded drop-oldest input queues (ROS-free part of the node)."""
+from __future__ import annotations
+
+import threading
+
+from dsmnet_ros.nodes.queues import InputQueues, QueueItem
+
+
+def test_drop_oldest_per_kind_and_global_arrival_order():
+    queues = InputQueues(cloud_capacity=2, odom_capacity=3)
+    order = []
+    for i in range(4):
+        assert queues.put(QueueItem("odom", ("odom", i))) is None or i >= 3
+        dropped = queues.put(QueueItem("cloud", ("cloud", i)))
+        if i >= 2:
+            assert dropped is not None and dropped.payload == ("cloud", i - 2)
+    assert queues.dropped == {"cloud": 2, "odom": 1, "command": 0}
+    assert queues.depth() == {"cloud": 2, "odom": 3, "command": 0}
+    while (item := queues.get(timeout_s=0.0)) is not None:
+        order.append(item.payload)
+    assert order == [("odom", 1), ("odom", 2), ("cloud", 2), ("odom", 3), ("cloud", 3)]
+
+
+def test_get_waits_for_a_producer_and_close_releases_it():
+    queues = InputQueues(cloud_capacity=4, odom_capacity=4)
+    got = []
+    consumer = threading.Thread(target=lambda: got.append(queues.get(timeout_s=10.0)))
+    consumer.start()
+    queues.put(QueueItem("command", "reset"))
+    consumer.join(timeout=5.0)
+    assert got and got[0].payload == "reset"
+    waiting = threading.Thread(target=lambda: got.append(queues.get(timeout_s=30.0)))
+    waiting.start()
+    queues.close()
+    waiting.join(timeout=5.0)
+    assert not waiting.is_alive() and got[-1] is None
