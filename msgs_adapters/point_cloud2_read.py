@@ -9,6 +9,7 @@ Point order is row-major: index ``v * width + u`` for row ``v`` and column ``u``
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Sequence
 from typing import Any, NamedTuple
 
@@ -34,6 +35,7 @@ class CloudLayout(NamedTuple):
     row_step: int
     is_bigendian: bool
     specs: list[FieldSpec]
+    dtype: np.dtype  # all fields, cloud byte order, itemsize == point_step
 
 
 def cloud_layout(cloud: Any) -> CloudLayout:
@@ -61,8 +63,8 @@ def cloud_layout(cloud: Any) -> CloudLayout:
         raise PointCloudLayoutError(
             f"len(data)={length} != row_step * height = {row_step} * {height} = {row_step * height}")
     specs = field_specs(fields)
-    dtype_from_fields(specs, point_step)  # validates datatypes, bounds, overlaps
-    return CloudLayout(height, width, point_step, row_step, is_bigendian, specs)
+    dtype = dtype_from_fields(specs, point_step, is_bigendian=is_bigendian)  # validates the fields
+    return CloudLayout(height, width, point_step, row_step, is_bigendian, specs, dtype)
 
 
 def _data_length(data: Any) -> int:
@@ -86,7 +88,13 @@ def _select_dtype(full_dtype: np.dtype, layout: CloudLayout, field_names: Iterab
         return full_dtype
     if isinstance(field_names, str):
         field_names = [field_names]
-    expansion = expanded_names(layout.specs)
+    return _selected_dtype(full_dtype, tuple(layout.specs), tuple(field_names))
+
+
+@functools.lru_cache(maxsize=256)
+def _selected_dtype(full_dtype: np.dtype, specs: tuple[FieldSpec, ...], field_names: tuple[str, ...]) -> np.dtype:
+    """``full_dtype`` restricted to ``field_names`` (same offsets and itemsize); cached per layout."""
+    expansion = expanded_names(specs)
     selected: list[str] = []
     for name in field_names:
         if name in expansion:
@@ -97,7 +105,7 @@ def _select_dtype(full_dtype: np.dtype, layout: CloudLayout, field_names: Iterab
             raise PointCloudLayoutError(
                 f"field_names contains {name!r}, not a field of the cloud (fields: {list(expansion)})")
     chosen = set(selected)
-    kept_specs = tuple(spec for spec, sub_names in zip(layout.specs, expansion.values(), strict=True)
+    kept_specs = tuple(spec for spec, sub_names in zip(specs, expansion.values(), strict=True)
                        if chosen.issuperset(sub_names))
     return np.dtype({"names": selected,
                      "formats": [full_dtype.fields[n][0] for n in selected],
@@ -147,8 +155,7 @@ def read_points(cloud: Any, field_names: Iterable[str] | None = None, skip_nans:
             or skip_nans/uvs combined with reshape_organized_cloud.
     """
     layout = cloud_layout(cloud)
-    dtype = _select_dtype(dtype_from_fields(layout.specs, layout.point_step,
-                                            is_bigendian=layout.is_bigendian), layout, field_names)
+    dtype = _select_dtype(layout.dtype, layout, field_names)
     grid = _grid_view(cloud, layout, dtype)
     if reshape_organized_cloud:
         if skip_nans or uvs is not None:
@@ -235,31 +242,57 @@ def xyz_view(cloud: Any, layout: CloudLayout | None = None) -> np.ndarray:
                                                       for a in "xyz"]))
 
 
-def _xyz_rows_take(cloud: Any, layout: CloudLayout) -> np.ndarray | None:
-    """Fast (N, 3) copy when each point is a whole number of x's scalars: view the buffer as
-    (N, point_step / size) rows and ``take`` three columns (about 2x faster than copying the
-    strided (N, 3) view, whose inner loop is only 3 long). None when the layout does not allow it."""
+def _xyz_block_copy(cloud: Any, layout: CloudLayout) -> np.ndarray | None:
+    """Contiguous (H*W, 3) copy of x, y, z (cloud datatype and byte order) when they are three
+    adjacent fields of one datatype, else None.
+
+    Each point's 3 scalars are copied as one opaque ``void`` item through a strided
+    (height, width) view, i.e. one small memcpy per point: ~3.5x faster than copying the strided
+    (N, 3) numeric view (whose inner loop is only 3 long), and indifferent to alignment (the
+    packed 22-byte Velodyne layout) and to row padding.
+    """
     x, y, z = _xyz_specs(layout)
     size = DATATYPE_TO_DTYPE[x.datatype].itemsize
     n_points = layout.height * layout.width
     if not (x.datatype == y.datatype == z.datatype and y.offset == x.offset + size
-            and z.offset == y.offset + size and n_points
-            and layout.row_step == layout.width * layout.point_step
-            and layout.point_step % size == 0 and x.offset % size == 0):
+            and z.offset == y.offset + size and n_points):
         return None
+    block = np.ndarray(shape=(layout.height, layout.width), dtype=np.dtype((np.void, 3 * size)),
+                       buffer=_data_bytes(cloud.data), offset=x.offset,
+                       strides=(layout.row_step, layout.point_step))
     scalar = DATATYPE_TO_DTYPE[x.datatype].newbyteorder(">" if layout.is_bigendian else "<")
-    rows = np.ndarray(shape=(n_points, layout.point_step // size), dtype=scalar, buffer=_data_bytes(cloud.data))
-    first = x.offset // size
-    return rows.take(np.arange(first, first + 3), axis=1)
+    return np.array(block, order="C").view(scalar).reshape(n_points, 3)
+
+
+def _finite_rows(xyz: np.ndarray) -> np.ndarray | None:
+    """(N,) bool, True where a row of a contiguous floating (N, 3) array is all finite; None when
+    every row is (the common case, checked first).
+
+    ``xyz @ ones(3)`` is finite exactly when x, y and z are, except that a sum can overflow to
+    inf for finite coordinates near the float limit; the few rows flagged are re-checked one by
+    one, so the result is exact. (This is ~10x faster than ``np.isfinite(xyz).all(axis=1)``,
+    whose reduction runs over an axis of length 3.)
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        row_sums = xyz @ np.ones(3, dtype=xyz.dtype)
+    flagged = np.flatnonzero(~np.isfinite(row_sums))
+    if flagged.size == 0:
+        return None
+    finite = np.ones(xyz.shape[0], dtype=bool)
+    finite[flagged] = np.isfinite(xyz[flagged]).all(axis=1)
+    return finite
 
 
 def finite_xyz_mask(cloud: Any) -> np.ndarray:
     """(H*W,) bool: True where x, y and z are all finite (the points ``read_xyz`` keeps)."""
-    xyz = xyz_view(cloud)
+    layout = cloud_layout(cloud)
+    xyz = _xyz_block_copy(cloud, layout)
+    if xyz is None:
+        xyz = np.ascontiguousarray(xyz_view(cloud, layout))
     if xyz.dtype.kind != "f":
         return np.ones(xyz.shape[0], dtype=bool)
-    finite = np.isfinite(xyz)
-    return finite[:, 0] & finite[:, 1] & finite[:, 2]
+    finite = _finite_rows(xyz.astype(xyz.dtype.newbyteorder("="), copy=False))
+    return np.ones(xyz.shape[0], dtype=bool) if finite is None else finite
 
 
 def read_xyz(cloud: Any, skip_nans: bool = True, dtype: np.dtype | type = np.float32) -> np.ndarray:
@@ -274,15 +307,17 @@ def read_xyz(cloud: Any, skip_nans: bool = True, dtype: np.dtype | type = np.flo
         A new array (never a view of the message), rows in row-major point order.
     """
     layout = cloud_layout(cloud)
-    xyz = _xyz_rows_take(cloud, layout)
+    xyz = _xyz_block_copy(cloud, layout)
     if xyz is None:
         xyz = np.array(xyz_view(cloud, layout), dtype=dtype, order="C", copy=True)
     else:
         xyz = xyz.astype(dtype, copy=False)
-    if skip_nans and xyz.dtype.kind == "f" and not np.isfinite(xyz).all():
-        # Per-column AND: np.all(axis=1) over a length-3 axis is several times slower.
-        finite = np.isfinite(xyz)
-        xyz = xyz[finite[:, 0] & finite[:, 1] & finite[:, 2]]
+    if skip_nans and xyz.dtype.kind == "f" and xyz.shape[0]:
+        finite = _finite_rows(xyz)
+        if finite is not None:
+            # Select whole 3-value rows as single opaque items: far faster than 2-D boolean indexing.
+            rows = xyz.view(np.dtype((np.void, 3 * xyz.dtype.itemsize))).reshape(-1)
+            xyz = rows[finite].view(xyz.dtype).reshape(-1, 3)
     return xyz
 
 

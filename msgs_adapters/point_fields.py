@@ -9,6 +9,7 @@ field with ``count > 1`` becomes ``name_0 .. name_{count-1}``; an unnamed field 
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterable, Sequence
 from typing import Any, NamedTuple
 
@@ -111,14 +112,27 @@ def dtype_from_fields(fields: Iterable[Any], point_step: int | None = None, *,
 
     Returns:
         A structured dtype with ``itemsize == point_step`` and one entry per scalar (count > 1
-        fields are expanded to ``name_<k>``), at the fields' offsets.
+        fields are expanded to ``name_<k>``), at the fields' offsets. The PointFields are
+        recorded in ``dtype.metadata`` (see :func:`specs_from_dtype`).
+
+    Raises:
+        PointCloudLayoutError: see :func:`validate_fields`.
     """
-    specs = field_specs(fields)
+    specs = tuple(fields) if isinstance(fields, (list, tuple)) and all(
+        type(f) is FieldSpec for f in fields) else tuple(field_specs(fields))
     if point_step is None:
         for spec in specs:
             if spec.datatype not in DATATYPE_TO_DTYPE:
                 validate_fields(specs, 0)
         point_step = max((s.offset + DATATYPE_TO_DTYPE[s.datatype].itemsize * s.count for s in specs), default=0)
+    return _cached_dtype(specs, int(point_step), bool(is_bigendian))
+
+
+@functools.lru_cache(maxsize=256)
+def _cached_dtype(specs: tuple[FieldSpec, ...], point_step: int, is_bigendian: bool) -> np.dtype:
+    """Validated dtype for a layout; cached because a topic's layout repeats every message
+    (validation and dtype construction cost ~20 us, a 30k-point decode ~60 us). Errors are
+    not cached: lru_cache stores only returned values."""
     validate_fields(specs, point_step)
     order = ">" if is_bigendian else "<"
     names, formats, offsets = [], [], []
@@ -129,7 +143,7 @@ def dtype_from_fields(fields: Iterable[Any], point_step: int | None = None, *,
             formats.append(scalar)
             offsets.append(spec.offset + k * scalar.itemsize)
     return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step},
-                    metadata={FIELDS_METADATA_KEY: tuple(specs)})
+                    metadata={FIELDS_METADATA_KEY: specs})
 
 
 def _specs_from_metadata(dtype: np.dtype) -> list[FieldSpec] | None:

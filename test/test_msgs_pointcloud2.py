@@ -246,3 +246,16 @@ def test_unknown_field_name_is_reported():
         ma.read_points(cloud, ["x", "rgb"])
     with pytest.raises(ma.PointCloudLayoutError, match="not a PointCloud2"):
         ma.read_points(object())
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_skip_nans_is_exact_near_the_float32_limit(dtype):
+    """Finite coordinates whose sum overflows float32 are kept; inf/NaN anywhere are dropped."""
+    big = float(np.finfo(np.float32).max)
+    layout = Layout(fields=XYZ, point_step=12, width=5)
+    rows = [(big, big, big), (-big, big, 0.0), (math.inf, 0.0, 0.0), (0.0, 0.0, math.nan), (1.0, 2.0, 3.0)]
+    cloud = make_cloud("rosbags", layout, pack_points(layout, [{"x": [x], "y": [y], "z": [z]} for x, y, z in rows]))
+    np.testing.assert_array_equal(ma.read_xyz(cloud, dtype=dtype), np.array([rows[0], rows[1], rows[4]], dtype=dtype))
+    np.testing.assert_array_equal(ma.finite_xyz_mask(cloud), [True, True, False, False, True])
+    all_nan = make_cloud("rclpy", layout, pack_points(layout, [{"x": [math.nan], "y": [0.0], "z": [0.0]}] * 5))
+    assert ma.read_xyz(all_nan).shape == (0, 3)
