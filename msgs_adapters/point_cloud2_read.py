@@ -58,7 +58,7 @@ def cloud_layout(cloud: Any) -> CloudLayout:
     if row_step < width * point_step:
         raise PointCloudLayoutError(
             f"row_step={row_step} < width * point_step = {width} * {point_step} = {width * point_step}")
-    length = _data_length(cloud.data)
+    length = _data_bytes(cloud.data).size
     if length != row_step * height:
         raise PointCloudLayoutError(
             f"len(data)={length} != row_step * height = {row_step} * {height} = {row_step * height}")
@@ -67,20 +67,26 @@ def cloud_layout(cloud: Any) -> CloudLayout:
     return CloudLayout(height, width, point_step, row_step, is_bigendian, specs, dtype)
 
 
-def _data_length(data: Any) -> int:
-    try:
-        return memoryview(data).nbytes
-    except TypeError:
-        return len(data)
-
-
 def _data_bytes(data: Any) -> np.ndarray:
-    """The data field as a flat uint8 array, without copying when it exposes a buffer."""
+    """The data field as a flat uint8 array: zero-copy over a byte buffer (rclpy's
+    ``array.array('B')``, rosbags' uint8 ndarray, ``bytes``), else converted from a sequence of
+    ints (a hand-built message)."""
     try:
         view = memoryview(data)
-    except TypeError:  # a plain list of ints (hand-built message)
-        return np.asarray(data, dtype=np.uint8)
-    return np.frombuffer(view.cast("B") if view.format != "B" or view.ndim != 1 else view, dtype=np.uint8)
+    except TypeError:
+        view = None
+    if view is not None and view.itemsize == 1 and view.format in ("B", "b", "c") and view.c_contiguous:
+        return np.frombuffer(view if view.ndim == 1 and view.format == "B" else view.cast("B"), dtype=np.uint8)
+    try:
+        values = np.asarray(data)
+        if values.dtype.kind not in "iub" or (values.size and (values.min() < 0 or values.max() > 255)):
+            raise PointCloudLayoutError(
+                f"data has dtype {values.dtype} / values outside 0..255; expected bytes (uint8)")
+        return values.astype(np.uint8).reshape(-1)
+    except (TypeError, ValueError, OverflowError) as err:
+        if isinstance(err, PointCloudLayoutError):
+            raise
+        raise PointCloudLayoutError(f"data of type {type(data).__name__} is not a byte buffer ({err})") from err
 
 
 def _select_dtype(full_dtype: np.dtype, layout: CloudLayout, field_names: Iterable[str] | None) -> np.dtype:
@@ -97,6 +103,8 @@ def _selected_dtype(full_dtype: np.dtype, specs: tuple[FieldSpec, ...], field_na
     expansion = expanded_names(specs)
     selected: list[str] = []
     for name in field_names:
+        if name in selected or (name in expansion and expansion[name][0] in selected):
+            raise PointCloudLayoutError(f"field_names={list(field_names)} lists {name!r} twice")
         if name in expansion:
             selected.extend(expansion[name])
         elif name in full_dtype.names:
@@ -142,7 +150,8 @@ def read_points(cloud: Any, field_names: Iterable[str] | None = None, skip_nans:
         field_names: fields to keep (a ``count > 1`` field name selects all its ``name_<k>``);
             default all. The dtype keeps the message's offsets and ``itemsize == point_step``.
         skip_nans: drop points where a selected floating-point field is NaN or +-inf.
-        uvs: optional (u, v) = (column, row) pairs; only those points are returned, in that order.
+        uvs: only these points, in this order: (K, 2) (u, v) = (column, row) pairs, or (K,)
+            flat row-major indices (sensor_msgs_py's actual behaviour).
         reshape_organized_cloud: return shape ``(height, width)`` instead of ``(height * width,)``.
 
     Returns:
@@ -164,18 +173,37 @@ def read_points(cloud: Any, field_names: Iterable[str] | None = None, skip_nans:
                 "(the result would no longer be a (height, width) grid)")
         return grid
     if uvs is not None:
-        uv = np.asarray(uvs, dtype=np.int64).reshape(-1, 2)
-        bad = (uv[:, 0] < 0) | (uv[:, 0] >= layout.width) | (uv[:, 1] < 0) | (uv[:, 1] >= layout.height)
-        if bad.any():
-            raise PointCloudLayoutError(
-                f"uvs[{int(np.argmax(bad))}]={tuple(uv[np.argmax(bad)])} outside width={layout.width}, "
-                f"height={layout.height}")
-        points = grid[uv[:, 1], uv[:, 0]]
+        points = grid[_uv_rows_cols(uvs, layout)]
     else:
         points = grid.reshape(-1)  # a view when rows are unpadded, else a copy
     if skip_nans:
         points = points[_finite_mask(points)]
     return points
+
+
+def _uv_rows_cols(uvs: Any, layout: CloudLayout) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) index arrays for ``uvs``: (K, 2) (u, v) = (column, row) pairs, or a 1-D
+    sequence of flat row-major indices (what sensor_msgs_py actually does with ``uvs``)."""
+    try:
+        indices = np.asarray(uvs if isinstance(uvs, np.ndarray) else list(uvs), dtype=np.int64)
+    except (TypeError, ValueError) as err:
+        raise PointCloudLayoutError(f"uvs={uvs!r} is not integer (u, v) pairs or flat indices") from err
+    if indices.ndim == 1:
+        n_points = layout.height * layout.width
+        bad = (indices < 0) | (indices >= n_points)
+        if bad.any():
+            raise PointCloudLayoutError(
+                f"uvs[{int(np.argmax(bad))}]={int(indices[np.argmax(bad)])} outside 0..{n_points - 1} "
+                f"(height={layout.height}, width={layout.width})")
+        return np.divmod(indices, max(layout.width, 1))
+    if indices.ndim != 2 or indices.shape[1] != 2:
+        raise PointCloudLayoutError(f"uvs has shape {indices.shape}; expected (K, 2) (u, v) pairs or (K,) indices")
+    bad = (indices[:, 0] < 0) | (indices[:, 0] >= layout.width) | (indices[:, 1] < 0) | (indices[:, 1] >= layout.height)
+    if bad.any():
+        raise PointCloudLayoutError(
+            f"uvs[{int(np.argmax(bad))}]={tuple(indices[np.argmax(bad)].tolist())} outside width={layout.width}, "
+            f"height={layout.height}")
+    return indices[:, 1], indices[:, 0]
 
 
 def structured_to_plain(points: np.ndarray, dtype: np.dtype | type | None = None) -> np.ndarray:

@@ -19,7 +19,9 @@ Detection rules (``unit=None``):
 * the field is the first present of :data:`TIME_FIELD_NAMES` (exact, case-insensitive);
 * integer datatypes: nanoseconds relative to the stamp;
 * FLOAT64 whose values all lie within ``max_offset_s`` of the stamp read as seconds: absolute
-  seconds; within ``max_offset_s`` of the stamp read as nanoseconds: absolute nanoseconds;
+  seconds; within ``max_offset_s`` of the stamp read as nanoseconds: absolute nanoseconds
+  (only when the stamp is more than ``2 * max_offset_s`` from zero, else the two readings
+  overlap and the values are taken as relative);
 * otherwise (and always for FLOAT32, which cannot hold an absolute time to better than minutes):
   relative seconds when ``max |value| <= max_offset_s``, else relative nanoseconds.
 
@@ -74,7 +76,9 @@ def _detect_unit(values: np.ndarray, field: FieldSpec, stamp_ns: int, max_offset
     if finite.size == 0:
         return "relative_s"
     low, high = float(finite.min()), float(finite.max())
-    if field.datatype == FLOAT64 and stamp_ns != 0:
+    # Absolute and relative readings are told apart by the stamp; within 2 * max_offset_s of
+    # time zero (simulation time) the two windows overlap and relative wins.
+    if field.datatype == FLOAT64 and abs(stamp_ns) > 2 * max_offset_s * NS_PER_S:
         stamp_s = stamp_ns / NS_PER_S
         if low - stamp_s >= -max_offset_s and high - stamp_s <= max_offset_s:
             return "absolute_s"

@@ -54,6 +54,15 @@ def test_absolute_times_with_unset_stamp_raise_instead_of_guessing():
         ma.read_point_times(cloud)
 
 
+def test_float64_relative_times_near_time_zero_stay_relative():
+    """Simulation time: a stamp of 0.5 s must not turn relative offsets into 'absolute' ones."""
+    cloud = time_cloud("rclpy", "timestamp", F64, [0.0, 0.05, 0.1], stamp_ns=500_000_000)
+    assert ma.detect_time_encoding(cloud).unit == "relative_s"
+    np.testing.assert_allclose(ma.read_point_times(cloud), [0.0, 0.05, 0.1])
+    far = time_cloud("rclpy", "timestamp", F64, [3.0, 3.05], stamp_ns=3_000_000_000)
+    assert ma.detect_time_encoding(far).unit == "absolute_s"
+
+
 def test_unit_override_and_max_offset():
     cloud = time_cloud("rclpy", "t", U32, [0, 2_000_000_000])
     with pytest.raises(ma.PointCloudLayoutError, match="max_offset_s=1.0"):

@@ -188,8 +188,11 @@ def test_skip_nans_and_uvs():
     np.testing.assert_array_equal(ma.finite_xyz_mask(cloud), [True, False, False, False, True, True])
     picked = ma.read_points(cloud, uvs=[(2, 1), (0, 0)])
     np.testing.assert_array_equal(picked["i"], [6.0, 1.0])
-    with pytest.raises(ma.PointCloudLayoutError, match="uvs"):
+    np.testing.assert_array_equal(ma.read_points(cloud, uvs=[5, 0])["i"], [6.0, 1.0])  # flat indices
+    with pytest.raises(ma.PointCloudLayoutError, match=r"uvs\[0\]=\(3, 0\) outside width=3"):
         ma.read_points(cloud, uvs=[(3, 0)])
+    with pytest.raises(ma.PointCloudLayoutError, match=r"uvs\[1\]=6 outside 0..5"):
+        ma.read_points(cloud, uvs=[0, 6])
     with pytest.raises(ma.PointCloudLayoutError, match="reshape_organized_cloud"):
         ma.read_points(cloud, skip_nans=True, reshape_organized_cloud=True)
 
@@ -244,8 +247,14 @@ def test_unknown_field_name_is_reported():
     cloud = make_cloud("rclpy", layout, b"\x00" * 12)
     with pytest.raises(ma.PointCloudLayoutError, match=r"'rgb', not a field of the cloud"):
         ma.read_points(cloud, ["x", "rgb"])
+    with pytest.raises(ma.PointCloudLayoutError, match="lists 'x' twice"):
+        ma.read_points(cloud, ["x", "x"])
     with pytest.raises(ma.PointCloudLayoutError, match="not a PointCloud2"):
         ma.read_points(object())
+    loose = make_cloud("rosbags", layout, b"\x00" * 12)  # rosbags dataclasses take any value
+    loose.data = [0] * 11 + [256]
+    with pytest.raises(ma.PointCloudLayoutError, match="outside 0..255"):
+        ma.read_points(loose)
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
