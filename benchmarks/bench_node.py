@@ -22,6 +22,7 @@ import platform
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -102,8 +103,7 @@ def main() -> int:
     clouds, poses = _frames(n_unique)
 
     exe = Path(get_package_prefix("dsmnet_ros")) / "lib" / "dsmnet_ros" / "refiner"
-    log_path = Path(args.out).with_suffix(".log")
-    log_path.parent.mkdir(parents=True, exist_ok=True)
+    log_path = Path(tempfile.gettempdir()) / "bench_node_refiner.log"  # the node's log, not a result
     proc = subprocess.Popen([str(exe), "--ros-args", "-p", f"backend.name:={args.backend}",
                              "-p", f"window.size:={args.window_size}", "-p", "map.publish_period_s:=2.0",
                              "-p", "output.diagnostics_period_s:=1.0"],
@@ -182,6 +182,7 @@ def main() -> int:
         "rss_after_warmup_mb": round(rss_after[0], 1) if rss_after else None,
         "rss_end_mb": round(rss_after[-1], 1) if rss_after else None,
         "rss_growth_mb": round(rss_after[-1] - rss_after[0], 1) if rss_after else None,
+        "rss_trace_mb": [[round(t, 1), round(m, 1)] for t, m in rss[::10]],
         "backend": args.backend, "window_size": args.window_size, "points_per_cloud": POINTS_PER_CLOUD,
         "refiner_exit_status": rc, "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(),

@@ -44,7 +44,8 @@ class FramesConfig:
     sensor_frame: str = _leaf("", "child frame of the output odometry; empty: the input's child_frame_id")
     cloud_frame: str = _leaf(
         "auto", "frame of input clouds: 'sensor', 'odom', or 'auto' (odom when the cloud's "
-        "frame_id equals odom_frame, else sensor)", choices=("auto", "sensor", "odom"))
+        "frame_id equals odom_frame or the odometry's frame_id, else sensor)",
+        choices=("auto", "sensor", "odom"))
 
 
 @dataclass

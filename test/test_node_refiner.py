@@ -9,6 +9,7 @@ from ros_helpers import interrupt, start_refiner
 
 import msgs_adapters as ma
 from dsmnet_ros.config import RefinerConfig
+from dsmnet_ros.geometry.se3 import transform_points
 from dsmnet_ros.io.ply import read_ply
 from dsmnet_ros.io.trajectory import read_tum
 from dsmnet_ros.pipeline.core import RefinerCore
@@ -128,8 +129,10 @@ def test_sigint_with_save_on_shutdown_writes_the_files_and_exits_0(tmp_path):
     try:
         assert driver.wait_connected()
         for i in range(len(capture.stamps_ns)):
+            # clouds already in the odom frame (as FAST-LIO publishes them): cloud_frame 'auto'
+            points_odom = transform_points(capture.T_odom_sensor[i], capture.clouds_sensor[i].astype(np.float64))
             driver.pub_odom.publish(odometry(capture.T_odom_sensor[i], capture.stamps_ns[i]))
-            driver.pub_points.publish(cloud_xyz(capture.clouds_sensor[i], capture.stamps_ns[i]))
+            driver.pub_points.publish(cloud_xyz(points_odom, capture.stamps_ns[i], frame_id="odom"))
             driver.pace(0.02)
         assert driver.wait(lambda: driver.diagnostics().get("frames_processed") == "12", 20.0)
     finally:
@@ -149,7 +152,8 @@ def test_sigint_with_save_on_shutdown_writes_the_files_and_exits_0(tmp_path):
     assert np.array_equal(stamps, expected_stamps)
     np.testing.assert_allclose(poses, expected_poses, atol=1e-6)
     ply = read_ply(out_dir / "map.ply")
-    assert len(ply["points"]) == len(offline.map_points()) > 0
+    n_offline = len(offline.map_points())  # from sensor-frame clouds: float32 round trips differ
+    assert n_offline > 0 and abs(len(ply["points"]) - n_offline) <= 0.01 * n_offline
     assert not list(out_dir.glob(".*partial")), "no temporary files left behind"
 
 

@@ -182,15 +182,21 @@ class RefinerNode(Node):
         try:
             stamp_ns = messages.stamp_ns_from_header(msg.header)
             points = messages.read_xyz(msg, skip_nans=False)
-            times = messages.read_point_times(msg) if self.config.input.deskew else None
         except (ValueError, TypeError, AttributeError) as err:
             self._count_drop("malformed")
             self._warn("malformed", f"dropped a malformed PointCloud2 on 'points': {err}")
             return
+        times = None
+        if self.config.input.deskew:
+            try:
+                times = messages.read_point_times(msg)
+            except (ValueError, TypeError) as err:  # a bad time field only costs the deskew
+                self._warn("deskew", f"cloud at {stamp_ns} ns: unusable per-point times ({err}); not deskewed")
         frame = self.config.frames.cloud_frame
         if frame == "auto":
-            odom_frame = self.config.frames.odom_frame or self._odom_frame_seen
-            frame = "odom" if msg.header.frame_id and msg.header.frame_id == odom_frame else "sensor"
+            # FAST-LIO-style stacks publish registered clouds in their odometry frame
+            odom_frames = {self.config.frames.odom_frame, self._odom_frame_seen} - {""}
+            frame = "odom" if msg.header.frame_id in odom_frames else "sensor"
         dropped = self._queues.put(QueueItem("cloud", (stamp_ns, points, times, frame)))
         if dropped is not None:
             self._count_drop("queue_full")
