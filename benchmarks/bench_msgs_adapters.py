@@ -18,7 +18,8 @@ Usage::
     . launch_scripts/env.sh
     python benchmarks/bench_msgs_adapters.py [--repeats 50] [--reference-repeats 5] [--out docs/bench_msgs_adapters.md]
 
-It prints a table and writes it (with the command, machine and versions) to ``--out``.
+It prints a table, writes it (with the command, machine and versions) to ``--out`` and rewrites
+the figures section of ``--summary`` (docs/MSGS_ADAPTERS.md, between the markers below).
 """
 from __future__ import annotations
 
@@ -49,6 +50,8 @@ STAMP_NS = 1_700_000_000_000_000_000
 #: Issue #3 targets: decode at least this many times faster than struct, and at most this long for 130k.
 TARGET_RATIO = 100.0
 TARGET_DECODE_MS_130K = 2.0
+SUMMARY_BEGIN = "<!-- bench_msgs_adapters:begin (written by benchmarks/bench_msgs_adapters.py) -->"
+SUMMARY_END = "<!-- bench_msgs_adapters:end -->"
 
 
 @dataclass
@@ -193,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=50, help="runs per msgs_adapters measurement")
     parser.add_argument("--reference-repeats", type=int, default=5, help="runs per struct reference measurement")
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "bench_msgs_adapters.md")
+    parser.add_argument("--summary", type=Path, default=REPO / "docs" / "MSGS_ADAPTERS.md",
+                        help="doc whose figures section (between markers) is rewritten, if it exists")
     args = parser.parse_args(argv)
     rows = run(args.repeats, args.reference_repeats)
     import numpy
@@ -220,7 +225,34 @@ def main(argv: list[str] | None = None) -> int:
     print(body)
     atomic_write_text(args.out, body)
     print(f"wrote {args.out}")
+    if args.summary is not None and args.summary.exists():
+        update_summary(args.summary, rows, command, args)
+        print(f"updated the figures section of {args.summary}")
     return 0
+
+
+def update_summary(doc: Path, rows: list[Row], command: str, args: argparse.Namespace) -> None:
+    """Rewrite the block between SUMMARY_BEGIN and SUMMARY_END in ``doc`` (docs/MSGS_ADAPTERS.md)."""
+    text = doc.read_text(encoding="utf-8")
+    if SUMMARY_BEGIN not in text or SUMMARY_END not in text:
+        raise SystemExit(f"{doc} lacks the {SUMMARY_BEGIN} ... {SUMMARY_END} markers")
+    picked = [r for r in rows if r.flavour in ("rclpy", "-") and r.layout.startswith("XYZIRT")
+              and not r.operation.startswith("encode create_cloud_xyz32")]
+    link = os.path.relpath(args.out, doc.parent)
+    block = "\n".join([
+        SUMMARY_BEGIN,
+        f"Command: `. launch_scripts/env.sh && {command}` "
+        f"({datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M')} UTC, {os.cpu_count()}-CPU shared machine; "
+        f"full table for both layouts and both message flavours: [{link}]({link})).",
+        "",
+        *verdict(rows),
+        "",
+        table(picked),
+        SUMMARY_END,
+    ])
+    start = text.index(SUMMARY_BEGIN)
+    end = text.index(SUMMARY_END) + len(SUMMARY_END)
+    atomic_write_text(doc, text[:start] + block + text[end:])
 
 
 if __name__ == "__main__":
