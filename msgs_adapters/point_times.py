@@ -31,6 +31,7 @@ points carry absolute times, say, is reported rather than turned into garbage. N
 """
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -69,13 +70,25 @@ def _raw_times(cloud: Any, field: FieldSpec) -> np.ndarray:
     return grid[field.name].reshape(-1).astype(np.float64)
 
 
-def _detect_unit(values: np.ndarray, field: FieldSpec, stamp_ns: int, max_offset_s: float) -> str:
+def _finite_range(values: np.ndarray) -> tuple[float, float] | None:
+    """(min, max) of the finite values, or None when there are none. One min and one max pass
+    over the array in the usual all-finite case."""
+    if values.size == 0:
+        return None
+    low, high = float(values.min()), float(values.max())
+    if math.isfinite(low) and math.isfinite(high):
+        return low, high
+    finite = values[np.isfinite(values)]
+    return (float(finite.min()), float(finite.max())) if finite.size else None
+
+
+def _detect_unit(value_range: tuple[float, float] | None, field: FieldSpec, stamp_ns: int,
+                 max_offset_s: float) -> str:
     if field.datatype not in (FLOAT32, FLOAT64):  # integer offsets
         return "relative_ns"
-    finite = values[np.isfinite(values)]
-    if finite.size == 0:
+    if value_range is None:
         return "relative_s"
-    low, high = float(finite.min()), float(finite.max())
+    low, high = value_range
     # Absolute and relative readings are told apart by the stamp; within 2 * max_offset_s of
     # time zero (simulation time) the two windows overlap and relative wins.
     if field.datatype == FLOAT64 and abs(stamp_ns) > 2 * max_offset_s * NS_PER_S:
@@ -88,14 +101,29 @@ def _detect_unit(values: np.ndarray, field: FieldSpec, stamp_ns: int, max_offset
     return "relative_s" if max(abs(low), abs(high)) <= max_offset_s else "relative_ns"
 
 
+def _to_seconds(values: np.ndarray | float, unit: str, stamp_ns: int) -> np.ndarray | float:
+    """Raw time values in ``unit`` -> float64 seconds relative to ``stamp_ns`` (an increasing
+    affine map, so it maps the range of the values onto the range of the result)."""
+    if unit == "relative_s":
+        return values
+    if unit == "relative_ns":
+        return values * 1e-9
+    if unit == "relative_us":
+        return values * 1e-6
+    if unit == "absolute_s":
+        sec, nanosec = divmod(stamp_ns, NS_PER_S)
+        return (values - sec) - nanosec * 1e-9
+    return (values - float(stamp_ns)) * 1e-9  # absolute_ns
+
+
 def detect_time_encoding(cloud: Any, *, max_offset_s: float = 1.0) -> TimeEncoding | None:
     """Find the per-point time field and its unit (rules in the module docstring), or None."""
     field = find_time_field(cloud)
     if field is None:
         return None
     _check_time_field(field)
-    values = _raw_times(cloud, field)
-    return TimeEncoding(field, _detect_unit(values, field, stamp_ns_from_header(cloud.header), max_offset_s))
+    value_range = _finite_range(_raw_times(cloud, field))
+    return TimeEncoding(field, _detect_unit(value_range, field, stamp_ns_from_header(cloud.header), max_offset_s))
 
 
 def _check_time_field(field: FieldSpec) -> None:
@@ -130,25 +158,17 @@ def read_point_times(cloud: Any, *, skip_nans: bool = False, unit: str | None = 
         raise PointCloudLayoutError(f"unit={unit!r} is not one of {TIME_UNITS}")
     stamp_ns = stamp_ns_from_header(cloud.header)
     values = _raw_times(cloud, field)
-    unit = unit or _detect_unit(values, field, stamp_ns, max_offset_s)
-    if unit == "relative_s":
-        seconds = values
-    elif unit == "relative_ns":
-        seconds = values * 1e-9
-    elif unit == "relative_us":
-        seconds = values * 1e-6
-    elif unit == "absolute_s":
-        sec, nanosec = divmod(stamp_ns, NS_PER_S)
-        seconds = (values - sec) - nanosec * 1e-9
-    else:  # absolute_ns
-        seconds = (values - float(stamp_ns)) * 1e-9
-    finite = seconds[np.isfinite(seconds)]
-    if finite.size and float(np.abs(finite).max()) > max_offset_s:
-        raise PointCloudLayoutError(
-            f"time field {field.name!r} ({DATATYPE_NAMES[field.datatype]}, read as {unit}) spans "
-            f"[{float(values[np.isfinite(values)].min())!r}, {float(values[np.isfinite(values)].max())!r}], "
-            f"more than max_offset_s={max_offset_s} from header stamp {stamp_ns} ns; pass unit= or "
-            "max_offset_s= if that is intended")
+    value_range = _finite_range(values)
+    unit = unit or _detect_unit(value_range, field, stamp_ns, max_offset_s)
+    seconds = _to_seconds(values, unit, stamp_ns)
+    if value_range is not None:
+        low_s, high_s = (_to_seconds(v, unit, stamp_ns) for v in value_range)
+        if max(abs(low_s), abs(high_s)) > max_offset_s:
+            raise PointCloudLayoutError(
+                f"time field {field.name!r} ({DATATYPE_NAMES[field.datatype]}, read as {unit}) spans "
+                f"[{value_range[0]!r}, {value_range[1]!r}], i.e. [{low_s:.6g}, {high_s:.6g}] s, more than "
+                f"max_offset_s={max_offset_s} from header stamp {stamp_ns} ns; pass unit= or "
+                "max_offset_s= if that is intended")
     if skip_nans:
         seconds = seconds[finite_xyz_mask(cloud)]
     return seconds
