@@ -115,3 +115,35 @@ def test_bad_config_is_rejected(change):
     config = bench.BenchmarkConfig(**change)
     with pytest.raises(DsmnetError):
         config.validate()
+
+
+def test_cli_quick_preset_end_to_end_on_the_simulator(tmp_path):
+    """``dsmnet benchmark --preset quick`` on real simulated captures and odometry."""
+    import subprocess
+    import sys
+
+    results = tmp_path / "RESULTS.md"
+    proc = subprocess.run(
+        [sys.executable, "-m", "dsmnet_ros.tools.cli", "benchmark", "--preset", "quick", "--methods", "none", "balm",
+         "--results", str(results), "--quiet"],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    text = results.read_text()
+    assert "<!-- benchmark:begin -->" in text and "| vlp16 | gicp | none |" in text
+    assert "## Vehicle-scale" in text and "| hdl64 | gicp | balm |" in text
+    assert (tmp_path / "benchmark_fscore.png").read_bytes()[:4] == b"\x89PNG"
+    raw = json.loads((tmp_path / "benchmark_results.json").read_text())
+    rows = {r["method"]: r for r in raw["object_rows"]}
+    assert rows["none"]["status"] == "ok" and 0.0 < rows["none"]["fscore"] <= 1.0
+    assert rows["none"]["n_windows"] >= 3
+    vehicle = {r["method"]: r for r in raw["vehicle_rows"]}
+    assert vehicle["none"]["status"] == "ok" and np.isfinite(vehicle["none"]["ate_m"])
+
+
+def test_cli_rejects_a_training_seed(tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "dsmnet_ros.tools.cli", "benchmark", "--seeds", "5",
+                           "--results", str(tmp_path / "R.md")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "seed=5 is not a held-out seed" in proc.stderr

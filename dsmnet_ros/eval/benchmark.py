@@ -48,11 +48,13 @@ CLASSICAL: tuple[str, ...] = ("none", "mls", "balm")
 #: backend options per scale; object scale: ~1 m objects at 2 m, vehicle scale: streets
 OBJECT_OPTIONS: dict[str, dict[str, Any]] = {
     "passthrough": {"voxel_size_m": 0.0},
+    # 4 cm and 8 cm radii gave the same mean F on the training seeds; 4 cm is cheaper
     "mls": {"search_radius": 0.04, "polynomial_order": 2, "max_neighbors": 40},
     # object scale: few points per voxel and 1-3 cm range noise, so large voxels, many points
-    # per plane and a tight prior (tuned on a training-seed chair; see docs/RESULTS.md)
-    "balm": {"voxel_size": 0.25, "max_depth": 1, "min_points_per_voxel": 30, "planarity_ratio": 0.1,
-             "plane_sigma_m": 0.03, "prior_sigma_m": 0.02, "prior_sigma_deg": 1.0, "max_points_per_frame": 3000},
+    # per plane, a weak plane term and a tight odometry prior. Chosen on TRAINING seeds (chair#1,
+    # quadruped#2, table#3; VLP-16; GICP and KISS priors) among 11 variants, never on EVAL_SEEDS.
+    "balm": {"voxel_size": 0.35, "max_depth": 1, "min_points_per_voxel": 30, "planarity_ratio": 0.1,
+             "plane_sigma_m": 0.05, "prior_sigma_m": 0.02, "prior_sigma_deg": 1.0, "max_points_per_frame": 3000},
     "dsmnet": {},
 }
 VEHICLE_OPTIONS: dict[str, dict[str, Any]] = {
@@ -147,7 +149,7 @@ class Row:
 class BenchmarkConfig:
     """What the benchmark runs. ``preset('default')`` is the documented <= 30 min set."""
 
-    objects: list[str] = field(default_factory=lambda: ["quadruped", "chair", "lamp"])
+    objects: list[str] = field(default_factory=lambda: ["quadruped", "chair", "lamp", "bicycle", "statue"])
     seeds: list[int] = field(default_factory=lambda: [10_000])
     sensors: list[str] = field(default_factory=lambda: list(SENSORS))
     odometries: list[str] = field(default_factory=lambda: list(ODOMETRIES))
@@ -190,7 +192,7 @@ def preset(name: str) -> BenchmarkConfig:
         return BenchmarkConfig()
     if name == "quick":
         return BenchmarkConfig(objects=["chair"], sensors=["vlp16"], odometries=["gicp"], n_groups=3,
-                               vehicle=True, vehicle_frames=20)
+                               vehicle=True, vehicle_frames=12, vehicle_odometries=["gicp"])
     raise ConfigError(f"preset={name!r} is unknown (choose from default, quick)")
 
 
