@@ -28,9 +28,9 @@ class PCRConfig:
     temperature_init: float = 0.05
     ransac_hypotheses: int = 256
     ransac_threshold: float = 0.08
-    refine_iterations: int = 15
+    refine_iterations: int = 30
     refine_max_distance: float = 0.6
-    refine_min_distance: float = 0.06
+    refine_min_distance: float = 0.1
     d_map_samples: int = 4
 
 

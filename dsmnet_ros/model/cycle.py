@@ -156,11 +156,13 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
               ) -> CycleOutput:
     """Run T PCR+PCS iterations over K frames (each (N_k, 3), world frame, prior poses applied).
 
-    The first max(n_fixed, 1) frames are anchors and keep an identity correction.
+    The first max(n_fixed, 1) frames are anchors and keep an identity correction. PCR features,
+    RANSAC and the maps use each frame's ``pcr.n_points`` subset; the weighted-SVD refinement and
+    PCS use the full frames (weights carried over by nearest neighbour).
     """
     settings = settings or CycleSettings()
     model.eval()
-    pcr_cfg = model.config.pcr
+    pcr = model.pcr
     K = len(frames_world)
     device = frames_world[0].device
     n_anchor = min(max(n_fixed, 1), K)
@@ -168,28 +170,34 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
     frames = [fixed_size_torch(f, n_pcr, generator) for f in frames_world]
     corrections = torch.eye(4, dtype=torch.float64, device=device).repeat(K, 1, 1)
     ones = [torch.ones(f.shape[0], dtype=f.dtype, device=device) for f in frames]
-    s_w = list(ones)
-    rd_w = list(ones)
+    s_w = list(ones)  # S-derived PCR weights on the subsets
+    rd_w = list(ones)  # R*D-derived PCS weights on the subsets
     r_map, d_map, s_map = list(ones), [torch.zeros_like(o) for o in ones], [torch.zeros_like(o) for o in ones]
-    target = torch.cat(frames[:n_anchor])
+    target_full = torch.cat(frames_world[:n_anchor])
     timings = {"pcr": 0.0, "maps": 0.0, "pcs": 0.0}
     out_points = out_conf = None
     for iteration in range(max(settings.iterations, 1)):
         t0 = time.perf_counter()
         movable = list(range(n_anchor, K))
         if movable:
-            norm = Normaliser.of(target)
-            target_n = norm.apply(fixed_size_torch(target, n_pcr, generator))[None]
+            norm = Normaliser.of(target_full)
+            target_n = norm.apply(fixed_size_torch(target_full, n_pcr, generator))[None]
             sources = torch.stack([norm.apply(_apply(corrections[k], frames[k])) for k in movable])
             weights = torch.stack([s_w[k] for k in movable])
-            reg, enc_s = model.pcr.register(sources, target_n, source_weights=weights, generator=generator)
+            reg, enc_s = pcr.register(sources, target_n, source_weights=weights, refine=False,
+                                      generator=generator)
+            confidence = pcr.match_confidence(reg.significance, weights)
+            target_full_n = norm.apply(target_full).double()
             for i, k in enumerate(movable):
-                corrections[k] = norm.transform_to_world(reg.T_target_source[i]) @ corrections[k]
+                full_n = norm.apply(_apply(corrections[k], frames_world[k])).double()
+                full_w = _propagate(confidence[i], frames[k], frames_world[k]).double()
+                T_n, _ = pcr.refine_pose(full_n, target_full_n, reg.T_target_source[i], full_w)
+                corrections[k] = norm.transform_to_world(T_n) @ corrections[k]
             t1 = time.perf_counter()
             timings["pcr"] += t1 - t0
             mid = len(enc_s.local_mu) // 2
             d_raw = distribution_d(enc_s.local_mu[mid], enc_s.local_logvar[mid], enc_s.global_mu,
-                                   enc_s.global_logvar, pcr_cfg.d_map_samples, generator=generator)
+                                   enc_s.global_logvar, model.config.pcr.d_map_samples, generator=generator)
             r_w = r_weights(reg.significance)
             d_w = d_weights(d_raw)
             for i, k in enumerate(movable):
@@ -197,8 +205,7 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
                 rd_w[k] = (r_w[i] * d_w[i]) if iteration > 0 else ones[k]
             timings["maps"] += time.perf_counter() - t1
         t2 = time.perf_counter()
-        full_registered = [_apply(corrections[k], frames_world[k]) for k in range(K)]
-        union = torch.cat(full_registered)
+        union = torch.cat([_apply(corrections[k], frames_world[k]) for k in range(K)])
         union_w = torch.cat([_propagate(rd_w[k], frames[k], frames_world[k]) for k in range(K)])
         out_points, out_conf = sample_surface(model, union, union_w, n_output=settings.n_output,
                                               settings=settings)
@@ -207,7 +214,7 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
         for k in range(K):
             s_map[k] = significance_s(_apply(corrections[k], frames[k])[None], out_points[None])[0]
             s_w[k] = s_weights(s_map[k][None])[0]
-        target = out_points
+        target_full = out_points
         timings["maps"] += time.perf_counter() - t3
     frame_index = torch.cat([torch.full((f.shape[0],), k, dtype=torch.long, device=device)
                              for k, f in enumerate(frames_world)])

@@ -153,18 +153,21 @@ class PCRNet(nn.Module):
     @torch.no_grad()
     def register(self, source: torch.Tensor, target: torch.Tensor, *,
                  source_weights: torch.Tensor | None = None,
-                 target_encoding: Encoding | None = None,
+                 target_encoding: Encoding | None = None, refine: bool = True,
                  generator: torch.Generator | None = None) -> tuple[Registration, Encoding]:
-        """RANSAC on feature matches, identity kept as a competing hypothesis, then weighted-SVD
-        refinement on nearest neighbours weighted by R (and S through ``source_weights``).
+        """RANSAC on feature matches, identity kept as a competing hypothesis, then (optionally)
+        weighted-SVD refinement on nearest neighbours weighted by R (and S via ``source_weights``).
 
         Args:
             source: (B, N, 3) normalised source clouds (already placed by their prior poses).
-            target: (B, M, 3) normalised target (the same for all b is fine).
+            target: (B or 1, M, 3) normalised target.
             source_weights: (B, N) in [0, 1] (the S-derived map), None = ones.
             target_encoding: reuse a cached target encoding (batch 1 or B).
+            refine: run :meth:`refine_pose` on these same clouds (the cycle refines on the full
+                frames instead and passes False).
         Returns:
-            (Registration, source Encoding).
+            (Registration, source Encoding). ``Registration.confidence``-style weights for a
+            later refinement are ``source_weights * R / max R`` (see :meth:`match_confidence`).
         """
         cfg = self.config
         B = source.shape[0]
@@ -177,37 +180,47 @@ class PCRNet(nn.Module):
             target = target.expand(B, -1, -1)
         sim = self.similarity(enc_s, enc_t)
         r_source, r_target = self.significance(sim)
-        w_src = torch.ones_like(r_source) if source_weights is None else source_weights
-        confidence = w_src * r_source / r_source.amax(1, keepdim=True).clamp_min(1e-12)
+        confidence = self.match_confidence(r_source, source_weights)
         best = sim.argmax(-1)
         matched = gather_points(target, best)
         src64, tgt64 = source.double(), target.double()
         Ts, fractions = [], []
+        eye = torch.eye(4, dtype=torch.float64, device=source.device)
         for b in range(B):
             ransac = ransac_rigid(src64[b], matched[b].double(), weights=confidence[b].double(),
                                   n_hypotheses=cfg.ransac_hypotheses, inlier_threshold=cfg.ransac_threshold,
                                   generator=generator)
-            eye = torch.eye(4, dtype=torch.float64, device=source.device)
             candidates = [eye, ransac.T_target_source]
-            scores = [self._alignment_score(src64[b], tgt64[b], T, confidence[b].double()) for T in candidates]
+            scores = [self.alignment_score(src64[b], tgt64[b], T, confidence[b].double()) for T in candidates]
             T = candidates[int(torch.tensor(scores).argmax())]
-            T, fraction = self._refine(src64[b], tgt64[b], T, confidence[b].double())
+            fraction = 0.0
+            if refine:
+                T, fraction = self.refine_pose(src64[b], tgt64[b], T, confidence[b].double())
             Ts.append(T)
             fractions.append(fraction)
         reg = Registration(torch.stack(Ts), sim, r_source, r_target,
                            torch.tensor(fractions, dtype=source.dtype, device=source.device))
         return reg, enc_s
 
-    def _alignment_score(self, source: torch.Tensor, target: torch.Tensor, T: torch.Tensor,
+    @staticmethod
+    def match_confidence(r_source: torch.Tensor, source_weights: torch.Tensor | None) -> torch.Tensor:
+        """(B, N) correspondence weights: R / max R, times the S-derived weights when given."""
+        r = r_source / r_source.amax(1, keepdim=True).clamp_min(1e-12)
+        return r if source_weights is None else r * source_weights
+
+    def alignment_score(self, source: torch.Tensor, target: torch.Tensor, T: torch.Tensor,
                          weights: torch.Tensor) -> float:
         moved = source @ T[:3, :3].T + T[:3, 3]
         d2 = knn_points(moved[None], target[None], 1).dists_sq[0, :, 0]
         sigma2 = self.config.ransac_threshold ** 2
         return float((weights * torch.exp(-d2 / (2 * sigma2))).sum() / weights.sum().clamp_min(1e-12))
 
-    def _refine(self, source: torch.Tensor, target: torch.Tensor, T: torch.Tensor,
-                weights: torch.Tensor) -> tuple[torch.Tensor, float]:
-        """Weighted SVD on nearest neighbours, Tukey-weighted, with a shrinking distance gate."""
+    def refine_pose(self, source: torch.Tensor, target: torch.Tensor, T: torch.Tensor,
+                    weights: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """Weighted SVD on nearest neighbours, Tukey-weighted, with a shrinking distance gate.
+
+        source (N, 3), target (M, 3) normalised float64; T (4, 4) initial T_target_source;
+        weights (N,) learned per-point weights. Returns (T, weighted inlier fraction)."""
         cfg = self.config
         n = max(cfg.refine_iterations, 1)
         fraction = 0.0

@@ -49,6 +49,9 @@ class TrainSettings:
     seed: int = 0
     num_threads: int = 2
     checkpoint_every: int = 100
+    #: stop (checkpoint and write weights) once this step is reached, keeping the schedule of
+    #: ``steps``: a run can be split across sessions and resumed bit-identically
+    stop_at_step: int | None = None
 
     def validate(self) -> TrainSettings:
         if self.steps < 1:
@@ -200,6 +203,8 @@ def train(*, registration_dir: str | Path, sampling_dir: str | Path, out_path: s
         while step < settings.steps:
             elapsed = elapsed_before + time.perf_counter() - t_start
             if settings.max_minutes is not None and elapsed > settings.max_minutes * 60:
+                break
+            if settings.stop_at_step is not None and step >= settings.stop_at_step:
                 break
             lr = _lr_at(step, settings)
             for group in optimizer.param_groups:

@@ -1,0 +1,163 @@
+"""Held-out evaluation of DSMNet against classical baselines (used by ``dsmnet evaluate``).
+
+* PCR: each held-out pair (target = frame 0, source = frame 1, both with identity priors) is
+  refined by the inference API; the corrected pose of frame 1 is the estimate of
+  T_target_source. Baselines: identity, point-to-point ICP and GICP (small_gicp).
+* PCS: each held-out sampling set (a stacked noisy union) is reduced to the size of the clean
+  target by DSMNet's PCS, FPS, a voxel grid (voxel size bisected to give about that many
+  points) and uniform random sampling; F-score@1% and Chamfer against the clean target.
+
+Clouds from the simulator carry repeated points (resampling); every method gets the distinct
+points only.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from dsmnet_ros.eval.metrics import surface_metrics
+from dsmnet_ros.geometry.fps import farthest_point_sample
+from dsmnet_ros.geometry.se3 import pose_error
+from dsmnet_ros.model.cycle import CycleSettings, sample_surface
+from dsmnet_ros.model.data import RegistrationData, SamplingData
+from dsmnet_ros.model.inference import DSMNetInference
+
+
+def _unique(points: np.ndarray) -> np.ndarray:
+    return np.unique(np.asarray(points, dtype=np.float64), axis=0)
+
+
+def small_gicp_align(source: np.ndarray, target: np.ndarray, registration_type: str, *,
+                     downsampling_m: float = 0.01, max_correspondence_m: float = 0.3,
+                     max_iterations: int = 50) -> np.ndarray:
+    """T_target_source by small_gicp ('ICP' point-to-point or 'GICP'), identity initial guess."""
+    import small_gicp
+
+    result = small_gicp.align(target, source, np.eye(4), registration_type=registration_type,
+                              downsampling_resolution=downsampling_m,
+                              max_correspondence_distance=max_correspondence_m, num_threads=1,
+                              max_iterations=max_iterations)
+    return np.asarray(result.T_target_source)
+
+
+def evaluate_registration(model: DSMNetInference, data: RegistrationData, *, limit: int | None = None,
+                          progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Per-method E_R (deg) / E_t (m) lists and summaries over the pairs."""
+    n = len(data) if limit is None else min(limit, len(data))
+    methods: dict[str, list[tuple[float, float]]] = {"identity": [], "icp": [], "gicp": [], "dsmnet": []}
+    times: dict[str, list[float]] = {k: [] for k in methods}
+    eye2 = np.repeat(np.eye(4)[None], 2, axis=0)
+    for i in range(n):
+        src, tgt, T_gt = _unique(data.source[i]), _unique(data.target[i]), data.T_target_source[i]
+        t0 = time.perf_counter()
+        estimates = {"identity": np.eye(4)}
+        times["identity"].append(0.0)
+        for name, kind in (("icp", "ICP"), ("gicp", "GICP")):
+            t0 = time.perf_counter()
+            estimates[name] = small_gicp_align(src, tgt, kind)
+            times[name].append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        out = model.refine([tgt.astype(np.float32), src.astype(np.float32)], eye2, n_fixed=1)
+        times["dsmnet"].append(time.perf_counter() - t0)
+        estimates["dsmnet"] = out.T_world_sensor[1]
+        for name, T in estimates.items():
+            methods[name].append(pose_error(T, T_gt))
+        if progress is not None:
+            progress(i + 1, n)
+    return _summarise(methods, times)
+
+
+def _summarise(methods: dict[str, list[tuple[float, float]]], times: dict[str, list[float]]) -> dict[str, Any]:
+    summary = {}
+    for name, errs in methods.items():
+        arr = np.asarray(errs)
+        summary[name] = {
+            "E_R_deg_median": float(np.median(arr[:, 0])), "E_R_deg_mean": float(np.mean(arr[:, 0])),
+            "E_t_m_median": float(np.median(arr[:, 1])), "E_t_m_mean": float(np.mean(arr[:, 1])),
+            "success_rate": float(np.mean((arr[:, 0] < 1.0) & (arr[:, 1] < 0.02))),
+            "time_s_median": float(np.median(times[name])), "n": int(len(arr)),
+        }
+    return summary
+
+
+def voxel_downsample_to(points: np.ndarray, n_target: int) -> np.ndarray:
+    """Voxel-grid centroids with the voxel size bisected so the count is close to n_target."""
+    def grid(size: float) -> np.ndarray:
+        keys = np.floor(points / size).astype(np.int64)
+        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        sums = np.zeros((len(counts), 3))
+        np.add.at(sums, inverse.reshape(-1), points)
+        return sums / counts[:, None]
+
+    extent = float(np.linalg.norm(points.max(0) - points.min(0))) or 1.0
+    lo, hi = extent * 1e-4, extent
+    best = grid(hi)
+    for _ in range(30):
+        mid = np.sqrt(lo * hi)
+        cand = grid(mid)
+        if len(cand) > n_target:
+            lo = mid
+        else:
+            hi, best = mid, cand
+        if abs(len(cand) - n_target) <= 0.02 * n_target:
+            return cand
+    return best
+
+
+def evaluate_sampling(model: DSMNetInference, data: SamplingData, *, limit: int | None = None, seed: int = 0,
+                      progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Per-method F-score@1%, CD-L2 (m^2) and CD-L1 (mm) summaries over the sampling sets."""
+    n = len(data) if limit is None else min(limit, len(data))
+    rng = np.random.default_rng(seed)
+    rows: dict[str, list[tuple[float, float, float, float, float]]] = {
+        "input_union": [], "random": [], "voxel": [], "fps": [], "dsmnet": []}
+    settings = CycleSettings(iterations=1, patch_extent=model.patch_extent)
+    for i in range(n):
+        union = _unique(data.input[i])
+        gt = np.asarray(data.target[i], dtype=np.float64)
+        m = len(gt)
+        outputs = {
+            "input_union": union,
+            "random": union[rng.choice(len(union), min(m, len(union)), replace=False)],
+            "voxel": voxel_downsample_to(union, m),
+            "fps": union[farthest_point_sample(union.astype(np.float32), min(m, len(union)))],
+        }
+        origin = union.mean(0)
+        pts = torch.from_numpy((union - origin).astype(np.float32)).to(model.device)
+        with torch.inference_mode():
+            o, _ = sample_surface(model.model, pts, torch.ones(len(pts), device=model.device), n_output=m,
+                                  settings=settings)
+        outputs["dsmnet"] = o.cpu().numpy().astype(np.float64) + origin
+        for name, pred in outputs.items():
+            sm = surface_metrics(pred, gt)
+            rows[name].append((sm.fscore, sm.precision, sm.recall, sm.cd_l2, sm.cd_l1_mm))
+        if progress is not None:
+            progress(i + 1, n)
+    out = {}
+    for name, vals in rows.items():
+        arr = np.asarray(vals)
+        out[name] = {"fscore_mean": float(arr[:, 0].mean()), "precision_mean": float(arr[:, 1].mean()),
+                     "recall_mean": float(arr[:, 2].mean()), "cd_l2_mean": float(arr[:, 3].mean()),
+                     "cd_l1_mm_mean": float(arr[:, 4].mean()), "n": int(len(arr))}
+    return out
+
+
+def registration_table(summary: dict[str, Any]) -> str:
+    lines = ["| method | median E_R (deg) | mean E_R (deg) | median E_t (cm) | mean E_t (cm) | success (E_R<1deg, E_t<2cm) | median time (s) |",
+             "|---|---|---|---|---|---|---|"]
+    for name, s in summary.items():
+        lines.append(f"| {name} | {s['E_R_deg_median']:.3f} | {s['E_R_deg_mean']:.3f} | {100 * s['E_t_m_median']:.2f} "
+                     f"| {100 * s['E_t_m_mean']:.2f} | {100 * s['success_rate']:.0f}% | {s['time_s_median']:.3f} |")
+    return "\n".join(lines)
+
+
+def sampling_table(summary: dict[str, Any]) -> str:
+    lines = ["| method | F-score@1% | precision | recall | CD-L2 (mm^2) | CD-L1 (mm) |", "|---|---|---|---|---|---|"]
+    for name, s in summary.items():
+        lines.append(f"| {name} | {s['fscore_mean']:.3f} | {s['precision_mean']:.3f} | {s['recall_mean']:.3f} "
+                     f"| {1e6 * s['cd_l2_mean']:.1f} | {s['cd_l1_mm_mean']:.1f} |")
+    return "\n".join(lines)

@@ -1,0 +1,91 @@
+"""``dsmnet evaluate``: held-out PCR and PCS tables for a weights file.
+
+    dsmnet evaluate --data-dir /tmp/dsmnet_eval_data --generate --markdown docs/MODEL_eval.md
+
+The held-out sets are built from EVAL_SEEDS objects (never seen in training): small-residual
+pairs (<= 5 deg, 0.2 m), large-rotation pairs (<= 180 deg, 0.5 m) and sampling sets. Results
+go to a JSON (``--json``) and a markdown file (``--markdown``) and are printed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from dsmnet_ros.errors import ConfigError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--weights", default=None, help="weights file (default: the shipped weights)")
+    parser.add_argument("--device", default="cpu", help="cpu | cuda | auto")
+    parser.add_argument("--iterations", type=int, default=2, help="cycle iterations T")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    parser.add_argument("--data-dir", default="/tmp/dsmnet_eval_data", help="held-out sets (built with --generate)")
+    parser.add_argument("--generate", action="store_true", help="build the held-out sets from EVAL_SEEDS first")
+    parser.add_argument("--sensor", default="vlp16")
+    parser.add_argument("--n-pairs", type=int, default=100, help="pairs per regime")
+    parser.add_argument("--n-sets", type=int, default=50, help="sampling sets")
+    parser.add_argument("--data-seed", type=int, default=100, help="rng seed of the held-out sets")
+    parser.add_argument("--regimes", default="small,large", help="comma-separated registration regimes")
+    parser.add_argument("--skip-sampling", action="store_true")
+    parser.add_argument("--json", default=None, help="write the results JSON here")
+    parser.add_argument("--markdown", default=None, help="write the markdown tables here")
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from dsmnet_ros.io.atomic import atomic_write_text
+    from dsmnet_ros.model.data import RegistrationData, SamplingData
+    from dsmnet_ros.model.evaluation import (evaluate_registration, evaluate_sampling, registration_table,
+                                             sampling_table)
+    from dsmnet_ros.model.inference import DSMNetInference
+    from dsmnet_ros.sim.splits import EVAL_SEEDS
+
+    regimes = [r for r in args.regimes.split(",") if r]
+    for r in regimes:
+        if r not in ("small", "large"):
+            raise ConfigError(f"--regimes: unknown regime {r!r} (small, large)")
+    torch.set_num_threads(args.threads)
+    data_dir = Path(args.data_dir)
+    if args.generate:
+        from dsmnet_ros.sim.datasets import generate_registration_set, generate_sampling_set
+
+        for i, regime in enumerate(regimes):
+            generate_registration_set(data_dir / f"registration_{regime}", n_pairs=args.n_pairs, regime=regime,
+                                      sensor=args.sensor, seeds=EVAL_SEEDS, rng_seed=args.data_seed + i)
+        if not args.skip_sampling:
+            generate_sampling_set(data_dir / "sampling", n_sets=args.n_sets, sensor=args.sensor, seeds=EVAL_SEEDS,
+                                  rng_seed=args.data_seed + 10)
+    model = DSMNetInference.from_weights(args.weights, device=args.device, iterations=args.iterations,
+                                         num_threads=args.threads)
+    results: dict = {"weights": str(args.weights or "shipped"), "iterations": args.iterations,
+                     "sensor": args.sensor, "registration": {}, "sampling": None}
+    md = [f"Weights: `{args.weights or 'shipped'}`, T = {args.iterations}, sensor {args.sensor}, "
+          f"{args.threads} thread(s), EVAL_SEEDS objects.", ""]
+    for regime in regimes:
+        data = RegistrationData.load(data_dir / f"registration_{regime}")
+        if data.manifest.get("split") not in (None, "eval"):
+            raise ConfigError(f"registration_{regime} split is {data.manifest.get('split')!r}, expected 'eval'")
+        t0 = time.perf_counter()
+        summary = evaluate_registration(model, data, limit=args.n_pairs)
+        results["registration"][regime] = summary
+        limits = data.manifest.get("regime_limits", {})
+        md += [f"### PCR, {regime} regime ({summary['identity']['n']} pairs, rotation <= "
+               f"{limits.get('max_rotation_deg', '?')} deg, translation <= {limits.get('max_translation_m', '?')} m)",
+               "", registration_table(summary), ""]
+        print(f"registration {regime}: {time.perf_counter() - t0:.0f} s", flush=True)
+    if not args.skip_sampling:
+        data = SamplingData.load(data_dir / "sampling")
+        summary = evaluate_sampling(model, data, limit=args.n_sets)
+        results["sampling"] = summary
+        md += [f"### PCS ({summary['fps']['n']} sets, output size = clean target size)", "",
+               sampling_table(summary), ""]
+    text = "\n".join(md)
+    print(text)
+    if args.json:
+        atomic_write_text(args.json, json.dumps(results, indent=2) + "\n")
+    if args.markdown:
+        atomic_write_text(args.markdown, text + "\n")
+    return 0
