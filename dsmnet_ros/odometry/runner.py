@@ -29,6 +29,8 @@ class OdometryConfig:
     map_frames: how many past frames form the ICP/GICP local map.
     max_iterations: per-frame optimizer iterations.
     max_range_m / min_range_m: points outside are ignored.
+    num_neighbors: neighbours for GICP's per-point covariances.
+    kiss_voxel_m: KISS-ICP's voxel size (its own default is max_range / 100 = 1 m on roads).
     max_correction_deg: an ICP/GICP result rotating more than this away from the constant-velocity
         prediction (or moving more than 3 gates) counts as diverged; the prediction is kept.
     """
@@ -40,9 +42,11 @@ class OdometryConfig:
     max_range_m: float = 100.0
     min_range_m: float = 0.0
     max_correction_deg: float = 20.0
+    kiss_voxel_m: float = 1.0
+    num_neighbors: int = 20
 
     def __post_init__(self) -> None:
-        if self.voxel_m <= 0 or self.max_correspondence_m <= 0:
+        if self.voxel_m <= 0 or self.max_correspondence_m <= 0 or self.kiss_voxel_m <= 0:
             raise ConfigError(f"voxel_m={self.voxel_m} and max_correspondence_m={self.max_correspondence_m} must be > 0")
         if self.map_frames < 1 or self.max_iterations < 1:
             raise ConfigError(f"map_frames={self.map_frames} and max_iterations={self.max_iterations} must be >= 1")
@@ -54,17 +58,20 @@ class OdometryConfig:
 
 
 def auto_config(frames_points_sensor: Sequence[np.ndarray], **overrides) -> OdometryConfig:
-    """Scale the configuration to the scene: voxel = 1.5 % of the median range of the first frame.
+    """Scale the configuration to the scene from the median range r of the first non-empty frame.
 
-    An object at 2 m gets 3 cm voxels and a 30 cm gate; a street scan with a 15 m median range gets
-    about 0.22 m voxels and a 2.2 m gate.
+    ICP/GICP: voxel = 1.5 % of r below r = 5 m (an object at 2 m gets 3 cm voxels), small_gicp's
+    road default of 0.25 m above; gate = 10 voxels.
+    KISS-ICP: 2.5 % of r (5 cm at 2 m, measured best on HPMB captures) below r = 5 m, and its
+    road default of 1 m above (finer voxels cost seconds per 100k-point frame without helping).
     """
     sample = next((np.asarray(f) for f in frames_points_sensor if len(f)), None)
     if sample is None:
         raise ConfigError("odometry: every frame is empty")
     median_range = float(np.median(np.linalg.norm(sample[:, :3], axis=1)))
-    voxel = float(np.clip(0.015 * median_range, 0.01, 0.5))
-    base = OdometryConfig(voxel_m=voxel, max_correspondence_m=10 * voxel,
+    voxel = float(np.clip(0.015 * median_range, 0.01, 0.5)) if median_range < 5.0 else 0.25
+    kiss_voxel = float(np.clip(0.025 * median_range, 0.02, 1.0)) if median_range < 5.0 else 1.0
+    base = OdometryConfig(voxel_m=voxel, max_correspondence_m=10 * voxel, kiss_voxel_m=kiss_voxel,
                           max_range_m=max(5.0 * median_range, 1.0) if median_range < 10 else 100.0)
     return replace(base, **overrides)
 
@@ -133,10 +140,13 @@ def _run_small_gicp(frames: list[np.ndarray], registration_type: str, config: Od
         prediction = poses[k - 1] @ velocity
         poses[k] = prediction
         if len(frames[k]) >= 10 and local_map:
-            target_world = np.concatenate(local_map)
-            result = small_gicp.align(target_world, frames[k], init_T_target_source=prediction,
+            target, target_tree = small_gicp.preprocess_points(
+                np.concatenate(local_map), downsampling_resolution=config.voxel_m,
+                num_neighbors=config.num_neighbors, num_threads=1)
+            source, _ = small_gicp.preprocess_points(frames[k], downsampling_resolution=config.voxel_m,
+                                                     num_neighbors=config.num_neighbors, num_threads=1)
+            result = small_gicp.align(target, source, target_tree, init_T_target_source=prediction,
                                       registration_type=registration_type,
-                                      downsampling_resolution=config.voxel_m,
                                       max_correspondence_distance=config.max_correspondence_m,
                                       max_iterations=config.max_iterations, num_threads=1)
             T = np.asarray(result.T_target_source, dtype=np.float64)
@@ -186,9 +196,9 @@ def _run_kiss(frames: list[np.ndarray], stamps: np.ndarray, config: OdometryConf
     kiss_config.data.max_range = config.max_range_m
     kiss_config.data.min_range = config.min_range_m
     kiss_config.data.deskew = False  # the simulator's frames are taken from a static pose
-    kiss_config.mapping.voxel_size = config.voxel_m
-    kiss_config.adaptive_threshold.initial_threshold = config.max_correspondence_m
-    kiss_config.adaptive_threshold.min_motion_th = config.voxel_m
+    kiss_config.mapping.voxel_size = config.kiss_voxel_m
+    kiss_config.adaptive_threshold.initial_threshold = max(config.max_correspondence_m, 2 * config.kiss_voxel_m)
+    kiss_config.adaptive_threshold.min_motion_th = min(0.1, config.kiss_voxel_m)  # KISS default 0.1 m, less for objects
     kiss_config.registration.max_num_threads = 1
     odometry = KissICP(kiss_config)
     poses = np.repeat(np.eye(4)[None], len(frames), axis=0)

@@ -225,7 +225,7 @@ def simulate_vehicle(*, sensor: str = "hdl64", seed: int = 0, n_frames: int = 50
     street = make_street_scene(seed=seed, length_m=max(40.0, drive_m + 30.0))
     scene = RayScene(street.mesh, street.reflectivity)
     poses_gt = driving_poses(street.centreline_xy, n_frames=n_frames, speed_mps=speed_mps,
-                             rate_hz=sensor_model.rate_hz, sensor_height_m=sensor_height_m)
+                             rate_hz=sensor_model.rate_hz, sensor_height_m=sensor_height_m, seed=seed)
     stamps = _stamps(n_frames, sensor_model.rate_hz)
     rng = np.random.default_rng([seed, _STREAM_SENSOR])
     frames = []

@@ -1,8 +1,8 @@
 """A vehicle-scale street scene (ground, buildings, parked cars, poles, trees) for KITTI-like sequences.
 
 The road follows a gently curving centreline ``y = A sin(2 pi x / P)`` along +x. Buildings line
-both sides 10 to 18 m from the centreline, parked cars stand at 4 to 5 m, poles and trees on the
-pavement at 6 to 8 m. Everything is seeded and deterministic.
+both sides 8 to 12 m from the centreline (front faces), parked cars stand at 4 to 5 m, poles,
+trees, bollards, bins and low walls on the pavement at 6 to 7.5 m; 15 cm kerbs at 5.5 m. Everything is seeded and deterministic.
 """
 from __future__ import annotations
 
@@ -25,6 +25,30 @@ class StreetScene:
     counts: dict
 
 
+def _ground(rng: np.random.Generator, x0: float, x1: float, amplitude: float, period: float,
+            half_width: float = 60.0, step: float = 0.5) -> trimesh.Trimesh:
+    """Heightfield ground: a road with 15 cm kerbs at +-5.5 m, gentle undulation and 1 cm roughness.
+
+    A perfectly flat, featureless ground makes every scan's ground rings identical in the
+    sensor frame, which pins point-to-point odometry to zero motion; real roads are not flat.
+    """
+    gx = np.arange(x0, x1 + step, step)
+    gy = np.arange(-half_width, half_width + step, step)
+    X, Y = np.meshgrid(gx, gy, indexing="ij")
+    lateral = np.abs(Y - amplitude * np.sin(2 * np.pi * X / period))
+    kerb = 0.15 * np.clip((lateral - 5.4) / 0.2, 0.0, 1.0)
+    waves = sum(rng.uniform(0.01, 0.04) * np.sin(2 * np.pi * (X * np.cos(a) + Y * np.sin(a)) / rng.uniform(4.0, 25.0)
+                                                  + rng.uniform(0, 2 * np.pi))
+                for a in rng.uniform(0, np.pi, 4))
+    Z = kerb + waves + rng.normal(0.0, 0.01, X.shape)
+    vertices = np.stack([X, Y, Z], axis=-1).reshape(-1, 3)
+    nx, ny = X.shape
+    idx = np.arange(nx * ny).reshape(nx, ny)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+
+
 def make_street_scene(*, seed: int = 0, length_m: float = 120.0) -> StreetScene:
     """Build a street of ``length_m`` metres (>= 20) along +x starting at x = -10."""
     if length_m < 20:
@@ -38,9 +62,8 @@ def make_street_scene(*, seed: int = 0, length_m: float = 120.0) -> StreetScene:
     normal = np.stack([-np.sin(heading), np.cos(heading)], axis=1)
 
     parts: list[tuple[trimesh.Trimesh, float]] = []
-    ground = _box([length_m + 60.0, 120.0, 0.2], [length_m / 2, 0.0, -0.1])
-    parts.append((ground, 0.3))
-    counts = {"buildings": 0, "cars": 0, "poles": 0, "trees": 0}
+    parts.append((_ground(rng, xs[0] - 30.0, xs[-1] + 30.0, amplitude, period), 0.3))
+    counts = {"buildings": 0, "cars": 0, "poles": 0, "trees": 0, "clutter": 0}
 
     def at(s: float, offset: float) -> tuple[np.ndarray, float]:
         i = int(np.clip(np.searchsorted(xs, s), 0, len(xs) - 1))
@@ -51,7 +74,7 @@ def make_street_scene(*, seed: int = 0, length_m: float = 120.0) -> StreetScene:
         while s < length_m + 5:  # building blocks with gaps (alleys)
             width = rng.uniform(8.0, 20.0)
             depth, height = rng.uniform(8.0, 15.0), rng.uniform(5.0, 20.0)
-            xy, yaw = at(s + width / 2, side * (rng.uniform(10.0, 14.0) + depth / 2))
+            xy, yaw = at(s + width / 2, side * (rng.uniform(8.0, 12.0) + depth / 2))
             parts.append((_box([width, depth, height], [xy[0], xy[1], height / 2], yaw_deg=yaw), 0.6))
             counts["buildings"] += 1
             s += width + rng.uniform(1.0, 6.0)
@@ -67,7 +90,7 @@ def make_street_scene(*, seed: int = 0, length_m: float = 120.0) -> StreetScene:
                                        np.sin(np.radians(yaw)) * dx + np.cos(np.radians(yaw)) * dy])
                     parts.append((_box([0.65, 0.25, 0.65], [c[0], c[1], 0.33], yaw_deg=yaw), 0.1))
             counts["cars"] += 1
-            s += rng.uniform(6.0, 25.0)
+            s += rng.uniform(5.5, 14.0)
         s = rng.uniform(0.0, 8.0)
         while s < length_m:
             xy, _ = at(s, side * rng.uniform(6.0, 7.0))
@@ -81,7 +104,20 @@ def make_street_scene(*, seed: int = 0, length_m: float = 120.0) -> StreetScene:
                 r = rng.uniform(1.2, 2.5)
                 parts.append((_ellipsoid([r, r, r * 1.2], [xy[0], xy[1], trunk + r], subdivisions=2), 0.3))
                 counts["trees"] += 1
-            s += rng.uniform(8.0, 20.0)
+            s += rng.uniform(4.0, 12.0)
+        s = rng.uniform(0.0, 5.0)
+        while s < length_m:  # kerbside clutter: bollards, bins and low garden walls
+            xy, yaw = at(s, side * rng.uniform(5.8, 7.5))
+            kind = rng.random()
+            if kind < 0.4:
+                parts.append((_rod([xy[0], xy[1], 0.0], [xy[0], xy[1], rng.uniform(0.6, 1.1)], 0.08, sections=8), 0.6))
+            elif kind < 0.7:
+                parts.append((_box([0.6, 0.6, rng.uniform(0.9, 1.2)], [xy[0], xy[1], 0.5], yaw_deg=yaw + rng.uniform(-30, 30)), 0.5))
+            else:
+                L = rng.uniform(2.0, 6.0)
+                parts.append((_box([L, 0.3, rng.uniform(0.5, 1.2)], [xy[0], xy[1], 0.4], yaw_deg=yaw), 0.4))
+            counts["clutter"] += 1
+            s += rng.uniform(3.0, 9.0)
     mesh = trimesh.util.concatenate([m for m, _ in parts])
     reflectivity = np.concatenate([np.full(len(m.faces), r) for m, r in parts])
     return StreetScene(mesh=mesh, centreline_xy=centre, reflectivity=reflectivity, counts=counts)

@@ -52,15 +52,20 @@ def hpmb_poses(*, n_groups: int = 18, turns_per_group: int = 5, rail_step_m: flo
 
 
 def driving_poses(centreline_xy: np.ndarray, *, n_frames: int, speed_mps: float, rate_hz: float = 10.0,
-                  sensor_height_m: float = 1.73) -> np.ndarray:
+                  sensor_height_m: float = 1.73, sway_deg: float = 0.5, seed: int = 0) -> np.ndarray:
     """Poses of a vehicle driving along a polyline at constant speed.
 
     Args:
         centreline_xy: (P, 2) polyline in the world frame (metres), long enough for the drive.
 
+        sway_deg: amplitude of the body's pitch and roll on its suspension (two seeded sinusoids
+            of 1.2 to 2.5 s period each, plus 2 cm of heave). A perfectly rigid, level platform
+            over flat ground would give identical ground rings in every scan, which pins
+            point-to-point odometry to zero motion; real vehicles sway.
+
     Returns:
-        T_world_sensor (n_frames, 4, 4): the sensor at ``sensor_height_m``, x along the direction
-        of travel, z up.
+        T_world_sensor (n_frames, 4, 4): the sensor near ``sensor_height_m``, x along the
+        direction of travel, z up.
     """
     pts = np.asarray(centreline_xy, dtype=np.float64)
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
@@ -73,5 +78,11 @@ def driving_poses(centreline_xy: np.ndarray, *, n_frames: int, speed_mps: float,
     y = np.interp(s, arclen, pts[:, 1])
     ahead = np.minimum(s + 1.0, arclen[-1])
     yaw = np.arctan2(np.interp(ahead, arclen, pts[:, 1]) - y, np.interp(ahead, arclen, pts[:, 0]) - x)
-    return np.stack([make_T(Rotation.from_euler("z", a).as_matrix(), np.array([xi, yi, sensor_height_m]))
-                     for xi, yi, a in zip(x, y, yaw)])
+    rng = np.random.default_rng([0x5A7, int(seed)])
+    t = np.arange(n_frames) / rate_hz
+    def sway(amplitude: float) -> np.ndarray:
+        return amplitude * np.sin(2 * np.pi * t / rng.uniform(1.2, 2.5) + rng.uniform(0, 2 * np.pi))
+    pitch, roll, heave = sway(sway_deg), sway(sway_deg * 0.7), sway(0.02)
+    return np.stack([make_T(Rotation.from_euler("zyx", [a, p, r], degrees=False).as_matrix(),
+                            np.array([xi, yi, sensor_height_m + h]))
+                     for xi, yi, a, p, r, h in zip(x, y, yaw, np.radians(pitch), np.radians(roll), heave)])
