@@ -79,7 +79,8 @@ def _rss_mb(pid: int) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--warmup", type=float, default=10.0, help="RSS growth is measured after this")
+    parser.add_argument("--warmup", type=float, default=20.0,
+                        help="RSS growth is measured after this (one trajectory period: the map then covers the hall)")
     parser.add_argument("--backend", default="gicp")
     parser.add_argument("--window-size", type=int, default=5)
     parser.add_argument("--out", default=str(REPO / "docs" / "bench_node"), help="path stem for .md/.json")

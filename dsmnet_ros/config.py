@@ -114,7 +114,8 @@ class MapConfig:
                                 lo=0.001, hi=100.0)
     max_voxels: int = _leaf(2_000_000, "memory bound: least recently updated voxels are evicted "
                             "beyond this", lo=1000, hi=100_000_000)
-    publish_period_s: float = _leaf(2.0, "period of the ~/map publication (0 disables)", lo=0.0, hi=3600.0)
+    publish_period_s: float = _leaf(2.0, "period of the ~/map publication (0 disables)", lo=0.0, hi=3600.0,
+                                    read_only=True)
 
 
 @dataclass
@@ -123,8 +124,9 @@ class OutputConfig:
 
     output_dir: str = _leaf("dsmnet_output", "directory of ~/save_map and save_on_shutdown files")
     save_on_shutdown: bool = _leaf(False, "write map.ply and trajectory.tum when the node stops")
-    publish_tf: bool = _leaf(True, "broadcast map->odom when tf2_ros imports")
-    diagnostics_period_s: float = _leaf(1.0, "period of /diagnostics (0 disables)", lo=0.0, hi=3600.0)
+    publish_tf: bool = _leaf(True, "broadcast map->odom when tf2_ros imports", read_only=True)
+    diagnostics_period_s: float = _leaf(1.0, "period of /diagnostics (0 disables)", lo=0.0, hi=3600.0,
+                                        read_only=True)
     log_throttle_s: float = _leaf(5.0, "minimum seconds between two warnings of one kind", lo=0.0, hi=3600.0)
 
 

@@ -43,7 +43,8 @@ def test_stream_is_refined_over_dds_and_matches_the_offline_core(tmp_path):
     capture = make_capture(N_FRAMES)
     offline, offline_outputs = _offline(capture, "gicp")
     log_path = tmp_path / "refiner.log"
-    proc = start_refiner("-p", "input.reliability:=reliable", "-p", "input.cloud_queue_size:=100",
+    proc = start_refiner("-p", "input.reliability:=reliable", "-p", "input.qos_depth:=100",
+                         "-p", "input.cloud_queue_size:=100",
                          "-p", "keyframes.min_translation_m:=0.3", "-p", "backend.name:=gicp",
                          "-p", "map.publish_period_s:=0.3", "-p", "output.diagnostics_period_s:=0.2",
                          "-p", f"output.output_dir:={tmp_path / 'out'}", log_path=log_path)
@@ -121,7 +122,8 @@ def test_sigint_with_save_on_shutdown_writes_the_files_and_exits_0(tmp_path):
     capture = make_capture(12, seed=3)
     out_dir = tmp_path / "saved"
     log_path = tmp_path / "refiner.log"
-    proc = start_refiner("-p", "input.reliability:=reliable", "-p", "backend.name:=passthrough",
+    proc = start_refiner("-p", "input.reliability:=reliable", "-p", "input.qos_depth:=100",
+                         "-p", "input.cloud_queue_size:=100", "-p", "backend.name:=passthrough",
                          "-p", "keyframes.min_translation_m:=0.3", "-p", "output.save_on_shutdown:=true",
                          "-p", f"output.output_dir:={out_dir}", "-p", "output.diagnostics_period_s:=0.2",
                          log_path=log_path)

@@ -26,7 +26,8 @@ def _set(driver: Driver, client, name: str, value) -> tuple[bool, str]:
 def test_malformed_input_is_dropped_counted_and_outputs_continue(tmp_path):
     capture = make_capture(30, seed=5)
     log_path = tmp_path / "refiner.log"
-    proc = start_refiner("-p", "input.reliability:=reliable", "-p", "backend.name:=passthrough",
+    proc = start_refiner("-p", "input.reliability:=reliable", "-p", "input.qos_depth:=100",
+                         "-p", "input.cloud_queue_size:=100", "-p", "backend.name:=passthrough",
                          "-p", "keyframes.min_translation_m:=0.3", "-p", "use_sim_time:=true",
                          "-p", "output.diagnostics_period_s:=0.1", "-p", "output.log_throttle_s:=0.0",
                          log_path=log_path)

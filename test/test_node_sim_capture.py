@@ -29,7 +29,7 @@ def test_simulated_capture_comes_back_with_the_right_frames_and_stamps(tmp_path)
         offline_outputs += offline.add_cloud(capture.stamps_ns[i], capture.frames_xyz()[i].astype(np.float32))
     assert len(offline_outputs) >= 3
 
-    args = ["-p", "input.reliability:=reliable"]
+    args = ["-p", "input.reliability:=reliable", "-p", "input.qos_depth:=100", "-p", "input.cloud_queue_size:=100"]
     for key, value in PARAMS.items():
         args += ["-p", f"{key}:={value}"]
     log_path = tmp_path / "refiner.log"

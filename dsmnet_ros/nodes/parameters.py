@@ -82,6 +82,8 @@ def config_from_parameters(node: Node, overrides: dict[str, Any] | None = None) 
     config = RefinerConfig()
     apply_flat(config, flat)
     config.validate()
-    for name in {key.split(".")[1] for key in overrides or {} if key.count(".") == 2 and key.startswith("backend.")}:
+    changed_backends = {key.split(".")[1] for key in overrides or {}
+                        if key.startswith("backend.") and key.count(".") == 2}
+    for name in changed_backends:
         config.backend.options_for(name)  # a changed option of another backend is checked too
     return config

@@ -92,7 +92,6 @@ class RefinerNode(Node):
         self._latencies_s: collections.deque[float] = collections.deque(maxlen=LATENCY_HISTORY)
         self._T_map_odom = np.eye(4)  # swapped atomically by the worker, read by the odom callback
         self._odom_frame_seen = ""
-        self._map_dirty = False
         self._stamp_ns = 0
         self._queues = InputQueues(self.config.input.cloud_queue_size, self.config.input.odom_queue_size)
 
@@ -285,8 +284,6 @@ class RefinerNode(Node):
         for output in outputs:
             self._latencies_s.append(time.monotonic() - item.received_s)
             self._publish_window(output, stamps, poses)
-        if item.kind == "command" and item.payload == "reset":
-            self._map_dirty = True
 
     def _publish_window(self, output: WindowOutput, stamps: np.ndarray, poses: np.ndarray) -> None:
         frames = self.config.frames
@@ -295,7 +292,6 @@ class RefinerNode(Node):
                                                       output.stamp_ns, output.points_map))
         self.pub_path.publish(messages.path_message(PathMsg, frames.map_frame, output.stamp_ns,
                                                     stamps, poses))
-        self._map_dirty = True
         if self._tf_broadcaster is not None:
             from geometry_msgs.msg import TransformStamped
 
@@ -316,7 +312,6 @@ class RefinerNode(Node):
         self.pub_map.publish(messages.cloud_message(PointCloud2, Header, self.config.frames.map_frame,
                                                     self._stamp_ns or self.get_clock().now().nanoseconds,
                                                     points))
-        self._map_dirty = False
 
     def counters(self) -> dict[str, Any]:
         """Merged core + node counters (what /diagnostics reports)."""
