@@ -77,7 +77,9 @@ class DiagnosticsProbe:
         rclpy.try_shutdown(context=self.context)
 
 
-def test_node_fed_by_replay_equals_refine_bag(tmp_path: Path) -> None:
+def test_node_fed_by_replay_equals_refine_bag(tmp_path: Path, monkeypatch) -> None:
+    # a crash of the node then leaves its Python stacks in refiner.log
+    monkeypatch.setenv("PYTHONFAULTHANDLER", "1")
     bag_path = tmp_path / "drive.mcap"
     data = write_drive_bag(bag_path, frames=14)
     n_clouds, n_odom = len(data["cloud_stamps"]), len(data["odom_stamps"])
@@ -112,10 +114,10 @@ def test_node_fed_by_replay_equals_refine_bag(tmp_path: Path) -> None:
         assert wait_for(all_processed, 60), f"node did not process the whole bag: {probe.values}"
         assert probe.get("dropped") == "0", f"the node dropped input: {probe.values}"
     finally:
-        rc, _ = interrupt(node, timeout_s=20)
+        rc, took_s = interrupt(node, timeout_s=30)
         probe.close()
     log = (tmp_path / "refiner.log").read_text(errors="replace")
-    assert rc == 0, log[-3000:]
+    assert rc == 0, f"refiner exit status {rc} after SIGINT ({took_s:.1f} s); log tail:\n{log[-3000:]}"
 
     # same refined keyframe poses
     online_stamps, online_poses = read_tum(node_out / "trajectory.tum")

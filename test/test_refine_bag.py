@@ -73,11 +73,11 @@ def _midpose(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 def write_drive_bag(path: Path, *, frames: int = 14, extra_cloud_topic: bool = False, seed: int = 0,
-                    storage: str = "mcap") -> dict:
+                    storage: str = "mcap", points_per_frame: int = 3000) -> dict:
     """Write ``synthetic_drive`` as /velodyne_points (sensor frame) + /odom; returns the arrays."""
     from msgs_adapters import create_cloud_xyz32, header_from, odometry_from_T
 
-    cloud_stamps, gt, clouds, odom_stamps, odom = synthetic_drive(frames, seed)
+    cloud_stamps, gt, clouds, odom_stamps, odom = synthetic_drive(frames, seed, points_per_frame)
     types = TS.types
     with BagWriter(path, storage=storage) as bag:
         bag.add_topic("/velodyne_points", "sensor_msgs/msg/PointCloud2")

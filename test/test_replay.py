@@ -110,6 +110,27 @@ def test_replay_publishes_the_stored_bytes_with_remap_and_topic_filter(tmp_path:
     assert notes == 0
     assert "published 10 messages" in done.stdout
     assert "/cloud_in 10" in done.stdout
+    assert "replay: 10/10 msgs" in done.stderr, "the progress line reports the final count"
+
+
+def test_replay_skips_types_it_cannot_publish(tmp_path: Path) -> None:
+    from std_msgs.msg import String
+
+    bag_path = tmp_path / "custom.mcap"
+    with BagWriter(bag_path) as bag:
+        bag.add_topic("/custom", "my_msgs/msg/Custom", msgdef="int32 a\n")
+        bag.add_topic("/note", "std_msgs/msg/String")
+        bag.write("/custom", 1, bag.typestore.types["my_msgs/msg/Custom"](a=1))
+        bag.write("/note", 2, TS.types["std_msgs/msg/String"](data="still played"))
+    with Listener({"/note": String}) as listener:
+        done = run_replay(str(bag_path), "--fast", "--wait-for-subscribers", "1", "-q")
+        assert done.returncode == 0, done.stderr
+        assert wait_for(lambda: listener.count("/note") == 1, 10)
+        assert listener.received["/note"][0].data == "still played"
+    assert "skipping /custom: message type my_msgs/msg/Custom is not installed" in done.stderr
+    only_custom = run_replay(str(bag_path), "--topics", "/custom", "-q")
+    assert only_custom.returncode == 2
+    assert "none of the selected topics can be published" in only_custom.stderr
 
 
 def test_replay_window_rate_and_clock(tmp_path: Path) -> None:

@@ -249,10 +249,10 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                     _write_windows(out, core, windows, record.stamp_ns)
                 _write_windows(out, core, core.flush(), last_record_ns)
                 map_points = core.map_points()
-                final_stamp = int(core.trajectory()[0][-1]) if core.counters.keyframes else last_record_ns
+                stamps, poses = core.trajectory()
+                final_stamp = int(stamps[-1]) if len(stamps) else last_record_ns
                 out.cloud(last_record_ns, final_stamp, map_points, topic=out.map_topic)
                 # the side files are written inside the bag's 'with', so a failure removes all three
-                stamps, poses = core.trajectory()
                 write_ply(map_path, map_points, count=core.map.counts().astype(np.uint32))
                 written.append(map_path)
                 write_tum(trajectory_path, stamps, poses)

@@ -46,7 +46,7 @@ class ReplayOptions:
     loop: bool = False                      # start again at the end, until interrupted
     clock_hz: float | None = None           # publish /clock at this wall rate (None: no /clock)
     qos: str = "reliable"                   # reliable | best_effort | bag
-    qos_depth: int = 100
+    qos_depth: int = 100                    # keep-last depth; 0 = keep all (nothing overwritten)
     delay_s: float = 0.0                    # wall-clock sleep before playback starts
     wait_for_subscribers: int = 0           # wait until every topic has this many subscribers
     wait_timeout_s: float = 30.0
@@ -64,8 +64,8 @@ class ReplayOptions:
             raise ReplayError(f"--clock must be > 0 Hz, got {self.clock_hz}")
         if self.qos not in ("reliable", "best_effort", "bag"):
             raise ReplayError(f"--qos must be reliable, best_effort or bag, got {self.qos!r}")
-        if self.qos_depth < 1:
-            raise ReplayError(f"--qos-depth must be >= 1, got {self.qos_depth}")
+        if self.qos_depth < 0:
+            raise ReplayError(f"--qos-depth must be >= 0 (0 = keep all), got {self.qos_depth}")
         for source, target in self.remap.items():
             for name in (source, target):
                 if not name.startswith("/"):
@@ -110,17 +110,19 @@ def message_class(msgtype: str) -> type | None:
 def _qos_profile(options: ReplayOptions, recorded: tuple[Any, ...]) -> Any:
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+    keep_all = options.qos_depth == 0
     if options.qos == "bag" and recorded:
         profile = recorded[0]
         reliability = (ReliabilityPolicy.BEST_EFFORT if profile.reliability.name == "BEST_EFFORT"
                        else ReliabilityPolicy.RELIABLE)
         durability = (DurabilityPolicy.TRANSIENT_LOCAL if profile.durability.name == "TRANSIENT_LOCAL"
                       else DurabilityPolicy.VOLATILE)
-        depth = max(int(profile.depth or 0), options.qos_depth)
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=reliability,
-                          durability=durability)
+        depth = max(int(profile.depth or 0), options.qos_depth, 1)
+        return QoSProfile(history=HistoryPolicy.KEEP_ALL if keep_all else HistoryPolicy.KEEP_LAST,
+                          depth=depth, reliability=reliability, durability=durability)
     reliability = ReliabilityPolicy.BEST_EFFORT if options.qos == "best_effort" else ReliabilityPolicy.RELIABLE
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=options.qos_depth, reliability=reliability,
+    return QoSProfile(history=HistoryPolicy.KEEP_ALL if keep_all else HistoryPolicy.KEEP_LAST,
+                      depth=max(options.qos_depth, 1), reliability=reliability,
                       durability=DurabilityPolicy.VOLATILE)
 
 
@@ -333,7 +335,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="publish /clock from the bag's time (default 40 Hz; per message with --fast)")
     parser.add_argument("--qos", choices=("reliable", "best_effort", "bag"), default="reliable",
                         help="publisher QoS: reliable (default), best_effort, or as recorded in the bag")
-    parser.add_argument("--qos-depth", type=int, default=100, help="keep-last depth of every publisher (default 100)")
+    parser.add_argument("--qos-depth", type=int, default=100,
+                        help="keep-last depth of every publisher (default 100); 0 = keep all, so a lagging "
+                             "reliable subscriber loses nothing (memory grows instead)")
     parser.add_argument("-d", "--delay", type=float, default=0.0, metavar="SEC",
                         help="sleep this long after creating the publishers, before playing")
     parser.add_argument("--wait-for-subscribers", type=int, default=0, metavar="N",
