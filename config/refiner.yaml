@@ -14,7 +14,7 @@ refiner:
     input:
       reliability: "best_effort"
       qos_depth: 10
-      cloud_queue_size: 8
+      cloud_queue_size: 20
       odom_queue_size: 2000
       min_range_m: 0.0
       max_range_m: 100.0

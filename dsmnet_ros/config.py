@@ -52,12 +52,13 @@ class FramesConfig:
 class InputConfig:
     """Subscriptions and the bounded input queue."""
 
-    reliability: str = _leaf("best_effort", "QoS reliability of the inputs (bags replayed reliably "
-                             "need 'reliable' only if the publisher is reliable-only)",
+    reliability: str = _leaf("best_effort", "QoS reliability of the inputs; 'reliable' makes bag "
+                             "replay lossless (it needs a reliable publisher)",
                              choices=("best_effort", "reliable"), read_only=True)
     qos_depth: int = _leaf(10, "QoS history depth of the input subscriptions", lo=1, hi=1000,
                            read_only=True)
-    cloud_queue_size: int = _leaf(8, "clouds waiting for the worker; the oldest is dropped when full",
+    cloud_queue_size: int = _leaf(20, "clouds waiting for the worker (2 s at 10 Hz); the oldest "
+                                  "is dropped when full",
                                   lo=1, hi=10000)
     odom_queue_size: int = _leaf(2000, "odometry messages waiting for the worker (drop-oldest)",
                                  lo=1, hi=100000)
