@@ -94,6 +94,14 @@ def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator) 
     return points[np.asarray(idx, dtype=np.int64)]
 
 
+def overlap_ratio(source: np.ndarray, target: np.ndarray, tau: float) -> float:
+    """Fraction of ``source`` (N, 3) points within ``tau`` metres of a ``target`` (M, 3) point."""
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(target).query(source, distance_upper_bound=tau)
+    return float(np.mean(np.isfinite(distance)))
+
+
 def random_transform(rng: np.random.Generator, max_angle_deg: float, max_translation_m: float) -> np.ndarray:
     """(4, 4) rotation of uniform random axis and angle U(0, max), translation of random direction and norm U(0, max)."""
     axis = rng.standard_normal(3)
@@ -145,7 +153,7 @@ def _instances(rng: np.random.Generator, seeds: list[int], count: int, per_insta
 def generate_registration_set(out_dir: str | os.PathLike[str], *, n_pairs: int, regime: str = "small",
                               sensor: str = "vlp16", seeds: Sequence[int] = TRAIN_SEEDS, n_points: int = 2048,
                               rng_seed: int = 0, pairs_per_object: int = 4, min_points: int = 64,
-                              progress: Progress | None = None) -> Path:
+                              min_overlap: float = 0.3, progress: Progress | None = None) -> Path:
     """Write ``out_dir/pairs.npz`` and ``out_dir/manifest.json``; return the npz path.
 
     Each pair is two noisy partial views of one object from two HPMB-like viewpoints whose
@@ -155,9 +163,14 @@ def generate_registration_set(out_dir: str | os.PathLike[str], *, n_pairs: int, 
     up to 180 deg and translation up to 0.5 m (large), so
     ``target ~ source @ R.T + t`` on the overlap.
 
+    Views are redrawn until both have ``min_points`` points and the overlap (fraction of source
+    points within tau = 5 cm + 2 sigma of a target point, in the true alignment) is at least
+    ``min_overlap``.
+
     npz arrays: source (N, n_points, 3) float32, target (N, n_points, 3) float32,
     T_target_source (N, 4, 4) float64, object_name (N,) str, object_seed (N,) int64,
-    source_n_unique / target_n_unique (N,) int64 distinct points before resampling.
+    source_n_unique / target_n_unique (N,) int64 distinct points before resampling,
+    overlap (N,) float32.
     """
     if regime not in REGIMES:
         raise ConfigError(f"regime={regime!r} is unknown (choose from {', '.join(REGIMES)})")
@@ -166,12 +179,13 @@ def generate_registration_set(out_dir: str | os.PathLike[str], *, n_pairs: int, 
         raise ConfigError(f"n_points={n_points} must be >= 16")
     sensor_model = get_sensor(sensor)
     max_angle, max_trans, max_turn = REGIMES[regime]
+    overlap_tau = 0.05 + 2 * sensor_model.range_sigma_m
     rng = np.random.default_rng(rng_seed)
     t_start = time.perf_counter()
     source = np.empty((n_pairs, n_points, 3), np.float32)
     target = np.empty((n_pairs, n_points, 3), np.float32)
     T_all = np.empty((n_pairs, 4, 4))
-    names, obj_seeds, n_src, n_tgt = [], [], [], []
+    names, obj_seeds, n_src, n_tgt, overlaps = [], [], [], [], []
     retries = 0
     for i, inst in enumerate(_instances(rng, seeds_list, n_pairs, pairs_per_object)):
         for _attempt in range(20):
@@ -180,11 +194,13 @@ def generate_registration_set(out_dir: str | os.PathLike[str], *, n_pairs: int, 
             view_a = _scan_world(inst, sensor_model, _random_viewpoint(rng, inst, turn_a), rng) - inst.centre
             view_b = _scan_world(inst, sensor_model, _random_viewpoint(rng, inst, turn_b), rng) - inst.centre
             if len(view_a) >= min_points and len(view_b) >= min_points:
-                break
+                overlap = overlap_ratio(view_a, view_b, overlap_tau)
+                if overlap >= min_overlap:
+                    break
             retries += 1
         else:
-            raise ConfigError(f"object {inst.name!r} seed {inst.seed}: no view with >= {min_points} points "
-                              f"from sensor {sensor!r} in 20 tries")
+            raise ConfigError(f"object {inst.name!r} seed {inst.seed}: no pair of views with >= {min_points} "
+                              f"points and overlap >= {min_overlap} from sensor {sensor!r} in 20 tries")
         T_target_source = random_transform(rng, max_angle, max_trans)
         source[i] = resample(transform_points(invert(T_target_source), view_a), n_points, rng)
         target[i] = resample(view_b, n_points, rng)
@@ -193,6 +209,7 @@ def generate_registration_set(out_dir: str | os.PathLike[str], *, n_pairs: int, 
         obj_seeds.append(inst.seed)
         n_src.append(len(view_a))
         n_tgt.append(len(view_b))
+        overlaps.append(overlap)
         if progress is not None:
             progress(i + 1, n_pairs)
     out = Path(out_dir)
@@ -202,12 +219,15 @@ def generate_registration_set(out_dir: str | os.PathLike[str], *, n_pairs: int, 
         "source": source, "target": target, "T_target_source": T_all,
         "object_name": np.array(names, dtype="<U16"), "object_seed": np.array(obj_seeds, dtype=np.int64),
         "source_n_unique": np.array(n_src, dtype=np.int64), "target_n_unique": np.array(n_tgt, dtype=np.int64),
+        "overlap": np.array(overlaps, dtype=np.float32),
     })
     manifest = {
         "kind": "registration", "version": DATASET_VERSION, "file": npz_path.name,
         "generator": "dsmnet_ros.sim.datasets.generate_registration_set",
         "args": {"n_pairs": n_pairs, "regime": regime, "sensor": sensor, "n_points": n_points,
-                 "rng_seed": rng_seed, "pairs_per_object": pairs_per_object, "min_points": min_points},
+                 "rng_seed": rng_seed, "pairs_per_object": pairs_per_object, "min_points": min_points,
+                 "min_overlap": min_overlap},
+        "overlap_tau_m": overlap_tau, "overlap_median": float(np.median(overlaps)),
         "seeds": _seeds_repr(seeds), "split": split_of(set(obj_seeds)),
         "regime_limits": {"max_rotation_deg": max_angle, "max_translation_m": max_trans,
                           "max_view_turn_difference_deg": max_turn},

@@ -141,7 +141,7 @@ def scan(scene: RayScene, sensor: SensorModel | str, T_world_sensor: np.ndarray,
     idx = np.flatnonzero(hit)
     measured = ranges[idx] + (noise_draw[idx] * sensor.range_sigma_m if noise else 0.0)
     measured = np.maximum(measured, 0.0)
-    out = np.empty(len(idx), dtype=xyzirt_dtype())
+    out = np.zeros(len(idx), dtype=xyzirt_dtype())  # zeros: padding bytes must be deterministic in bags
     xyz = directions_sensor[idx] * measured[:, None]
     out["x"], out["y"], out["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     out["intensity"] = 255.0 * scene.reflectivity[face[idx]] * cos_incidence[idx]
