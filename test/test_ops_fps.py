@@ -48,3 +48,19 @@ def test_batched_and_errors():
 def test_cuda_matches_cpu():
     pts = torch.from_numpy(_cloud(500, 4))[None]
     np.testing.assert_array_equal(fps_torch(pts.cuda(), 50).cpu().numpy(), fps_torch(pts, 50).numpy())
+
+
+def test_bucket_path_for_large_clouds_covers_like_exact_fps():
+    from scipy.spatial import cKDTree
+
+    from dsmnet_ros.geometry.fps import BUCKET_MIN_POINTS
+
+    pts = _cloud(BUCKET_MIN_POINTS + 500, 5)
+    fast = farthest_point_sample(pts, 256)
+    exact = fps_torch(torch.from_numpy(pts)[None], 256)[0].numpy()
+    assert len(set(fast.tolist())) == 256
+
+    def covering_radius(idx):
+        return cKDTree(pts[idx]).query(pts)[0].max()
+
+    assert covering_radius(fast) <= 1.05 * covering_radius(exact)

@@ -4,7 +4,8 @@ Three implementations of the same rule (start at ``start_index``, then repeatedl
 whose distance to the chosen set, times its weight, is largest):
 
 * :func:`farthest_point_sample` - the entry point. Unweighted CPU inputs use the compiled
-  ``fpsample`` library; everything else (weights, CUDA tensors, batches) uses the vectorised torch
+  ``fpsample`` library (vanilla FPS below ``BUCKET_MIN_POINTS`` points; above, its bucket/k-d
+  line variant, 3-12x faster, which follows the same rule but may order near-ties differently); everything else (weights, CUDA tensors, batches) uses the vectorised torch
   loop :func:`fps_torch`, which runs on the inputs' device.
 * :func:`fps_naive` - a plain numpy reference used by the equivalence tests.
 
@@ -21,6 +22,10 @@ try:  # compiled FPS; optional
     import fpsample as _fpsample
 except ImportError:  # pragma: no cover - fpsample is a listed requirement
     _fpsample = None
+
+
+#: clouds at least this large use fpsample's bucket FPS (measured: 10240 -> 4096 in 31 ms vs 374 ms)
+BUCKET_MIN_POINTS = 4096
 
 
 class SamplingError(DsmnetError):
@@ -122,8 +127,13 @@ def farthest_point_sample(points: torch.Tensor | np.ndarray, n_samples: int, *,
             raise SamplingError(f"fps: weights shape {tuple(w.shape)} != points {tuple(pts.shape[:2])}")
     if w is None and pts.device.type == "cpu" and _fpsample is not None:
         arr = pts.detach().to(torch.float32).numpy()
-        out = np.stack([_fpsample.fps_sampling(arr[b], n_samples, start_idx=start_index).astype(np.int64)
-                        for b in range(arr.shape[0])])
+        if arr.shape[1] >= BUCKET_MIN_POINTS:
+            def one(cloud: np.ndarray) -> np.ndarray:
+                return _fpsample.bucket_fps_kdline_sampling(cloud, n_samples, h=5, start_idx=start_index)
+        else:
+            def one(cloud: np.ndarray) -> np.ndarray:
+                return _fpsample.fps_sampling(cloud, n_samples, start_idx=start_index)
+        out = np.stack([np.asarray(one(arr[b]), dtype=np.int64) for b in range(arr.shape[0])])
         idx = torch.from_numpy(out)
     else:
         idx = fps_torch(pts, n_samples, weights=w, start_index=start_index)

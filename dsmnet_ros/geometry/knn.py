@@ -86,6 +86,28 @@ def knn_points_dense(query: torch.Tensor, points: torch.Tensor, k: int) -> KnnRe
     return KnnResult(torch.cat(dists, 1), torch.cat(idxs, 1))
 
 
+class NeighbourIndex:
+    """A reusable nearest-neighbour index over one cloud (N, 3): a k-d tree on CPU, dense
+    distances elsewhere. For loops that query the same target many times (ICP-style
+    refinement), building it once saves the per-call tree construction."""
+
+    def __init__(self, points: torch.Tensor) -> None:
+        if points.dim() != 2 or points.shape[-1] != 3 or points.shape[0] < 1:
+            raise KnnError(f"NeighbourIndex: points must be (N>=1, 3), got {tuple(points.shape)}")
+        self.points = points
+        self._tree = cKDTree(points.detach().to(torch.float64).numpy()) if points.device.type == "cpu" else None
+
+    def query(self, query: torch.Tensor, k: int = 1) -> KnnResult:
+        """query (M, 3) -> KnnResult with (M, k) squared distances and indices."""
+        if self._tree is None:
+            res = knn_points_dense(query[None], self.points[None], k)
+            return KnnResult(res.dists_sq[0], res.idx[0])
+        _, found = self._tree.query(query.detach().to(torch.float64).numpy(), k=k)
+        idx = torch.from_numpy(np.asarray(found, dtype=np.int64).reshape(query.shape[0], k))
+        dists = (self.points[idx] - query[:, None, :]).pow(2).sum(-1)
+        return KnnResult(dists, idx)
+
+
 def knn_naive(query: np.ndarray, points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Reference kNN of one cloud: query (M, 3), points (N, 3) -> ((M, k) sq dists, (M, k) idx)."""
     query = np.asarray(query, dtype=np.float64)

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import torch
 
 from dsmnet_ros.geometry.fps import farthest_point_sample
-from dsmnet_ros.geometry.knn import gather_points, knn_points
+from dsmnet_ros.geometry.knn import NeighbourIndex, gather_points, knn_points
 from dsmnet_ros.model.maps import d_weights, distribution_d, r_weights, s_weights, significance_s
 from dsmnet_ros.model.network import DSMNet
 
@@ -157,8 +157,9 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
     """Run T PCR+PCS iterations over K frames (each (N_k, 3), world frame, prior poses applied).
 
     The first max(n_fixed, 1) frames are anchors and keep an identity correction. PCR features,
-    RANSAC and the maps use each frame's ``pcr.n_points`` subset; the weighted-SVD refinement and
-    PCS use the full frames (weights carried over by nearest neighbour).
+    RANSAC and the maps use each frame's ``pcr.n_points`` subset; the weighted-SVD refinement
+    uses up to ``pcr.refine_points`` FPS points of each frame and PCS the full frames (weights
+    carried over by nearest neighbour).
     """
     settings = settings or CycleSettings()
     model.eval()
@@ -168,6 +169,7 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
     n_anchor = min(max(n_fixed, 1), K)
     n_pcr = model.config.pcr.n_points
     frames = [fixed_size_torch(f, n_pcr, generator) for f in frames_world]
+    refine_subsets = [_downsample(f, model.config.pcr.refine_points) for f in frames_world]
     corrections = torch.eye(4, dtype=torch.float64, device=device).repeat(K, 1, 1)
     ones = [torch.ones(f.shape[0], dtype=f.dtype, device=device) for f in frames]
     s_w = list(ones)  # S-derived PCR weights on the subsets
@@ -188,10 +190,13 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
                                       generator=generator)
             confidence = pcr.match_confidence(reg.significance, weights)
             target_full_n = norm.apply(target_full).double()
+            target_index = NeighbourIndex(target_full_n)
             for i, k in enumerate(movable):
-                full_n = norm.apply(_apply(corrections[k], frames_world[k])).double()
-                full_w = _propagate(confidence[i], frames[k], frames_world[k]).double()
-                T_n, _ = pcr.refine_pose(full_n, target_full_n, reg.T_target_source[i], full_w)
+                dense = refine_subsets[k]
+                full_n = norm.apply(_apply(corrections[k], dense)).double()
+                full_w = _propagate(confidence[i], frames[k], dense).double()
+                T_n, _ = pcr.refine_pose(full_n, target_full_n, reg.T_target_source[i], full_w,
+                                         target_index=target_index)
                 corrections[k] = norm.transform_to_world(T_n) @ corrections[k]
             t1 = time.perf_counter()
             timings["pcr"] += t1 - t0

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from dsmnet_ros.geometry.fps import farthest_point_sample
-from dsmnet_ros.geometry.knn import gather_points, knn_points
+from dsmnet_ros.geometry.knn import NeighbourIndex, gather_points, knn_points
 from dsmnet_ros.geometry.ransac import ransac_rigid, weighted_svd
 from dsmnet_ros.model.config import PCRConfig
 from dsmnet_ros.model.layers import GaussianHead, NeighbourhoodEncoder, mlp
@@ -216,24 +216,31 @@ class PCRNet(nn.Module):
         return float((weights * torch.exp(-d2 / (2 * sigma2))).sum() / weights.sum().clamp_min(1e-12))
 
     def refine_pose(self, source: torch.Tensor, target: torch.Tensor, T: torch.Tensor,
-                    weights: torch.Tensor) -> tuple[torch.Tensor, float]:
+                    weights: torch.Tensor, target_index: NeighbourIndex | None = None
+                    ) -> tuple[torch.Tensor, float]:
         """Weighted SVD on nearest neighbours, Tukey-weighted, with a shrinking distance gate.
 
         source (N, 3), target (M, 3) normalised float64; T (4, 4) initial T_target_source;
-        weights (N,) learned per-point weights. Returns (T, weighted inlier fraction)."""
+        weights (N,) learned per-point weights; target_index: a prebuilt index of ``target``.
+        Stops early (past half the iterations) once an update moves by less than 1e-4 (normalised units / radians).
+        Returns (T, weighted inlier fraction at the final gate)."""
         cfg = self.config
+        index = target_index if target_index is not None else NeighbourIndex(target)
         n = max(cfg.refine_iterations, 1)
         fraction = 0.0
         for it in range(cfg.refine_iterations):
             gate = cfg.refine_max_distance + (cfg.refine_min_distance - cfg.refine_max_distance) * it / max(n - 1, 1)
             moved = source @ T[:3, :3].T + T[:3, 3]
-            nn_res = knn_points(moved[None], target[None], 1)
-            dist = nn_res.dists_sq[0, :, 0].sqrt()
+            nn_res = index.query(moved, 1)
+            dist = nn_res.dists_sq[:, 0].sqrt()
             tukey = (1.0 - (dist / gate).clamp(max=1.0) ** 2) ** 2
             w = weights * tukey
             if float(w.sum()) <= 1e-9 or int((w > 0).sum()) < 3:
                 break
-            delta = weighted_svd(moved[None], target[nn_res.idx[0, :, 0]][None], w[None])[0]
+            delta = weighted_svd(moved[None], target[nn_res.idx[:, 0]][None], w[None])[0]
             T = delta @ T
             fraction = float((weights * (dist < gate)).sum() / weights.sum().clamp_min(1e-12))
+            step = float((delta[:3, :3] - torch.eye(3, dtype=delta.dtype)).abs().max()) + float(delta[:3, 3].abs().max())
+            if step < 1e-4 and it >= n // 2:
+                break
         return T, fraction

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from dsmnet_ros.errors import ConfigError, InputFileError
+from dsmnet_ros.geometry.fps import farthest_point_sample
 from dsmnet_ros.io.atomic import atomic_path
 from dsmnet_ros.model.config import ModelConfig
 from dsmnet_ros.model.data import RegistrationData, SamplingData, registration_batch, sampling_batch
@@ -47,7 +48,7 @@ class TrainSettings:
     gamma_corr: float = 1.0
     corr_max_distance: float = 0.15
     seed: int = 0
-    num_threads: int = 2
+    num_threads: int = 1
     checkpoint_every: int = 100
     #: stop (checkpoint and write weights) once this step is reached, keeping the schedule of
     #: ``steps``: a run can be split across sessions and resumed bit-identically
@@ -91,7 +92,11 @@ def pcs_step(model: DSMNet, data: SamplingData, rng: np.random.Generator, settin
         weights = torch.ones(x.shape[:2])
     else:
         weights = torch.from_numpy(rng.uniform(0.2, 1.0, x.shape[:2])).float()
-    out = model.pcs(x, weights, n_output=min(model.config.pcs.n_output, y.shape[1]))
+    n_out = min(model.config.pcs.n_output, y.shape[1])
+    # seeds by (compiled) unweighted FPS: the weighted torch FPS loop took a quarter of the step
+    # time; the weights still reach the network through its input channel
+    seed_idx = farthest_point_sample(x, n_out, start_index=int(rng.integers(x.shape[1])))
+    out = model.pcs(x, weights, n_output=n_out, seed_idx=seed_idx)
     chamfer = sampling_loss(out.points, y)
     return {"loss": chamfer, "chamfer": chamfer}
 

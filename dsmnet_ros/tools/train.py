@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pcs-batch", type=int, default=4)
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--seed", type=int, default=0, help="training seed (torch and numpy)")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch CPU threads (1: on a shared 2-core machine more threads spin and slow down)")
     parser.add_argument("--checkpoint-every", type=int, default=100)
     parser.add_argument("--resume", default=None, help="checkpoint.pt to resume from")
 
