@@ -137,3 +137,19 @@ def test_bad_sensor_inputs_raise_config_errors():
         get_sensor("vlp16").with_overrides(dropout_prob=1.5)
     with pytest.raises(ConfigError, match="unknown fields"):
         get_sensor("vlp16").with_overrides(beams=3)
+
+
+@pytest.mark.parametrize("name", ["bicycle", "lamp", "plant"])
+def test_occupancy_mask_keeps_every_hit_of_thin_objects(name):
+    # the fast path (window + surface-sample occupancy mask) against casting every ray of the turn
+    from dsmnet_ros.sim.objects import make_object
+    from dsmnet_ros.sim.trajectories import hpmb_viewpoint
+
+    scene = RayScene(make_object(name, 11))
+    dense = get_sensor("reference").with_overrides(
+        elevations_deg=tuple(float(e) for e in np.arange(-30.0, 30.01, 0.2)), azimuth_step_deg=0.2)
+    for turn in (0.0, 130.0):
+        T = hpmb_viewpoint(turn_deg=turn, rail_offset_m=0.3, distance_m=1.5, sensor_height_m=0.5)
+        full = scan(scene, dense, T, np.random.default_rng(0), noise=False, dropout=False, windowed=False)
+        fast = scan(scene, dense, T, np.random.default_rng(0), noise=False, dropout=False)
+        assert len(full) > 1000 and full.tobytes() == fast.tobytes()
