@@ -71,24 +71,35 @@ def _common_capture(parser: argparse.ArgumentParser) -> None:
 
 
 class _Bar:
-    """tqdm progress on stderr, one bar per stage (library code reports through a callback)."""
+    """Progress on stderr, one stage at a time (library code reports through a callback).
+
+    A tqdm bar on a terminal; otherwise (logs, CI) one line per finished stage.
+    """
 
     def __init__(self, enabled: bool) -> None:
         self.enabled = enabled and sys.stderr is not None
+        self.interactive = self.enabled and sys.stderr.isatty()
         self._bar = None
         self._stage = None
+        self._t_stage = 0.0
 
     def __call__(self, stage: str, done: int, total: int) -> None:
         if not self.enabled:
             return
-        from tqdm import tqdm
-
         if stage != self._stage:
             self.close()
             self._stage = stage
-            self._bar = tqdm(total=total, desc=stage, unit="frame", file=sys.stderr, leave=False)
-        self._bar.n = done
-        self._bar.refresh()
+            self._t_stage = time.perf_counter()
+            if self.interactive:
+                from tqdm import tqdm
+
+                self._bar = tqdm(total=total, desc=stage, unit="frame", file=sys.stderr, leave=False)
+        if self._bar is not None:
+            self._bar.n = done
+            self._bar.refresh()
+        elif done == total:
+            print(f"  {stage}: {done}/{total} in {time.perf_counter() - self._t_stage:.1f} s", file=sys.stderr)
+            self._stage = None
 
     def close(self) -> None:
         if self._bar is not None:
