@@ -14,8 +14,9 @@ dotted names (``ros2 param list`` shows them with descriptions and ranges); see 
 
 Threading: the subscription callbacks only convert and enqueue into bounded drop-oldest queues
 (:mod:`dsmnet_ros.nodes.queues`); one worker thread drives :class:`RefinerCore` and publishes its
-results; timers and services run in their own callback groups on a MultiThreadedExecutor, so the
-node stays responsive while a window is being refined.
+results; timers and services run in their own callback groups on a MultiThreadedExecutor and
+read a snapshot the worker publishes after each message, so they never wait for a window being
+refined.
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ import collections
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +50,7 @@ from dsmnet_ros.io.trajectory import write_tum
 from dsmnet_ros.nodes import messages
 from dsmnet_ros.nodes.parameters import config_from_parameters, declare_config_parameters
 from dsmnet_ros.nodes.queues import InputQueues, QueueItem
-from dsmnet_ros.pipeline.core import RefinerCore, WindowOutput
+from dsmnet_ros.pipeline.core import Counters, RefinerCore, WindowOutput
 
 NODE_NAME = "refiner"
 #: window latencies kept for the p50/p95 in /diagnostics
@@ -73,6 +75,22 @@ class _Throttle:
         return False, 0
 
 
+@dataclass(frozen=True)
+class _Snapshot:
+    """What timers and services read, so they never wait for a window being refined.
+
+    The worker replaces it (one attribute assignment) after every item it handles; the map and
+    trajectory arrays are rebuilt only when a keyframe, a window or a reset changed them.
+    """
+
+    counters: Counters
+    pending_clouds: int
+    map_points: np.ndarray  # (M, 3) float32, map frame
+    map_counts: np.ndarray  # (M,) uint32 points fused per voxel
+    stamps_ns: np.ndarray  # (N,) int64 keyframe stamps
+    T_map_sensor: np.ndarray  # (N, 4, 4) float64
+
+
 class RefinerNode(Node):
     """See the module docstring."""
 
@@ -83,6 +101,7 @@ class RefinerNode(Node):
         self.config = config_from_parameters(self)
         self.core = RefinerCore(self.config)
         self._core_lock = threading.Lock()
+        self._snapshot = self._take_snapshot(None)
         self._pending_config: RefinerConfig | None = None
         self._throttle = _Throttle(self.config.output.log_throttle_s)
         self._counts_lock = threading.Lock()
@@ -275,7 +294,8 @@ class RefinerNode(Node):
                 outputs = self.core.add_cloud(stamp_ns, points, point_times_s=times, frame=frame)
             events = self.core.drain_events()
             self._T_map_odom = self.core.T_map_odom
-            stamps, poses = self.core.trajectory() if outputs else (None, None)
+            self._snapshot = self._take_snapshot(self._snapshot)
+            stamps, poses = self._snapshot.stamps_ns, self._snapshot.T_map_sensor
         for kind, message in events:
             if kind == "reset":
                 self.get_logger().info(message)
@@ -305,20 +325,34 @@ class RefinerNode(Node):
              tf.transform.rotation.w) = map(float, q)
             self._tf_broadcaster.sendTransform(tf)
 
+    def _take_snapshot(self, previous: _Snapshot | None) -> _Snapshot:
+        """A fresh snapshot of the core (call with the core lock held, or before the worker runs)."""
+        c = self.core.counters.copy()
+        unchanged = previous is not None and (c.keyframes, c.windows, c.resets) == (
+            previous.counters.keyframes, previous.counters.windows, previous.counters.resets)
+        if unchanged:
+            return _Snapshot(c, self.core.pending_clouds, previous.map_points, previous.map_counts,
+                             previous.stamps_ns, previous.T_map_sensor)
+        stamps, poses = self.core.trajectory()
+        map_changed = previous is None or (c.windows, c.resets) != (previous.counters.windows,
+                                                                    previous.counters.resets)
+        if map_changed:
+            points, counts = self.core.map_points(), self.core.map.counts().astype(np.uint32)
+        else:
+            points, counts = previous.map_points, previous.map_counts
+        return _Snapshot(c, self.core.pending_clouds, points, counts, stamps, poses)
+
     # ---- timers ------------------------------------------------------------------------------
     def _publish_map(self) -> None:
-        with self._core_lock:
-            points = self.core.map_points()
+        points = self._snapshot.map_points
         self.pub_map.publish(messages.cloud_message(PointCloud2, Header, self.config.frames.map_frame,
                                                     self._stamp_ns or self.get_clock().now().nanoseconds,
                                                     points))
 
     def counters(self) -> dict[str, Any]:
         """Merged core + node counters (what /diagnostics reports)."""
-        with self._core_lock:
-            c = self.core.counters.copy()
-            pending = self.core.pending_clouds
-            map_size = len(self.core.map)
+        snapshot = self._snapshot
+        c, pending, map_size = snapshot.counters, snapshot.pending_clouds, len(snapshot.map_points)
         drops = dict(c.drops)
         with self._counts_lock:
             node_drops = dict(self._node_drops)
@@ -370,12 +404,9 @@ class RefinerNode(Node):
     def save(self, directory: str | None = None) -> tuple[Path, Path]:
         """Write map.ply and trajectory.tum (atomically) into ``directory`` / output.output_dir."""
         out_dir = Path(directory or self.config.output.output_dir).expanduser()
-        with self._core_lock:
-            points = self.core.map_points()
-            counts = self.core.map.counts().astype(np.uint32)
-            stamps, poses = self.core.trajectory()
-        ply = write_ply(out_dir / "map.ply", points, count=counts)
-        tum = write_tum(out_dir / "trajectory.tum", stamps, poses)
+        snapshot = self._snapshot
+        ply = write_ply(out_dir / "map.ply", snapshot.map_points, count=snapshot.map_counts)
+        tum = write_tum(out_dir / "trajectory.tum", snapshot.stamps_ns, snapshot.T_map_sensor)
         return ply, tum
 
     def _on_save_map(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -409,6 +440,7 @@ class RefinerNode(Node):
         """End of run: flush the pipeline; write the files when ``output.save_on_shutdown``."""
         with self._core_lock:
             self.core.flush()
+            self._snapshot = self._take_snapshot(None)
         if self.config.output.save_on_shutdown:
             try:
                 ply, tum = self.save()
