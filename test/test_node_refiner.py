@@ -71,6 +71,12 @@ def test_stream_is_refined_over_dds_and_matches_the_offline_core(tmp_path):
         # ~/odometry: every input message, same stamps, map frame, the input's child frame
         assert [ma.stamp_ns_from_header(m.header) for m in got["odometry"]] == capture.stamps_ns.tolist()
         assert {(m.header.frame_id, m.child_frame_id) for m in got["odometry"]} == {("map", "lidar")}
+        # each carries a correction T_map_odom the pipeline had at that moment (identity first)
+        corrections = [np.eye(4)] + [o.T_map_odom for o in offline_outputs]
+        for msg, T_odom_sensor in zip(got["odometry"], capture.T_odom_sensor):
+            T_map_sensor = ma.T_from_odometry(msg)
+            errors = [np.abs(T_map_sensor - C @ T_odom_sensor).max() for C in corrections]
+            assert min(errors) < 1e-6, errors
 
         # ~/path: the refined keyframes; parity with the offline core within 1e-6 m
         path = got["path"][-1]
