@@ -13,7 +13,8 @@ from dsmnet_ros.sim.capture import simulate_hpmb
 
 PARAMS = {"keyframes.min_translation_m": 0.04, "keyframes.min_rotation_deg": 4.0,
           "keyframes.voxel_size_m": 0.01, "window.size": 3, "window.stride": 1,
-          "backend.name": "passthrough", "map.voxel_size_m": 0.01}
+          "backend.name": "passthrough", "map.voxel_size_m": 0.01, "input.deskew": True,
+          "output.diagnostics_period_s": 0.2}
 
 
 def test_simulated_capture_comes_back_with_the_right_frames_and_stamps(tmp_path):
@@ -26,12 +27,14 @@ def test_simulated_capture_comes_back_with_the_right_frames_and_stamps(tmp_path)
     offline_outputs = []
     for i in range(capture.n_frames):
         offline_outputs += offline.add_odometry(capture.stamps_ns[i], capture.T_world_sensor_odom[i])
-        offline_outputs += offline.add_cloud(capture.stamps_ns[i], capture.frames_xyz()[i].astype(np.float32))
+        offline_outputs += offline.add_cloud(capture.stamps_ns[i], capture.frames_xyz()[i].astype(np.float32),
+                                             point_times_s=capture.points[i]["time"].astype(np.float64))
     assert len(offline_outputs) >= 3
+    assert offline.counters.deskewed >= len(offline_outputs)  # the per-point times were used
 
     args = ["-p", "input.reliability:=reliable", "-p", "input.qos_depth:=100", "-p", "input.cloud_queue_size:=100"]
     for key, value in PARAMS.items():
-        args += ["-p", f"{key}:={value}"]
+        args += ["-p", f"{key}:={str(value).lower() if isinstance(value, bool) else value}"]
     log_path = tmp_path / "refiner.log"
     proc = start_refiner(*args, log_path=log_path)
     driver = Driver()
@@ -59,6 +62,8 @@ def test_simulated_capture_comes_back_with_the_right_frames_and_stamps(tmp_path)
         maps = driver.subscribe_map()
         assert driver.wait(lambda: len(maps) > 0 and maps[-1].width == len(offline.map_points()), 10.0)
         points_map = ma.read_xyz(maps[-1])
+        # the node read the XYZIRT time field and deskewed exactly the clouds the core did
+        assert driver.wait(lambda: driver.diagnostics().get("deskewed") == str(offline.counters.deskewed), 5.0)
         assert maps[-1].header.frame_id == "map"
         # the map is the object: inside the ground-truth surface's bounding box, give or take noise
         lo, hi = capture.gt_surface.min(axis=0) - 0.1, capture.gt_surface.max(axis=0) + 0.1

@@ -364,7 +364,8 @@ class RefinerNode(Node):
         return {
             "frames_in": self._clouds_received, "frames_processed": c.frames_in, "odom_in": c.odom_in,
             "keyframes": c.keyframes, "windows": c.windows, "resets": c.resets,
-            "clouds_with_nan": c.clouds_with_nan, "dropped": sum(drops.values()), "drops": drops,
+            "clouds_with_nan": c.clouds_with_nan, "deskewed": c.deskewed,
+            "dropped": sum(drops.values()), "drops": drops,
             "queue_depth_clouds": depth["cloud"], "queue_depth_odom": depth["odom"],
             "pending_clouds": pending, "map_voxels": map_size,
             "window_latency_p50_s": float(np.percentile(latencies, 50)) if len(latencies) else 0.0,
