@@ -29,7 +29,10 @@ class OdometryConfig:
     map_frames: how many past frames form the ICP/GICP local map.
     max_iterations: per-frame optimizer iterations.
     max_range_m / min_range_m: points outside are ignored.
-    num_neighbors: neighbours for GICP's per-point covariances.
+    num_neighbors / source_num_neighbors: neighbours for GICP's per-point covariances in the
+        local map / in the new frame. A single sparse frame needs more: with 20 neighbours a
+        VLP-16 ring point sees only its own ring (a line), with 40 the next rings too (measured
+        on four HPMB captures: mean translation error 0.52 -> 0.42 m over 90 frames).
     kiss_voxel_m: KISS-ICP's voxel size (its own default is max_range / 100 = 1 m on roads).
     max_correction_deg: an ICP/GICP result rotating more than this away from the constant-velocity
         prediction (or moving more than 3 gates) counts as diverged; the prediction is kept.
@@ -44,10 +47,13 @@ class OdometryConfig:
     max_correction_deg: float = 20.0
     kiss_voxel_m: float = 1.0
     num_neighbors: int = 20
+    source_num_neighbors: int = 40
 
     def __post_init__(self) -> None:
         if self.voxel_m <= 0 or self.max_correspondence_m <= 0 or self.kiss_voxel_m <= 0:
             raise ConfigError(f"voxel_m={self.voxel_m} and max_correspondence_m={self.max_correspondence_m} must be > 0")
+        if self.num_neighbors < 3 or self.source_num_neighbors < 3:
+            raise ConfigError(f"num_neighbors={self.num_neighbors} and source_num_neighbors={self.source_num_neighbors} must be >= 3")
         if self.map_frames < 1 or self.max_iterations < 1:
             raise ConfigError(f"map_frames={self.map_frames} and max_iterations={self.max_iterations} must be >= 1")
         if not 0 <= self.min_range_m < self.max_range_m:
@@ -144,7 +150,7 @@ def _run_small_gicp(frames: list[np.ndarray], registration_type: str, config: Od
                 np.concatenate(local_map), downsampling_resolution=config.voxel_m,
                 num_neighbors=config.num_neighbors, num_threads=1)
             source, _ = small_gicp.preprocess_points(frames[k], downsampling_resolution=config.voxel_m,
-                                                     num_neighbors=config.num_neighbors, num_threads=1)
+                                                     num_neighbors=config.source_num_neighbors, num_threads=1)
             result = small_gicp.align(target, source, target_tree, init_T_target_source=prediction,
                                       registration_type=registration_type,
                                       max_correspondence_distance=config.max_correspondence_m,
