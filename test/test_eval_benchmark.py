@@ -125,7 +125,7 @@ def test_cli_quick_preset_end_to_end_on_the_simulator(tmp_path):
     results = tmp_path / "RESULTS.md"
     proc = subprocess.run(
         [sys.executable, "-m", "dsmnet_ros.tools.cli", "benchmark", "--preset", "quick", "--methods", "none", "balm",
-         "--results", str(results), "--quiet"],
+         "--results", str(results), "--json", str(tmp_path / "benchmark_results.json"), "--quiet"],
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     text = results.read_text()
@@ -138,6 +138,7 @@ def test_cli_quick_preset_end_to_end_on_the_simulator(tmp_path):
     assert rows["none"]["n_windows"] >= 3
     vehicle = {r["method"]: r for r in raw["vehicle_rows"]}
     assert vehicle["none"]["status"] == "ok" and np.isfinite(vehicle["none"]["ate_m"])
+    assert 0.0 < vehicle["none"]["fscore_fixed"] <= vehicle["none"]["fscore"] + 1e-9  # 10 cm < 1% of a street
 
 
 def test_cli_rejects_a_training_seed(tmp_path):

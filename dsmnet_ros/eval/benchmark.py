@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from dsmnet_ros.errors import ConfigError, DsmnetError
-from dsmnet_ros.eval.metrics import ate_rmse, pose_errors, rpe, surface_metrics
+from dsmnet_ros.eval.metrics import ate_rmse, fscore, pose_errors, rpe, surface_metrics
 
 #: post-processing method -> refiner backend
 METHOD_BACKENDS: dict[str, str] = {"none": "passthrough", "mls": "mls", "balm": "balm", "dsmnet": "dsmnet"}
@@ -131,6 +131,7 @@ class Row:
     method: str
     status: str = "ok"
     fscore: float = float("nan")
+    fscore_fixed: float = float("nan")
     precision: float = float("nan")
     recall: float = float("nan")
     cd_l1_mm: float = float("nan")
@@ -161,6 +162,7 @@ class BenchmarkConfig:
     vehicle_sensor: str = "hdl64"
     vehicle_odometries: list[str] = field(default_factory=lambda: ["gicp", "kiss"])
     vehicle_seed: int = 10_000
+    vehicle_tau_m: float = 0.1
     vehicle_pipeline: PipelineSettings = field(default_factory=lambda: PipelineSettings(
         window_size=5, window_stride=2, keyframe_min_translation_m=0.5, keyframe_min_rotation_deg=5.0,
         keyframe_voxel_m=0.1, map_voxel_m=0.1))
@@ -303,8 +305,13 @@ def run_method(capture: EvalCapture, method: str, options: dict[str, Any], setti
                      backend_errors=int(core.counters.drops.get("backend_error", 0)))
 
 
-def score(capture: EvalCapture, run: MethodRun, row: Row, *, with_trajectory: bool = False) -> Row:
-    """Fill ``row`` with surface, pose and time figures of ``run`` against ``capture``'s truth."""
+def score(capture: EvalCapture, run: MethodRun, row: Row, *, with_trajectory: bool = False,
+          fixed_tau_m: float | None = None) -> Row:
+    """Fill ``row`` with surface, pose and time figures of ``run`` against ``capture``'s truth.
+
+    ``fixed_tau_m`` adds an F-score at that absolute threshold (``row.fscore_fixed``): at street
+    scale 1% of the bounding-box diagonal is tens of centimetres and saturates.
+    """
     if run.backend_errors:
         # the core keeps the priors of a window whose backend raised: those are not its figures
         row.status = f"error: backend failed on {run.backend_errors} window(s)"
@@ -315,6 +322,8 @@ def score(capture: EvalCapture, run: MethodRun, row: Row, *, with_trajectory: bo
     surf = surface_metrics(run.points_world, capture.gt_points)
     row.fscore, row.precision, row.recall = surf.fscore, surf.precision, surf.recall
     row.cd_l1_mm, row.cd_l2_mm2 = surf.cd_l1_mm, surf.cd_l2 * 1e6
+    if fixed_tau_m is not None:
+        row.fscore_fixed = fscore(run.points_world, capture.gt_points, tau=fixed_tau_m).fscore
     index = {int(s): i for i, s in enumerate(capture.stamps_ns)}
     keep = [i for i, s in enumerate(run.stamps_ns) if int(s) in index]
     if keep:
@@ -394,7 +403,7 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
             say(f"[benchmark] {method}: pending ({why})")
 
     def run_all(capture: EvalCapture, make_row: Callable[[str], Row], options: dict[str, dict[str, Any]],
-                settings: PipelineSettings, trajectory: bool) -> list[Row]:
+                settings: PipelineSettings, trajectory: bool, fixed_tau_m: float | None = None) -> list[Row]:
         rows = []
         failure = _odometry_failure(capture.T_world_sensor_odom)
         for method in config.methods:
@@ -405,7 +414,7 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
                 row.status = failure
             else:
                 run = run_method(capture, method, options[METHOD_BACKENDS[method]], settings)
-                score(capture, run, row, with_trajectory=trajectory)
+                score(capture, run, row, with_trajectory=trajectory, fixed_tau_m=fixed_tau_m)
                 say(f"[benchmark]   {method:7s} F@1% {row.fscore:.3f}  CD-L1 {row.cd_l1_mm:6.1f} mm  "
                     f"E_R {row.E_R_deg:.2f} deg  E_t {row.E_t_mm:.1f} mm  ATE {row.ate_m:.3f} m  "
                     f"{row.s_per_window:.3f} s/window")
@@ -441,7 +450,7 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
             say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
             vehicle_rows += run_all(
                 capture, lambda m, od=odometry: Row("vehicle", config.vehicle_seed, config.vehicle_sensor, od, m),
-                VEHICLE_OPTIONS, config.vehicle_pipeline, trajectory=True)
+                VEHICLE_OPTIONS, config.vehicle_pipeline, trajectory=True, fixed_tau_m=config.vehicle_tau_m)
     return BenchmarkResults(object_rows, vehicle_rows, config, pending, time.perf_counter() - t_start,
                             machine_description())
 
@@ -469,7 +478,8 @@ def summarize(rows: Sequence[Row]) -> dict[tuple[str, str, str], dict[str, float
 def claim_check(summary: dict[tuple[str, str, str], dict[str, float]]) -> list[dict[str, Any]]:
     """The paper's claim per (sensor, odometry): DSMNet F >= 2x best classical (and >= 0.5 on VLP-16)."""
     checks = []
-    for sensor, odometry in sorted({(s, o) for s, o, _ in summary}):
+    pairs = list(dict.fromkeys((s, o) for s, o, _ in summary))  # first-seen (= run) order
+    for sensor, odometry in pairs:
         classical = {m: summary[(sensor, odometry, m)]["fscore"] for m in CLASSICAL if (sensor, odometry, m) in summary}
         finite = {m: f for m, f in classical.items() if np.isfinite(f)}
         best_method = max(finite, key=finite.get) if finite else ""
@@ -537,17 +547,19 @@ def per_object_table_markdown(results: BenchmarkResults) -> str:
 
 
 def vehicle_table_markdown(results: BenchmarkResults) -> str:
+    tau_cm = 100 * results.config.vehicle_tau_m
     lines = ["| sensor | odometry | post-processing | ATE RMSE (m) | RPE trans (m) | RPE rot (deg) | map F-score@1% "
-             "| CD-L1 (mm) | s / window |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             f"| map F-score@{tau_cm:g} cm | CD-L1 (mm) | s / window |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for row in results.vehicle_rows:
         if row.status != "ok":
             word = "pending" if row.status == "pending" else "failed"
             lines.append(f"| {row.sensor} | {row.odometry} | {row.method} | {word} | {word} | {word} | {word} "
-                         f"| {word} | {word} |")
+                         f"| {word} | {word} | {word} |")
             continue
         lines.append(f"| {row.sensor} | {row.odometry} | {row.method} | {_fmt(row.ate_m, 3)} | {_fmt(row.rpe_m, 3)} "
-                     f"| {_fmt(row.rpe_deg, 3)} | {_fmt(row.fscore, 3)} | {_fmt(row.cd_l1_mm, 0)} "
+                     f"| {_fmt(row.rpe_deg, 3)} | {_fmt(row.fscore, 3)} | {_fmt(row.fscore_fixed, 3)} "
+                     f"| {_fmt(row.cd_l1_mm, 0)} "
                      f"| {_fmt(row.s_per_window, 3)} |")
     return "\n".join(lines)
 
@@ -630,11 +642,12 @@ def plot_fscore_bars(results: BenchmarkResults, path: str | os.PathLike[str]) ->
                             va="bottom", fontsize=7)
         ax.set_xticks(x, cfg.odometries)
         ax.set_title(f"{sensor}: F-score@1% (mean over objects)")
-        ax.set_ylim(0, 1)
+        ax.set_ylim(0, 1.18)
         ax.set_xlabel("preprocessing (odometry)")
         ax.grid(axis="y", alpha=0.3)
     axes[0][0].set_ylabel("F-score@1%")
-    axes[0][-1].legend(title="post-processing", fontsize=8)
+    axes[0][-1].legend(title="post-processing", fontsize=8, title_fontsize=8, ncol=len(cfg.methods),
+                       loc="upper center")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)

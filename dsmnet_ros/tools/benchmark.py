@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--chart", type=Path, default=None,
                         help="PNG bar chart (default: benchmark_fscore.png beside --results)")
     parser.add_argument("--json", type=Path, default=None,
-                        help="raw rows as JSON (default: benchmark_results.json beside --results)")
+                        help="raw rows as JSON (default: out/benchmark/benchmark_results.json)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--quiet", action="store_true", help="print only the final tables")
 
@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         else "dsmnet benchmark"
     results_path: Path = args.results
     chart = args.chart or results_path.with_name("benchmark_fscore.png")
-    raw = args.json or results_path.with_name("benchmark_results.json")
+    raw = args.json or Path("out") / "benchmark" / "benchmark_results.json"
     bench.plot_fscore_bars(results, chart)
     update_section(results_path, "benchmark", bench.results_markdown(results, command.strip(), chart.name))
     atomic_write_text(raw, json.dumps({
