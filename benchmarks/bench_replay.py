@@ -144,7 +144,7 @@ def play(path: Path, messages: int, with_subscriber: bool, qos_depth: int) -> tu
     return stats.wall_s, stats.messages, received
 
 
-def refine_once(bag: Path, out_dir: Path, backend: str) -> tuple[float, int]:
+def refine_once(bag: Path, out_dir: Path, backend: str) -> tuple[float, int, dict]:
     from dsmnet_ros.config import RefinerConfig, apply_flat
     from dsmnet_ros.tools.refine_bag import refine_bag
 
@@ -152,7 +152,7 @@ def refine_once(bag: Path, out_dir: Path, backend: str) -> tuple[float, int]:
     apply_flat(config, {"backend.name": backend})
     out = out_dir / f"refined_{backend}_{time.monotonic_ns()}.mcap"
     summary = refine_bag(bag, out, config=config.validate())
-    return summary.wall_s, summary.clouds
+    return summary.wall_s, summary.clouds, summary.drops
 
 
 def median_runs(fn, repeats: int):
@@ -198,7 +198,14 @@ def main() -> int:
 
         drive = tmp / "drive.mcap"
         write_drive_bag(drive, frames=args.refine_frames, points_per_frame=args.refine_points)
-        for backend in ("passthrough", "gicp"):
+        for backend in ("passthrough", "gicp", "dsmnet"):
+            _, _, drops = refine_once(drive, tmp, backend)
+            if drops.get("backend_error"):
+                # e.g. dsmnet without trained weights: every window falls back to its priors
+                results["refine"].append({"backend": backend, "skipped": f"backend_error in "
+                                          f"{drops['backend_error']} windows (not measured)"})
+                print(f"refine-bag {backend:12s} skipped: backend_error {drops['backend_error']}", flush=True)
+                continue
             runs = median_runs(lambda: refine_once(drive, tmp, backend), args.repeats)
             wall = statistics.median(r[0] for r in runs)
             frames = runs[0][1]
@@ -236,6 +243,9 @@ def main() -> int:
               f"{args.refine_points} points, odometry at 20 Hz, default config, one torch/GICP thread):", "",
               "| backend | clouds | wall s | frames/s |", "|---|---:|---:|---:|"]
     for row in results["refine"]:
+        if "skipped" in row:
+            lines.append(f"| {row['backend']} | - | - | {row['skipped']} |")
+            continue
         lines.append(f"| {row['backend']} | {row['frames']} | {row['median_wall_s']:.2f} | {row['frames_per_s']:.1f} |")
     text = "\n".join(lines) + "\n"
     out = Path(args.out)

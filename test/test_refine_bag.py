@@ -225,3 +225,25 @@ def test_refine_bag_refuses_to_overwrite(tmp_path: Path, capsys: pytest.CaptureF
     assert cli.main(["refine-bag", str(bag_path), "--out", str(out), "--backend", "passthrough", "-q",
                      "--overwrite"]) == 0
     assert read_ply(tmp_path / "r_map.ply")["points"].shape[0] > 0
+
+
+def test_ros1_bag_refines_like_its_rosbag2_original(tmp_path: Path) -> None:
+    from rosbags.convert import convert
+    from rosbags.typesys import Stores, get_typestore
+
+    original = tmp_path / "drive2"
+    write_drive_bag(original, frames=8)
+    ros1_bag = tmp_path / "drive1.bag"
+    convert(srcs=[original], dst=ros1_bag, dst_storage="sqlite3", dst_version=None, compress=None,
+            compress_mode="file", default_typestore=None, typestore=get_typestore(Stores.ROS1_NOETIC),
+            exclude_topics=(), include_topics=(), exclude_msgtypes=(), include_msgtypes=())
+    with open_bag(ros1_bag) as bag:
+        assert bag.is_ros1
+    for name, source in (("from2", original), ("from1", ros1_bag)):
+        assert cli.main(["refine-bag", str(source), "--out", str(tmp_path / f"{name}.mcap"),
+                         "--backend", "passthrough", "-q"]) == 0
+    stamps2, poses2 = read_tum(tmp_path / "from2_trajectory.tum")
+    stamps1, poses1 = read_tum(tmp_path / "from1_trajectory.tum")
+    assert len(stamps2) >= 6
+    np.testing.assert_array_equal(stamps1, stamps2)
+    np.testing.assert_allclose(poses1, poses2, atol=1e-9)

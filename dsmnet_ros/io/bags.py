@@ -528,6 +528,8 @@ class BagWriter:
                 self._backend.abort()
             if stack.__exit__(type(err), err, err.__traceback__):
                 return
+            if not isinstance(err, Exception):
+                raise  # KeyboardInterrupt and the like stay what they are
             raise BagError(f"bag {str(self.path)!r} could not be finished: {_one_line(err)}") from err
         stack.close()
 
