@@ -226,3 +226,29 @@ def test_replay_user_errors_are_one_line(tmp_path: Path, case: str) -> None:
     assert expected in lines[0]
     assert lines[0].startswith("dsmnet replay: error:")
 
+
+
+@pytest.mark.parametrize("qos_option,expected", [(None, "RELIABLE"), ("bag", "BEST_EFFORT")])
+def test_replay_qos_reliable_by_default_or_as_recorded(tmp_path: Path, qos_option: str | None,
+                                                       expected: str) -> None:
+    from rosbags.interfaces import QosReliability
+
+    from dsmnet_ros.io.bags import reliable_qos
+
+    bag_path = tmp_path / "be.mcap"
+    best_effort = reliable_qos()._replace(reliability=QosReliability.BEST_EFFORT)
+    with BagWriter(bag_path) as bag:
+        bag.add_topic("/sensor", "std_msgs/msg/String", qos=best_effort)
+        bag.write("/sensor", 1, TS.types["std_msgs/msg/String"](data="x"))
+    args = [str(bag_path), "--delay", "30", "-q"] + (["--qos", qos_option] if qos_option else [])
+    proc = subprocess.Popen(dsmnet("replay", *args), env=ros_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    with Listener({}) as probe:
+        try:
+            assert wait_for(lambda: len(probe.node.get_publishers_info_by_topic("/sensor")) == 1, 30)
+            (info,) = probe.node.get_publishers_info_by_topic("/sensor")
+        finally:
+            rc, _ = interrupt(proc, timeout_s=10)
+            proc.communicate()
+    assert info.qos_profile.reliability.name == expected
+    assert rc == 0
