@@ -19,7 +19,7 @@ def test_reduced_demo_refines_the_map_and_writes_its_files(tmp_path):
     out = tmp_path / "demo"
     results = tmp_path / "docs" / "RESULTS.md"
     proc = subprocess.run(
-        [sys.executable, str(REPO / "launch_scripts" / "demo.py"), "--out", str(out), "--n-groups", "4",
+        [sys.executable, str(REPO / "launch_scripts" / "demo.py"), "--out", str(out), "--n-groups", "6",
          "--backend", "balm", "--rate", "4", "--timeout", "150", "--results", str(results)],
         env=ros_env(), capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -30,13 +30,13 @@ def test_reduced_demo_refines_the_map_and_writes_its_files(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     raw, refined = summary["scores"]
     assert refined["fscore"] >= raw["fscore"], summary["scores"]
-    assert summary["received"]["odometry"] == summary["capture"]["n_frames"] == 20
+    assert summary["received"]["odometry"] == summary["capture"]["n_frames"] == 30
     assert summary["received"]["cloud"] >= 1 and summary["received"]["map"] >= 1
     assert summary["output_frame_ids"] == ["map"]
-    assert "| raw (gicp odometry) |" in proc.stdout and "| refined (balm) |" in proc.stdout
+    assert "| raw (gt+drift odometry) |" in proc.stdout and "| refined (balm) |" in proc.stdout
     # the saved files read back and re-score to the printed figures
     stamps, poses = read_tum(out / "refined" / "trajectory.tum")
-    assert len(stamps) == 20 and np.all(np.isfinite(poses))
+    assert len(stamps) == 30 and np.all(np.isfinite(poses))
     gt = read_ply(out / "capture_gt_surface.ply")["points"]
     refined_points = read_ply(out / "refined" / "map.ply")["points"]
     gt_stamps, gt_poses = read_tum(out / "capture_gt.tum")
