@@ -16,8 +16,13 @@
    the normal's dependence is dropped, which leaves the gradient exact (n_v minimises the
    Rayleigh quotient, so its first-order effect on the cost vanishes) and approximates the
    Hessian. Poses are perturbed on the left about the window centroid o:
-   ``w' = w + omega x (w - o) + v``. LM damping adapts to whether the true eigenvalue cost
-   fell. The first ``max(1, n_fixed)`` poses stay fixed (the gauge).
+   ``w' = w + omega x (w - o) + v``. The minimised cost is the eigenvalue cost divided by
+   ``plane_sigma_m^2`` plus a Gaussian prior that keeps each free pose near its odometry
+   estimate (``prior_sigma_m``, ``prior_sigma_deg``): sparse object-scale windows leave some
+   directions unconstrained by the planes, and without it BA drifts there. Each iteration's
+   step is capped (``max_step_m``, ``max_step_deg``); LM damping adapts to whether the true
+   cost fell. The first ``max(1, n_fixed)`` poses stay fixed (the gauge). The prior is our
+   addition; BALM itself has none.
 4. Association and LM are repeated ``outer_iterations`` times; the output is the union of all
    (not subsampled) points under the refined poses.
 """
