@@ -64,3 +64,14 @@ def test_registration_and_sampling_losses():
     assert float(registration_loss(pts, shifted, eye)) == pytest.approx(0.3)
     assert float(sampling_loss(pts, pts)) == pytest.approx(0.0, abs=1e-12)
     assert float(sampling_loss(pts + torch.tensor([0.0, 0.0, 0.1], dtype=torch.float64), pts)) > 0
+
+
+def test_sampling_loss_ignores_unobserved_target_surface():
+    rng = np.random.default_rng(4)
+    observed = torch.from_numpy(rng.uniform(0, 1, (1, 200, 3)) * [1, 1, 0])  # the z=0 face was seen
+    hidden = torch.from_numpy(rng.uniform(0, 1, (1, 100, 3)) * [1, 1, 0] + [0, 0, 2.0])  # a face never seen
+    target = torch.cat([observed, hidden], 1)
+    full = float(sampling_loss(observed, target))
+    masked = float(sampling_loss(observed, target, observed=observed, observable_distance=0.25))
+    assert masked == pytest.approx(0.0, abs=1e-9)
+    assert full > 1.0  # the hidden face dominates the plain Eq. 3 value

@@ -28,6 +28,19 @@ def correspondence_loss(similarity: torch.Tensor, source: torch.Tensor, target: 
     return (nll * valid).sum() / valid.sum().clamp_min(1)
 
 
-def sampling_loss(output: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """L_S: symmetric squared Chamfer distance (Eq. 3), batch mean; (B, S, 3) vs (B, M, 3)."""
-    return chamfer_distance(output, target).cd.mean()
+def sampling_loss(output: torch.Tensor, target: torch.Tensor, observed: torch.Tensor | None = None,
+                  observable_distance: float = 0.25) -> torch.Tensor:
+    """L_S: symmetric squared Chamfer distance (Eq. 3), batch mean; (B, S, 3) vs (B, M, 3).
+
+    With ``observed`` (B, N, 3), the network's input, the target->output half counts only the
+    target points within ``observable_distance`` of some input point: surface the sensor never
+    saw cannot be sampled from the input, and without the mask that half of the loss (large and
+    object-dependent) pulls outputs off the surface into the holes. (Our deviation from Eq. 3.)
+    """
+    if observed is None:
+        return chamfer_distance(output, target).cd.mean()
+    to_target = knn_points(output, target, 1).dists_sq[..., 0].mean(1)
+    visible = knn_points(target, observed, 1).dists_sq[..., 0] < observable_distance ** 2
+    back = knn_points(target, output, 1).dists_sq[..., 0]
+    from_target = (back * visible).sum(1) / visible.sum(1).clamp_min(1)
+    return (to_target + from_target).mean()

@@ -3,7 +3,8 @@
 * PCR step: a batch of registration pairs -> soft-correspondence weighted SVD ->
   L_R (Eq. 2) + beta * KL + gamma * correspondence NLL (our addition: it gives the similarity
   matrix a direct signal, which a 40-minute CPU budget needs).
-* PCS step: a batch of sampling sets -> O -> L_S (Chamfer, Eq. 3). The input weights are all
+* PCS step: a batch of sampling sets -> O -> L_S (Chamfer, Eq. 3, with the target->output
+  half restricted to the target surface the input observed; see losses.sampling_loss). The input weights are all
   ones in half the steps (first cycle iteration) and random in [0.2, 1] otherwise, so the network
   learns to use the R*D channel without trusting it blindly.
 
@@ -47,6 +48,7 @@ class TrainSettings:
     beta_kl: float = 1e-3
     gamma_corr: float = 1.0
     corr_max_distance: float = 0.15
+    observable_distance: float = 0.25
     seed: int = 0
     num_threads: int = 1
     checkpoint_every: int = 100
@@ -97,7 +99,7 @@ def pcs_step(model: DSMNet, data: SamplingData, rng: np.random.Generator, settin
     # time; the weights still reach the network through its input channel
     seed_idx = farthest_point_sample(x, n_out, start_index=int(rng.integers(x.shape[1])))
     out = model.pcs(x, weights, n_output=n_out, seed_idx=seed_idx)
-    chamfer = sampling_loss(out.points, y)
+    chamfer = sampling_loss(out.points, y, observed=x, observable_distance=settings.observable_distance)
     return {"loss": chamfer, "chamfer": chamfer}
 
 
