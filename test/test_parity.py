@@ -117,11 +117,8 @@ def test_node_fed_by_replay_equals_refine_bag(tmp_path: Path, monkeypatch) -> No
         rc, took_s = interrupt(node, timeout_s=30)
         probe.close()
     log = (tmp_path / "refiner.log").read_text(errors="replace")
-    # Parity is this test's subject; the node's exit status on SIGINT is test_ros2_run's. Under load
-    # the node's SIGINT path has been seen to exit 1 (RCLError from executor.spin after the signal
-    # handler invalidated the context) after it had written its files, so only demand a clean save.
-    assert rc is not None, f"refiner did not exit within 30 s of SIGINT; log tail:\n{log[-3000:]}"
-    assert "save_on_shutdown: wrote" in log, f"refiner exit status {rc}, no save; log tail:\n{log[-3000:]}"
+    assert rc == 0, f"refiner exit status {rc} after SIGINT; log tail:\n{log[-3000:]}"
+    assert "save_on_shutdown: wrote" in log, f"refiner wrote no files on SIGINT; log tail:\n{log[-3000:]}"
 
     # same refined keyframe poses
     online_stamps, online_poses = read_tum(node_out / "trajectory.tum")

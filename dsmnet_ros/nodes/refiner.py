@@ -21,6 +21,7 @@ refined.
 from __future__ import annotations
 
 import collections
+import signal
 import sys
 import threading
 import time
@@ -37,6 +38,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
@@ -450,26 +452,50 @@ class RefinerNode(Node):
                 self.get_logger().error(f"save_on_shutdown failed: {err}")
 
 
+def _spin(executor: MultiThreadedExecutor, stop: threading.Event) -> None:
+    try:
+        executor.spin()
+    except ExternalShutdownException:
+        pass
+    finally:
+        stop.set()
+
+
 def main(argv: list[str] | None = None) -> int:
-    rclpy.init(args=argv if argv is not None else sys.argv)
+    """Run the node until SIGINT/SIGTERM; exit 0 after a clean, ordered shutdown.
+
+    rclpy's own signal handler shuts the context down from inside the signal, while executor
+    threads may still be waiting on it (seen as ``RCLError: context is not valid`` or a crash
+    under load). So the signals only set an event here; the main thread then stops the worker,
+    flushes and saves (context still valid), stops and joins the executor, and only then shuts
+    rclpy down.
+    """
+    rclpy.init(args=argv if argv is not None else sys.argv,
+               signal_handler_options=SignalHandlerOptions.NO)
     try:
         node = RefinerNode()
     except (DsmnetError, ParameterException) as err:
         rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {err}")
         rclpy.try_shutdown()
         return 2
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     executor = MultiThreadedExecutor(num_threads=4)
     executor.add_node(node)
+    spin_thread = threading.Thread(target=_spin, args=(executor, stop), name="executor", daemon=True)
+    spin_thread.start()
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        while not stop.wait(0.2):
+            pass
     finally:
         node.stop_worker()
-        executor.shutdown(timeout_sec=5.0)
         node.finish()
+        executor.shutdown(timeout_sec=5.0)
+        spin_thread.join(timeout=5.0)
         node.destroy_node()
         rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return 0
 
 
