@@ -67,7 +67,7 @@ def auto_config(frames_points_sensor: Sequence[np.ndarray], **overrides) -> Odom
     """Scale the configuration to the scene from the median range r of the first non-empty frame.
 
     ICP/GICP: voxel = 1.5 % of r below r = 5 m (an object at 2 m gets 3 cm voxels), small_gicp's
-    road default of 0.25 m above; gate = 10 voxels.
+    road default of 0.25 m above; gate = 10 voxels; points beyond 5 r (objects) or 100 m are ignored.
     KISS-ICP: 2.5 % of r (5 cm at 2 m, measured best on HPMB captures) below r = 5 m, and its
     road default of 1 m above (finer voxels cost seconds per 100k-point frame without helping).
     """
@@ -78,7 +78,7 @@ def auto_config(frames_points_sensor: Sequence[np.ndarray], **overrides) -> Odom
     voxel = float(np.clip(0.015 * median_range, 0.01, 0.5)) if median_range < 5.0 else 0.25
     kiss_voxel = float(np.clip(0.025 * median_range, 0.02, 1.0)) if median_range < 5.0 else 1.0
     base = OdometryConfig(voxel_m=voxel, max_correspondence_m=10 * voxel, kiss_voxel_m=kiss_voxel,
-                          max_range_m=max(5.0 * median_range, 1.0) if median_range < 10 else 100.0)
+                          max_range_m=max(5.0 * median_range, 1.0) if median_range < 5.0 else 100.0)
     return replace(base, **overrides)
 
 

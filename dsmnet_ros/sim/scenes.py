@@ -74,9 +74,21 @@ def make_street_scene(*, seed: int = 0, length_m: float = 120.0) -> StreetScene:
         while s < length_m + 5:  # building blocks with gaps (alleys)
             width = rng.uniform(8.0, 20.0)
             depth, height = rng.uniform(8.0, 15.0), rng.uniform(5.0, 20.0)
-            xy, yaw = at(s + width / 2, side * (rng.uniform(8.0, 12.0) + depth / 2))
+            setback = rng.uniform(8.0, 12.0)
+            xy, yaw = at(s + width / 2, side * (setback + depth / 2))
             parts.append((_box([width, depth, height], [xy[0], xy[1], height / 2], yaw_deg=yaw), 0.6))
             counts["buildings"] += 1
+            # facade relief: pilasters every 2.5-5 m and a ground-floor step, so that a facade is
+            # not a plane that slides freely along the street under ICP
+            u = s + rng.uniform(0.3, 1.5)
+            while u < s + width - 0.3:
+                pxy, _ = at(u, side * (setback - 0.15))
+                parts.append((_box([0.4, 0.3, height], [pxy[0], pxy[1], height / 2], yaw_deg=yaw), 0.5))
+                u += rng.uniform(2.5, 5.0)
+            if rng.random() < 0.6:
+                sxy, _ = at(s + width / 2, side * (setback - 0.4))
+                parts.append((_box([width * rng.uniform(0.3, 0.8), 0.8, rng.uniform(2.5, 3.5)],
+                                   [sxy[0], sxy[1], 1.5], yaw_deg=yaw), 0.4))
             s += width + rng.uniform(1.0, 6.0)
         s = rng.uniform(0.0, 10.0)
         while s < length_m:
