@@ -97,3 +97,14 @@ def test_bad_options_name_the_field(bad):
     field = next(iter(bad))
     with pytest.raises(ConfigError, match=f"backend.balm.{field}"):
         make_backend("balm", bad)
+
+
+def test_plane_cost_matches_a_per_voxel_eigenvalue_reference():
+    rng = np.random.default_rng(6)
+    points = rng.normal(size=(300, 3))
+    voxel = rng.integers(0, 7, size=300)
+    expected = 0.0
+    for v in range(7):
+        q = points[voxel == v]
+        expected += len(q) * np.linalg.eigvalsh(np.cov(q.T, bias=True))[0]
+    assert plane_cost(points, voxel, 7) == pytest.approx(expected, rel=1e-10)

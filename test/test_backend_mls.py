@@ -85,3 +85,38 @@ def test_bad_options_name_the_field(bad):
     field = next(iter(bad))
     with pytest.raises(ConfigError, match=f"backend.mls.{field}"):
         make_backend("mls", bad)
+
+
+def _naive_mls(points: np.ndarray, opts: MlsOptions) -> np.ndarray:
+    """Point-by-point reference: ball query, weighted plane frame, weighted polynomial lstsq."""
+    out = points.copy()
+    h2 = (opts.gauss_scale * opts.search_radius) ** 2
+    for i, p in enumerate(points):
+        d = np.linalg.norm(points - p, axis=1)
+        idx = np.flatnonzero(d <= opts.search_radius)
+        idx = idx[np.argsort(d[idx], kind="stable")][: opts.max_neighbors]
+        if len(idx) < opts.min_neighbors:
+            continue
+        q = points[idx]
+        w = np.exp(-d[idx] ** 2 / h2)
+        c = (w[:, None] * q).sum(0) / w.sum()
+        cov = ((q - c).T * w) @ (q - c) / w.sum()
+        _, vec = np.linalg.eigh(cov)
+        n, v, u = vec[:, 0], vec[:, 1], vec[:, 2]
+        x, y, z = (q - c) @ u, (q - c) @ v, (q - c) @ n
+        A = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+        coef, *_ = np.linalg.lstsq(A * np.sqrt(w)[:, None], z * np.sqrt(w), rcond=None)
+        px, py = (p - c) @ u, (p - c) @ v
+        out[i] = c + px * u + py * v + np.array([1, px, py, px * px, px * py, py * py]) @ coef * n
+    return out
+
+
+def test_vectorised_mls_matches_the_naive_reference():
+    rng = np.random.default_rng(5)
+    points = _noisy_sphere(rng, 400, 0.3, 0.005)
+    opts = MlsOptions(search_radius=0.12, max_neighbors=25, polynomial_order=2)
+    fast, _ = mls_project(points, opts)
+    # eigenvector signs may differ (the projection does not depend on them); the fast path's tiny
+    # ridge term moves points by micrometres
+    np.testing.assert_allclose(fast, _naive_mls(points, opts), atol=2e-5)
+    assert np.abs(fast - points).max() > 1e-3  # and the points did move
