@@ -244,8 +244,6 @@ def main(argv: list[str] | None = None) -> int:
     node_log = open(out / "refiner.log", "wb")  # noqa: SIM115 - closed in finally
     proc = subprocess.Popen(cmd, stdout=node_log, stderr=subprocess.STDOUT)
     collector = None
-    replay = None
-    rc = 1
     try:
         collector = Collector()
         if not wait_until(lambda: proc.poll() is None and collector.refiner_ready(), 60.0):
@@ -258,7 +256,11 @@ def main(argv: list[str] | None = None) -> int:
                       "--topics", "/points", "/odom", "--rate", str(args.rate), "--wait-for-subscribers", "1",
                       "--quiet"]
         log("replaying /points and /odom: " + " ".join(["dsmnet", *replay_cmd[3:]]))
-        replay = subprocess.run(replay_cmd, capture_output=True, text=True, timeout=args.timeout)
+        try:
+            replay = subprocess.run(replay_cmd, capture_output=True, text=True, timeout=args.timeout)
+        except subprocess.TimeoutExpired:
+            log(f"error: dsmnet replay did not finish within {args.timeout:.0f} s")
+            return 1
         if replay.returncode != 0:
             log(f"error: dsmnet replay exited with {replay.returncode}: {replay.stderr.strip()[-500:]}")
             return 1
@@ -352,8 +354,7 @@ def main(argv: list[str] | None = None) -> int:
     log(f"F-score@1% {scores[0].fscore:.3f} -> {scores[1].fscore:.3f} ({'+' if gained >= 0 else ''}{gained:.3f}); "
         f"wrote {figure}, {out / 'summary.json'}, {refined_dir / 'map.ply'}, {refined_dir / 'trajectory.tum'} "
         f"({summary['wall_s']:.0f} s)")
-    rc = 0 if proc.returncode == 0 else 1
-    return rc
+    return 0 if proc.returncode == 0 else 1
 
 
 if __name__ == "__main__":
