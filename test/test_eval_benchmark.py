@@ -124,7 +124,7 @@ def test_cli_quick_preset_end_to_end_on_the_simulator(tmp_path):
 
     results = tmp_path / "RESULTS.md"
     proc = subprocess.run(
-        [sys.executable, "-m", "dsmnet_ros.tools.cli", "benchmark", "--preset", "quick", "--methods", "none", "balm",
+        [sys.executable, "-m", "dsmnet_ros.tools.cli", "benchmark", "--quick", "--methods", "none", "balm",
          "--results", str(results), "--json", str(tmp_path / "benchmark_results.json"), "--quiet"],
         capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]

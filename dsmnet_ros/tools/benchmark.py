@@ -3,7 +3,7 @@
 Examples::
 
     dsmnet benchmark                      # the default set (docs/RESULTS.md), <= 30 min here
-    dsmnet benchmark --preset quick       # ~1 min smoke run
+    dsmnet benchmark --quick              # ~1 min smoke run (= --preset quick)
     dsmnet benchmark --objects chair lamp --sensors vlp16 --odometries gicp --methods none mls
 
 The logic lives in :mod:`dsmnet_ros.eval.benchmark`; this module only parses arguments, prints
@@ -25,6 +25,7 @@ from dsmnet_ros.io.atomic import atomic_write_text
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", choices=("default", "quick"), default="default",
                         help="base set of objects/sensors/odometries (default: the RESULTS.md set)")
+    parser.add_argument("--quick", action="store_true", help="shorthand for --preset quick (~1 min)")
     parser.add_argument("--objects", nargs="+", help="object names (dsmnet_ros.sim.objects)")
     parser.add_argument("--seeds", nargs="+", type=int, help="held-out object seeds (EVAL_SEEDS)")
     parser.add_argument("--sensors", nargs="+", choices=bench.SENSORS)
@@ -45,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> bench.BenchmarkConfig:
-    config = bench.preset(args.preset)
+    config = bench.preset("quick" if args.quick else args.preset)
     if args.objects:
         config.objects = list(args.objects)
     if args.seeds:
