@@ -148,3 +148,15 @@ def test_cli_rejects_a_training_seed(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "dsmnet_ros.tools.cli", "benchmark", "--seeds", "5",
                            "--results", str(tmp_path / "R.md")], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "seed=5 is not a held-out seed" in proc.stderr
+
+
+def test_benchmark_is_reproducible_apart_from_times():
+    config = bench.BenchmarkConfig(objects=["sphere"], seeds=[10_001], sensors=["xt32"], odometries=["icp"],
+                                   methods=["none", "mls", "balm"], vehicle=False)
+
+    def figures(results):
+        return [{k: v for k, v in r.items() if k != "s_per_window"} for r in bench.rows_as_dicts(results.object_rows)]
+
+    first = bench.run_benchmark(config, capture_loader=_sphere_capture, odometry_runner=_noisy_odometry)
+    second = bench.run_benchmark(config, capture_loader=_sphere_capture, odometry_runner=_noisy_odometry)
+    assert figures(first) == figures(second)
