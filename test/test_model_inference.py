@@ -139,3 +139,15 @@ def test_shipped_weights_reduce_pose_error_on_held_out_pair(tmp_path):
     before, after = np.array(before), np.array(after)
     assert np.median(after[:, 1]) < 0.5 * np.median(before[:, 1])
     assert np.median(after[:, 0]) < np.median(before[:, 0])
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_refine_agrees_with_cpu(tiny_weights):
+    rng = np.random.default_rng(5)
+    points, poses = _window(rng)
+    cpu = DSMNetInference.from_weights(tiny_weights, device="cpu", iterations=1).refine(points, poses, n_fixed=1)
+    gpu = DSMNetInference.from_weights(tiny_weights, device="cuda", iterations=1).refine(points, poses, n_fixed=1)
+    for k in range(len(points)):
+        E_R, E_t = pose_error(gpu.T_world_sensor[k], cpu.T_world_sensor[k])
+        assert E_R < 0.5 and E_t < 0.01
+    assert gpu.points_world.shape == cpu.points_world.shape

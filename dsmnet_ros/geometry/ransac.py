@@ -111,7 +111,10 @@ def ransac_rigid(source: torch.Tensor, target: torch.Tensor, *, weights: torch.T
     w = torch.ones(N, dtype=source.dtype, device=source.device) if weights is None else weights.to(source.dtype)
     if sample_indices is None:
         probs = (w.clamp_min(0) + 1e-6).expand(n_hypotheses, N)
-        sample_indices = torch.multinomial(probs, 3, replacement=False, generator=generator)
+        if generator is not None and generator.device != probs.device:  # a CPU generator drives CUDA runs too
+            sample_indices = torch.multinomial(probs.cpu(), 3, replacement=False, generator=generator).to(probs.device)
+        else:
+            sample_indices = torch.multinomial(probs, 3, replacement=False, generator=generator)
     H = sample_indices.shape[0]
     Ts = weighted_svd(source[sample_indices], target[sample_indices])  # (H, 4, 4)
     moved = source[None] @ Ts[:, :3, :3].transpose(1, 2) + Ts[:, None, :3, 3]  # (H, N, 3)

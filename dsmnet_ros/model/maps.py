@@ -34,8 +34,9 @@ def distribution_d(local_mu: torch.Tensor, local_logvar: torch.Tensor, global_mu
         (B, N) sum over the M samples of the mean (over channels) global log-likelihood.
     """
     std_l = torch.exp(0.5 * local_logvar)
-    eps = torch.randn((n_samples, *local_mu.shape), dtype=local_mu.dtype, device=local_mu.device,
-                      generator=generator)
+    gen_device = generator.device if generator is not None else local_mu.device
+    eps = torch.randn((n_samples, *local_mu.shape), dtype=local_mu.dtype, device=gen_device,
+                      generator=generator).to(local_mu.device)
     samples = local_mu[None] + eps * std_l[None]  # (M, B, N, C)
     mu_g = global_mu[None, :, None, :]
     logvar_g = global_logvar[None, :, None, :]
