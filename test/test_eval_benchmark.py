@@ -160,3 +160,11 @@ def test_benchmark_is_reproducible_apart_from_times():
     first = bench.run_benchmark(config, capture_loader=_sphere_capture, odometry_runner=_noisy_odometry)
     second = bench.run_benchmark(config, capture_loader=_sphere_capture, odometry_runner=_noisy_odometry)
     assert figures(first) == figures(second)
+
+
+def test_backend_overrides_reach_both_scales():
+    config = bench.BenchmarkConfig(backend_overrides={"mls": {"search_radius": 0.123}})
+    assert config.options("object")["mls"]["search_radius"] == 0.123
+    assert config.options("vehicle")["mls"]["search_radius"] == 0.123
+    assert config.options("object")["balm"] == bench.OBJECT_OPTIONS["balm"]
+    assert bench.OBJECT_OPTIONS["mls"]["search_radius"] != 0.123  # the module defaults are untouched

@@ -163,6 +163,13 @@ class BenchmarkConfig:
     vehicle_odometries: list[str] = field(default_factory=lambda: ["gicp", "kiss"])
     vehicle_seed: int = 10_000
     vehicle_tau_m: float = 0.1
+    #: per-backend option overrides applied at both scales, e.g. {"dsmnet": {"weights": "my.pt"}}
+    backend_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def options(self, scale: str) -> dict[str, dict[str, Any]]:
+        """Backend options for ``scale`` ('object' or 'vehicle') with the overrides applied."""
+        base = OBJECT_OPTIONS if scale == "object" else VEHICLE_OPTIONS
+        return {name: {**opts, **self.backend_overrides.get(name, {})} for name, opts in base.items()}
     vehicle_pipeline: PipelineSettings = field(default_factory=lambda: PipelineSettings(
         window_size=5, window_stride=2, keyframe_min_translation_m=0.5, keyframe_min_rotation_deg=5.0,
         keyframe_voxel_m=0.1, map_voxel_m=0.1))
@@ -397,7 +404,7 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
     t_start = time.perf_counter()
     pending: dict[str, str] = {}
     for method in config.methods:
-        ok, why = backend_available(method, OBJECT_OPTIONS[METHOD_BACKENDS[method]])
+        ok, why = backend_available(method, config.options("object")[METHOD_BACKENDS[method]])
         if not ok:
             pending[method] = why
             say(f"[benchmark] {method}: pending ({why})")
@@ -438,7 +445,7 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
                     say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
                     object_rows += run_all(
                         capture, lambda m, o=object_name, s=seed, se=sensor, od=odometry: Row(o, s, se, od, m),
-                        OBJECT_OPTIONS, config.pipeline, trajectory=False)
+                        config.options("object"), config.pipeline, trajectory=False)
     vehicle_rows: list[Row] = []
     if config.vehicle:
         t0 = time.perf_counter()
@@ -450,7 +457,7 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
             say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
             vehicle_rows += run_all(
                 capture, lambda m, od=odometry: Row("vehicle", config.vehicle_seed, config.vehicle_sensor, od, m),
-                VEHICLE_OPTIONS, config.vehicle_pipeline, trajectory=True, fixed_tau_m=config.vehicle_tau_m)
+                config.options("vehicle"), config.vehicle_pipeline, trajectory=True, fixed_tau_m=config.vehicle_tau_m)
     return BenchmarkResults(object_rows, vehicle_rows, config, pending, time.perf_counter() - t_start,
                             machine_description())
 

@@ -32,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--odometries", nargs="+", choices=bench.ODOMETRIES, help="preprocessing")
     parser.add_argument("--methods", nargs="+", choices=bench.METHODS, help="post-processing")
     parser.add_argument("--n-groups", type=int, help="rail groups of the HPMB protocol (18 in the paper)")
+    parser.add_argument("--dsmnet-weights", type=Path, help="weights file of the dsmnet backend (default: shipped)")
     parser.add_argument("--no-vehicle", action="store_true", help="skip the vehicle-scale table")
     parser.add_argument("--vehicle-frames", type=int, help="frames of the vehicle-scale sequence")
     parser.add_argument("--vehicle-odometries", nargs="+", choices=bench.ODOMETRIES, help="vehicle-scale odometries")
@@ -59,6 +60,10 @@ def config_from_args(args: argparse.Namespace) -> bench.BenchmarkConfig:
         config.methods = list(args.methods)
     if args.n_groups is not None:
         config.n_groups = args.n_groups
+    if args.dsmnet_weights is not None:
+        if not args.dsmnet_weights.is_file():
+            raise FileNotFoundError(f"--dsmnet-weights {args.dsmnet_weights} does not exist")
+        config.backend_overrides["dsmnet"] = {"weights": str(args.dsmnet_weights)}
     if args.no_vehicle:
         config.vehicle = False
     if args.vehicle_frames is not None:
