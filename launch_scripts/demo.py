@@ -78,14 +78,34 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def choose_backend(requested: str) -> tuple[str, str]:
     """(backend name, why)."""
-    if requested != "auto":
-        return requested, "requested"
     from dsmnet_ros.eval.benchmark import backend_available
+
+    if requested != "auto":
+        from dsmnet_ros.pipeline.backend import make_backend
+
+        try:  # refine a tiny window: a backend that loads lazily (dsmnet) must fail here, not in the node
+            make_backend(requested)
+            probe = backend_available_name(requested)
+        except Exception as err:  # noqa: BLE001 - reported as one line
+            probe = (False, f"{type(err).__name__}: {err}")
+        if not probe[0]:
+            raise SystemExit(f"[demo] error: backend {requested!r} is not usable here: {probe[1]}")
+        return requested, "requested"
 
     ok, why = backend_available("dsmnet")
     if ok:
         return "dsmnet", "auto: the dsmnet weights load"
     return "balm", f"auto: dsmnet unavailable ({why}); using the BALM-style baseline"
+
+
+def backend_available_name(backend: str) -> tuple[bool, str]:
+    """Probe a backend by its registry name (the benchmark probes by method name)."""
+    from dsmnet_ros.eval.benchmark import METHOD_BACKENDS, backend_available
+
+    method = next((m for m, b in METHOD_BACKENDS.items() if b == backend), None)
+    if method is None:
+        return True, ""  # gicp and other backends outside the benchmark: built above, used as is
+    return backend_available(method)
 
 
 def backend_params(backend: str) -> dict[str, object]:
