@@ -12,7 +12,7 @@ from dsmnet_ros.sim.capture import simulate_hpmb, simulate_vehicle
 
 @pytest.fixture(scope="module")
 def street():
-    return simulate_vehicle(sensor="vlp16", n_frames=10, seed=3, gt_max_views=1)
+    return simulate_vehicle(sensor="vlp16", n_frames=30, seed=3, gt_max_views=1)  # ~10 m from rest
 
 
 @pytest.fixture(scope="module")
@@ -26,12 +26,12 @@ def _errors(poses, gt):
 
 def test_gicp_tracks_a_street_drive(street):
     poses = run_odometry(street.frames_xyz(), street.stamps_ns, "gicp", initial=street.T_world_sensor_gt[0])
-    assert poses.shape == (10, 4, 4)
+    assert poses.shape == (30, 4, 4)
     assert np.allclose(poses[0], street.T_world_sensor_gt[0])
     errors = _errors(poses, street.T_world_sensor_gt)
     travelled = np.linalg.norm(street.T_world_sensor_gt[-1, :3, 3] - street.T_world_sensor_gt[0, :3, 3])
     assert travelled > 7.0
-    assert errors[:, 1].max() < 0.1 and errors[:, 0].max() < 1.5  # metres, degrees over 7 m
+    assert errors[:, 1].max() < 0.1 and errors[:, 0].max() < 1.5  # metres, degrees over 10 m
     # rigid outputs: orthonormal rotations, exact last row
     R = poses[:, :3, :3]
     assert np.allclose(np.swapaxes(R, 1, 2) @ R, np.eye(3), atol=1e-9)

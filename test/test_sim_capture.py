@@ -163,10 +163,14 @@ def test_vehicle_capture():
     cap = simulate_vehicle(sensor="vlp16", n_frames=4, seed=1, gt_max_views=2)
     assert cap.n_frames == 4 and cap.metadata["kind"] == "vehicle"
     assert min(len(p) for p in cap.points) > 10_000  # street scale: most rays return
-    moved = np.linalg.norm(cap.T_world_sensor_gt[-1, :3, 3] - cap.T_world_sensor_gt[0, :3, 3])
-    assert moved == pytest.approx(3 * 0.8, rel=0.05)  # 8 m/s at 10 Hz
-    assert np.all(cap.metadata["scene"]["buildings"] > 0 for _ in [0])
-    assert cap.metadata["scene"]["cars"] > 0 and cap.metadata["scene"]["trees"] + cap.metadata["scene"]["poles"] > 0
+    steps = np.linalg.norm(np.diff(cap.T_world_sensor_gt[:, :2, 3], axis=0), axis=1)
+    # from rest at 2.5 m/s^2, 10 Hz: 1.25 cm, then 3.75 cm, 6.25 cm (a = 2.5 m/s^2 * 0.01 s^2 per step)
+    assert steps == pytest.approx([0.0125, 0.0375, 0.0625], rel=0.05)
+    long_drive = simulate_vehicle(sensor="vlp16", n_frames=40, seed=1, gt_max_views=1, odometry="gt")
+    cruise = np.linalg.norm(np.diff(long_drive.T_world_sensor_gt[-5:, :2, 3], axis=0), axis=1)
+    assert cruise == pytest.approx([0.8] * 4, rel=0.02)  # 8 m/s at 10 Hz once at speed
+    scene = cap.metadata["scene"]
+    assert scene["buildings"] > 0 and scene["cars"] > 0 and scene["trees"] + scene["poles"] > 0
 
 
 def test_simulator_input_errors():

@@ -25,7 +25,7 @@ from dsmnet_ros.sim.objects import load_mesh, make_object
 from dsmnet_ros.sim.raycast import RayScene, scan, xyz
 from dsmnet_ros.sim.scenes import make_street_scene
 from dsmnet_ros.sim.sensors import SensorModel, get_sensor
-from dsmnet_ros.sim.trajectories import driving_poses, hpmb_poses
+from dsmnet_ros.sim.trajectories import drive_distances, driving_poses, hpmb_poses
 
 #: first frame stamp of every capture (2023-11-14T22:13:20Z), then 1 / rate_hz apart
 START_STAMP_NS = 1_700_000_000_000_000_000
@@ -209,7 +209,8 @@ def simulate_vehicle(*, sensor: str = "hdl64", seed: int = 0, n_frames: int = 50
                      progress: Progress | None = None) -> Capture:
     """Simulate a KITTI-like drive: a street scene (ground, buildings, cars, poles, trees), 10 Hz.
 
-    The vehicle drives the road's centreline at ``speed_mps``; the sensor is level at
+    The vehicle starts from rest, accelerates at 2.5 m/s^2 and drives the road's centreline at
+    ``speed_mps``; the sensor is level at
     ``sensor_height_m`` (KITTI's Velodyne height). Each frame is cast from one pose (no motion
     distortion). The world frame is the scene's. ``gt_surface`` is the noise-free reference
     scanner at up to ``gt_max_views`` poses, thinned to ``gt_voxel_m``.
@@ -221,7 +222,7 @@ def simulate_vehicle(*, sensor: str = "hdl64", seed: int = 0, n_frames: int = 50
     if odometry not in ODOMETRY_SOURCES:
         raise ConfigError(f"odometry={odometry!r} is unknown (choose from {', '.join(ODOMETRY_SOURCES)})")
     sensor_model = get_sensor(sensor)
-    drive_m = n_frames * speed_mps / sensor_model.rate_hz
+    drive_m = float(drive_distances(n_frames, speed_mps=speed_mps, rate_hz=sensor_model.rate_hz)[-1])
     street = make_street_scene(seed=seed, length_m=max(40.0, drive_m + 30.0))
     scene = RayScene(street.mesh, street.reflectivity)
     poses_gt = driving_poses(street.centreline_xy, n_frames=n_frames, speed_mps=speed_mps,

@@ -51,13 +51,28 @@ def hpmb_poses(*, n_groups: int = 18, turns_per_group: int = 5, rail_step_m: flo
     return poses, group, turn.astype(np.float64)
 
 
+def drive_distances(n_frames: int, *, speed_mps: float, rate_hz: float = 10.0,
+                    start_accel_mps2: float = 2.5) -> np.ndarray:
+    """(n_frames,) distance along the road at each frame: constant acceleration from rest up to
+    ``speed_mps``, then constant speed (``start_accel_mps2 = 0``: constant speed throughout)."""
+    t = np.arange(n_frames) / rate_hz
+    if start_accel_mps2 <= 0:
+        return t * speed_mps
+    t_ramp = speed_mps / start_accel_mps2
+    return np.where(t < t_ramp, 0.5 * start_accel_mps2 * t**2, speed_mps * (t - t_ramp / 2))
+
+
 def driving_poses(centreline_xy: np.ndarray, *, n_frames: int, speed_mps: float, rate_hz: float = 10.0,
-                  sensor_height_m: float = 1.73, sway_deg: float = 0.5, seed: int = 0) -> np.ndarray:
+                  sensor_height_m: float = 1.73, sway_deg: float = 0.5, seed: int = 0,
+                  start_accel_mps2: float = 2.5) -> np.ndarray:
     """Poses of a vehicle driving along a polyline at constant speed.
 
     Args:
         centreline_xy: (P, 2) polyline in the world frame (metres), long enough for the drive.
 
+        start_accel_mps2: the drive starts from rest and accelerates at this rate up to
+            ``speed_mps`` (0: start at full speed). Odometry starts from a zero-velocity
+            prediction, as on a real car leaving the kerb.
         sway_deg: amplitude of the body's pitch and roll on its suspension (two seeded sinusoids
             of 1.2 to 2.5 s period each, plus 2 cm of heave). A perfectly rigid, level platform
             over flat ground would give identical ground rings in every scan, which pins
@@ -70,7 +85,7 @@ def driving_poses(centreline_xy: np.ndarray, *, n_frames: int, speed_mps: float,
     pts = np.asarray(centreline_xy, dtype=np.float64)
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     arclen = np.concatenate([[0.0], np.cumsum(seg)])
-    s = np.arange(n_frames) * speed_mps / rate_hz
+    s = drive_distances(n_frames, speed_mps=speed_mps, rate_hz=rate_hz, start_accel_mps2=start_accel_mps2)
     if s[-1] > arclen[-1] - 1.0:
         raise ConfigError(f"n_frames={n_frames} at {speed_mps} m/s needs {s[-1]:.0f} m of road, "
                           f"the scene has {arclen[-1]:.0f} m")
