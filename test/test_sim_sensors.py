@@ -148,8 +148,12 @@ def test_occupancy_mask_keeps_every_hit_of_thin_objects(name):
     scene = RayScene(make_object(name, 11))
     dense = get_sensor("reference").with_overrides(
         elevations_deg=tuple(float(e) for e in np.arange(-30.0, 30.01, 0.2)), azimuth_step_deg=0.2)
+    from dsmnet_ros.sim.raycast import _occupied_rays
+
     for turn in (0.0, 130.0):
-        T = hpmb_viewpoint(turn_deg=turn, rail_offset_m=0.3, distance_m=1.5, sensor_height_m=0.5)
+        T = hpmb_viewpoint(turn_deg=turn, rail_offset_m=0.3, distance_m=2.0, sensor_height_m=0.5)
         full = scan(scene, dense, T, np.random.default_rng(0), noise=False, dropout=False, windowed=False)
         fast = scan(scene, dense, T, np.random.default_rng(0), noise=False, dropout=False)
         assert len(full) > 1000 and full.tobytes() == fast.tobytes()
+        mask = _occupied_rays(scene, T, dense.rays()[0])
+        assert mask is not None and mask.mean() < 0.1  # the fast path did skip most rays

@@ -79,11 +79,11 @@ class RayScene:
         ranges = np.where(face >= 0, result["tfar"].astype(np.float64), np.inf)
         return ranges, face
 
-    def surface_samples(self, spacing_m: float = 0.005) -> np.ndarray:
-        """(S, 3) float64 points sampled on the mesh about ``spacing_m`` apart (seeded, cached)."""
+    def surface_samples(self, spacing_m: float = 0.008) -> np.ndarray:
+        """(S, 3) float32 points sampled on the mesh about ``spacing_m`` apart (seeded, cached)."""
         if getattr(self, "_samples", None) is None:
-            count = int(np.clip(self.mesh.area / spacing_m**2, 10_000, 400_000))
-            self._samples = np.asarray(trimesh.sample.sample_surface(self.mesh, count, seed=0)[0], dtype=np.float64)
+            count = int(np.clip(self.mesh.area / spacing_m**2, 10_000, 200_000))
+            self._samples = np.asarray(trimesh.sample.sample_surface(self.mesh, count, seed=0)[0], dtype=np.float32)
         return self._samples
 
     def bounding_sphere(self) -> tuple[np.ndarray, float]:
@@ -172,20 +172,25 @@ def scan(scene: RayScene, sensor: SensorModel | str, T_world_sensor: np.ndarray,
 _MASK_MIN_RAYS = 50_000
 #: angular cell of the occupancy mask in degrees
 _MASK_CELL_DEG = 0.5
+#: nearest surface sample for which 8 mm sample spacing subtends less than one cell (0.46 deg)
+_MASK_MIN_RANGE_M = 1.0
 
 
 def _occupied_rays(scene: RayScene, T_world_sensor: np.ndarray, directions_sensor: np.ndarray) -> np.ndarray | None:
     """Boolean mask of the rays that can hit the scene, from surface samples seen by the sensor.
 
-    Surface samples (5 mm apart) are projected to azimuth/elevation cells of 0.5 deg and the
+    Surface samples (8 mm apart) are projected to azimuth/elevation cells of 0.5 deg and the
     occupied cells dilated by one cell; a ray outside every occupied cell cannot meet the mesh as
-    long as the sample spacing subtends less than a cell (ranges beyond ~0.6 m). Returns None when
-    the scene is too close for that guarantee. Dense reference scans of an object cast ~10x fewer
+    long as the sample spacing subtends less than a cell (ranges beyond 1 m). Returns None when
+    the scene is closer than that. Dense reference scans of an object cast ~10x fewer
     rays this way, with the same hits.
     """
-    samples = (scene.surface_samples() - T_world_sensor[:3, 3]) @ T_world_sensor[:3, :3]
-    distance = np.linalg.norm(samples, axis=1)
-    if distance.min() < 0.6:
+    samples = scene.surface_samples() - T_world_sensor[:3, 3].astype(np.float32)
+    R = T_world_sensor[:3, :3].astype(np.float32)
+    # samples @ R, written out: numpy's matmul is slow for an inner dimension of 3
+    samples = (samples[:, :1] * R[0] + samples[:, 1:2] * R[1] + samples[:, 2:3] * R[2])
+    distance = np.sqrt(np.einsum("ij,ij->i", samples, samples))
+    if distance.min() < _MASK_MIN_RANGE_M:
         return None
     n_az, n_el = int(round(360 / _MASK_CELL_DEG)), int(round(180 / _MASK_CELL_DEG))
 
@@ -203,8 +208,17 @@ def _occupied_rays(scene: RayScene, T_world_sensor: np.ndarray, directions_senso
     for shift_az in (-1, 0, 1):
         for shift_el in (-1, 0, 1):
             dilated |= np.roll(np.roll(grid, shift_az, axis=0), shift_el, axis=1)
-    ra, re = cells(directions_sensor, np.ones(len(directions_sensor)))
-    return dilated[ra, re]
+    cached = _RAY_CELLS.get(id(directions_sensor))
+    if cached is None or cached[0] is not directions_sensor:
+        if len(_RAY_CELLS) >= 64:
+            _RAY_CELLS.clear()
+        cached = (directions_sensor, *cells(directions_sensor, np.ones(len(directions_sensor))))
+        _RAY_CELLS[id(directions_sensor)] = cached
+    return dilated[cached[1], cached[2]]
+
+
+#: cells of the (cached, read-only) ray arrays of SensorModel.rays, keyed by array identity
+_RAY_CELLS: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
 
 def _round_window(window: tuple[float, float] | None) -> tuple[float, float] | None:
