@@ -17,7 +17,8 @@ from dsmnet_ros.errors import ConfigError
 class PCRConfig:
     """Density-aware registration. n_points: every frame is brought to this size (distinct
     points, FPS or repeats) before PCR, in training and inference. refine_*: the inference-only
-    nearest-neighbour weighted-SVD refinement (at most refine_points FPS points per frame). horizons: neighbourhood sizes k of the local encoder (one
+    nearest-neighbour weighted-SVD refinement (at most refine_points FPS points per frame; the
+    gate starts at refine_max_distance in cycle iteration 1, at refine_max_distance_later after). horizons: neighbourhood sizes k of the local encoder (one
     cross-attention per horizon); n_centres/centre_k: the global set abstraction."""
 
     n_points: int = 512
@@ -29,9 +30,10 @@ class PCRConfig:
     temperature_init: float = 0.05
     ransac_hypotheses: int = 256
     ransac_threshold: float = 0.08
-    refine_iterations: int = 20
+    refine_iterations: int = 30
     refine_points: int = 1024
     refine_max_distance: float = 0.6
+    refine_max_distance_later: float = 0.25
     refine_min_distance: float = 0.1
     d_map_samples: int = 4
 

@@ -87,6 +87,16 @@ def _downsample(points: torch.Tensor, n: int) -> torch.Tensor:
     return points[farthest_point_sample(points, n)]
 
 
+def _unique_rows(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 3) -> (distinct rows (U, 3) in first-occurrence order, their first indices (U,))."""
+    _, inverse = torch.unique(points, dim=0, return_inverse=True)
+    n = points.shape[0]
+    first = torch.full((int(inverse.max()) + 1,), n, dtype=torch.long, device=points.device)
+    first = first.scatter_reduce(0, inverse, torch.arange(n, device=points.device), reduce="amin")
+    first = torch.sort(first).values
+    return points[first], first
+
+
 def _propagate(values: torch.Tensor, subset: torch.Tensor, full: torch.Tensor) -> torch.Tensor:
     """Per-point values (n,) on a frame's PCR subset (n, 3) -> (N,) on the full frame (N, 3)
     through each full point's nearest subset point (same frame, so no transform needed)."""
@@ -195,8 +205,11 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
                 dense = refine_subsets[k]
                 full_n = norm.apply(_apply(corrections[k], dense)).double()
                 full_w = _propagate(confidence[i], frames[k], dense).double()
-                T_n, _ = pcr.refine_pose(full_n, target_full_n, reg.T_target_source[i], full_w,
-                                         target_index=target_index)
+                eye = torch.eye(4, dtype=torch.float64, device=device)
+                T_n, _ = pcr.refine_best([eye, reg.T_ransac[i]], full_n, target_full_n, full_w,
+                                         target_index=target_index,
+                                         max_distance=None if iteration == 0 else
+                                         model.config.pcr.refine_max_distance_later)
                 corrections[k] = norm.transform_to_world(T_n) @ corrections[k]
             t1 = time.perf_counter()
             timings["pcr"] += t1 - t0
@@ -219,6 +232,10 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
         for k in range(K):
             s_map[k] = significance_s(_apply(corrections[k], frames[k])[None], out_points[None])[0]
             s_w[k] = s_weights(s_map[k][None])[0]
+        # sparse windows are padded by repeats before PCS, so O can hold exact duplicates; they
+        # would weight the next registration towards a few points
+        out_points, first = _unique_rows(out_points)
+        out_conf = out_conf[first]
         target_full = out_points
         timings["maps"] += time.perf_counter() - t3
     frame_index = torch.cat([torch.full((f.shape[0],), k, dtype=torch.long, device=device)

@@ -43,12 +43,15 @@ class Encoding(NamedTuple):
 
 
 class Registration(NamedTuple):
-    """T_target_source: (B, 4, 4) in normalised units. similarity: (B, N, M) row-softmax M.
+    """T_target_source: (B, 4, 4) in normalised units (the better-scoring of identity and the
+    RANSAC estimate; refined when ``register(refine=True)``). T_ransac: (B, 4, 4) the RANSAC
+    estimate itself. similarity: (B, N, M) row-softmax M.
     significance: (B, N) R map of the source, significance_target: (B, M) R map of the target
     (top-k of the columns). inlier_fraction: (B,) share of weighted source points within the
     final refinement distance."""
 
     T_target_source: torch.Tensor
+    T_ransac: torch.Tensor
     similarity: torch.Tensor
     significance: torch.Tensor
     significance_target: torch.Tensor
@@ -184,21 +187,23 @@ class PCRNet(nn.Module):
         best = sim.argmax(-1)
         matched = gather_points(target, best)
         src64, tgt64 = source.double(), target.double()
-        Ts, fractions = [], []
+        Ts, T_ransac, fractions = [], [], []
         eye = torch.eye(4, dtype=torch.float64, device=source.device)
         for b in range(B):
             ransac = ransac_rigid(src64[b], matched[b].double(), weights=confidence[b].double(),
                                   n_hypotheses=cfg.ransac_hypotheses, inlier_threshold=cfg.ransac_threshold,
                                   generator=generator)
-            candidates = [eye, ransac.T_target_source]
-            scores = [self.alignment_score(src64[b], tgt64[b], T, confidence[b].double()) for T in candidates]
-            T = candidates[int(torch.tensor(scores).argmax())]
-            fraction = 0.0
+            T_ransac.append(ransac.T_target_source)
             if refine:
-                T, fraction = self.refine_pose(src64[b], tgt64[b], T, confidence[b].double())
+                T, fraction = self.refine_best([eye, ransac.T_target_source], src64[b], tgt64[b],
+                                               confidence[b].double())
+            else:
+                candidates = [eye, ransac.T_target_source]
+                scores = [self.alignment_score(src64[b], tgt64[b], T, confidence[b].double()) for T in candidates]
+                T, fraction = candidates[int(torch.tensor(scores).argmax())], 0.0
             Ts.append(T)
             fractions.append(fraction)
-        reg = Registration(torch.stack(Ts), sim, r_source, r_target,
+        reg = Registration(torch.stack(Ts), torch.stack(T_ransac), sim, r_source, r_target,
                            torch.tensor(fractions, dtype=source.dtype, device=source.device))
         return reg, enc_s
 
@@ -209,19 +214,41 @@ class PCRNet(nn.Module):
         return r if source_weights is None else r * source_weights
 
     def alignment_score(self, source: torch.Tensor, target: torch.Tensor, T: torch.Tensor,
-                         weights: torch.Tensor) -> float:
+                        weights: torch.Tensor, target_index: NeighbourIndex | None = None) -> float:
+        """Weighted mean Gaussian kernel (sigma = ransac_threshold) of the NN residuals, in [0, 1]."""
         moved = source @ T[:3, :3].T + T[:3, 3]
-        d2 = knn_points(moved[None], target[None], 1).dists_sq[0, :, 0]
+        index = target_index if target_index is not None else NeighbourIndex(target)
+        d2 = index.query(moved, 1).dists_sq[:, 0]
         sigma2 = self.config.ransac_threshold ** 2
         return float((weights * torch.exp(-d2 / (2 * sigma2))).sum() / weights.sum().clamp_min(1e-12))
 
+    def refine_best(self, candidates: list[torch.Tensor], source: torch.Tensor, target: torch.Tensor,
+                    weights: torch.Tensor, target_index: NeighbourIndex | None = None,
+                    max_distance: float | None = None) -> tuple[torch.Tensor, float]:
+        """Refine the candidates T (the prior first, then RANSAC, ...) and keep the one whose refined pose
+        aligns best (:meth:`alignment_score`): a wrong RANSAC model can score well before
+        refinement and still end far from the surface. Returns (T, inlier fraction)."""
+        index = target_index if target_index is not None else NeighbourIndex(target)
+        if len(candidates) > 1:  # skip refining alternatives that start far behind; the first (the prior) always runs
+            pre = [self.alignment_score(source, target, T0, weights, target_index=index) for T0 in candidates]
+            candidates = [candidates[0]] + [T0 for T0, score in zip(candidates[1:], pre[1:]) if score >= 0.5 * max(pre)]
+        best, best_score = None, -1.0
+        for T0 in candidates:
+            T, fraction = self.refine_pose(source, target, T0, weights, target_index=index,
+                                           max_distance=max_distance)
+            score = self.alignment_score(source, target, T, weights, target_index=index)
+            if score > best_score:
+                best, best_score = (T, fraction), score
+        return best
+
     def refine_pose(self, source: torch.Tensor, target: torch.Tensor, T: torch.Tensor,
-                    weights: torch.Tensor, target_index: NeighbourIndex | None = None
-                    ) -> tuple[torch.Tensor, float]:
+                    weights: torch.Tensor, target_index: NeighbourIndex | None = None,
+                    max_distance: float | None = None) -> tuple[torch.Tensor, float]:
         """Weighted SVD on nearest neighbours, Tukey-weighted, with a shrinking distance gate.
 
         source (N, 3), target (M, 3) normalised float64; T (4, 4) initial T_target_source;
-        weights (N,) learned per-point weights; target_index: a prebuilt index of ``target``.
+        weights (N,) learned per-point weights; target_index: a prebuilt index of ``target``;
+        max_distance: the initial gate (default ``refine_max_distance``).
         Stops early (past half the iterations) once an update moves by less than 1e-4 (normalised units / radians).
         Returns (T, weighted inlier fraction at the final gate)."""
         cfg = self.config
@@ -229,7 +256,8 @@ class PCRNet(nn.Module):
         n = max(cfg.refine_iterations, 1)
         fraction = 0.0
         for it in range(cfg.refine_iterations):
-            gate = cfg.refine_max_distance + (cfg.refine_min_distance - cfg.refine_max_distance) * it / max(n - 1, 1)
+            gate_max = cfg.refine_max_distance if max_distance is None else max_distance
+            gate = gate_max + (cfg.refine_min_distance - gate_max) * it / max(n - 1, 1)
             moved = source @ T[:3, :3].T + T[:3, 3]
             nn_res = index.query(moved, 1)
             dist = nn_res.dists_sq[:, 0].sqrt()
