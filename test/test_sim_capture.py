@@ -182,3 +182,33 @@ def test_simulator_input_errors():
         simulate_hpmb("sofa", distance_m=0.3)
     with pytest.raises(ConfigError, match="n_frames=1"):
         simulate_vehicle(n_frames=1)
+
+
+def _deskewed(points, T_start, T_end, period_s=0.1):
+    from scipy.spatial.transform import Rotation, Slerp
+
+    fraction = points["time"].astype(np.float64) / period_s
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T_start[:3, :3], T_end[:3, :3]])))
+    xyz = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float64)
+    origins = T_start[:3, 3] + fraction[:, None] * (T_end[:3, 3] - T_start[:3, 3])
+    return np.einsum("rij,rj->ri", slerp(fraction).as_matrix(), xyz) + origins
+
+
+def test_motion_distortion_is_undone_by_deskewing_with_the_time_field():
+    from scipy.spatial import cKDTree
+
+    from dsmnet_ros.geometry.se3 import transform_points
+
+    results = {}
+    for distorted in (False, True):
+        cap = simulate_vehicle(sensor="vlp16", n_frames=30, seed=2, gt_max_views=3, motion_distortion=distorted)
+        assert cap.metadata["trajectory"]["motion_distortion"] is distorted
+        k = 28  # about 7 m/s: 0.7 m of travel during the revolution
+        T0, T1 = cap.T_world_sensor_gt[k], cap.T_world_sensor_gt[k + 1]
+        tree = cKDTree(cap.gt_surface)
+        raw = np.percentile(tree.query(transform_points(T0, cap.frames_xyz()[k]))[0], 75)
+        deskewed = np.percentile(tree.query(_deskewed(cap.points[k], T0, T1))[0], 75)
+        results[distorted] = (raw, deskewed)
+    assert results[False][0] < results[False][1]  # static frames: deskewing would distort them
+    assert results[True][1] < results[True][0]  # moving sensor: deskewing puts points back on the surface
+    assert results[True][1] == pytest.approx(results[False][0], rel=0.15)

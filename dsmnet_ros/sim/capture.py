@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dsmnet_ros.errors import ConfigError
-from dsmnet_ros.geometry.se3 import transform_points
+from dsmnet_ros.geometry.se3 import invert, transform_points
 from dsmnet_ros.odometry import ODOMETRY_METHODS, DriftModel, drift_poses, run_odometry
 from dsmnet_ros.sim.objects import load_mesh, make_object
 from dsmnet_ros.sim.raycast import RayScene, scan, xyz
@@ -206,13 +206,17 @@ def simulate_hpmb(object_name: str = "quadruped", *, sensor: str = "vlp16", seed
 def simulate_vehicle(*, sensor: str = "hdl64", seed: int = 0, n_frames: int = 50, speed_mps: float = 8.0,
                      odometry: str = "gt", drift: DriftModel | None = None, gt_max_views: int = 10,
                      gt_step_deg: float = 0.2, gt_voxel_m: float = 0.05, sensor_height_m: float = 1.73,
-                     progress: Progress | None = None) -> Capture:
+                     motion_distortion: bool = False, progress: Progress | None = None) -> Capture:
     """Simulate a KITTI-like drive: a street scene (ground, buildings, cars, poles, trees), 10 Hz.
 
     The vehicle starts from rest, accelerates at 2.5 m/s^2 and drives the road's centreline at
     ``speed_mps``; the sensor is level at
     ``sensor_height_m`` (KITTI's Velodyne height). Each frame is cast from one pose (no motion
-    distortion). The world frame is the scene's. ``gt_surface`` is the noise-free reference
+    distortion) unless ``motion_distortion``: then the sensor moves during each revolution
+    towards the next frame's pose (the last frame extrapolates the last motion), each point is
+    in the sensor frame at its firing time, and ``T_world_sensor_gt[k]`` is the pose at the
+    revolution's start (the stamp), so deskewing with the ``time`` field is exact. The world
+    frame is the scene's. ``gt_surface`` is the noise-free reference
     scanner at up to ``gt_max_views`` poses, thinned to ``gt_voxel_m``.
     """
     t_start = time.perf_counter()
@@ -231,7 +235,10 @@ def simulate_vehicle(*, sensor: str = "hdl64", seed: int = 0, n_frames: int = 50
     rng = np.random.default_rng([seed, _STREAM_SENSOR])
     frames = []
     for k, T in enumerate(poses_gt):
-        frames.append(scan(scene, sensor_model, T, rng, windowed=False))
+        T_end = None
+        if motion_distortion:
+            T_end = poses_gt[k + 1] if k + 1 < n_frames else T @ (invert(poses_gt[k - 1]) @ T)
+        frames.append(scan(scene, sensor_model, T, rng, windowed=False, T_world_sensor_end=T_end))
         if progress is not None:
             progress("scan", k + 1, n_frames)
     t_scan = time.perf_counter()
@@ -249,7 +256,8 @@ def simulate_vehicle(*, sensor: str = "hdl64", seed: int = 0, n_frames: int = 50
         "start_stamp_ns": int(stamps[0]), "end_stamp_ns": int(stamps[-1]),
         "points_per_frame": {"min": int(min(map(len, frames))), "median": float(np.median(list(map(len, frames)))),
                              "max": int(max(map(len, frames)))},
-        "trajectory": {"speed_mps": speed_mps, "sensor_height_m": sensor_height_m, "length_m": drive_m},
+        "trajectory": {"speed_mps": speed_mps, "sensor_height_m": sensor_height_m, "length_m": drive_m,
+                       "start_accel_mps2": 2.5, "motion_distortion": bool(motion_distortion)},
         "scene": street.counts, "odometry": odom_meta,
         "gt_surface": {"points": int(len(gt_surface)), "scanner": "reference (noise-free)",
                        "grid_step_deg": gt_step_deg, "voxel_m": gt_voxel_m, "view_frames": gt_views},

@@ -13,8 +13,9 @@ Model of one return (documented in docs/SIMULATOR.md):
 - the measured range is r + N(0, range_sigma_m^2) along the ray;
 - intensity = 255 * reflectivity * |cos(incidence)| (reflectivity per mesh, default 0.5).
 
-The sensor is treated as static during one revolution (no motion distortion); per-point time
-offsets are still written as a real spinning sensor would stamp them.
+By default the sensor is static during one revolution (per-point time offsets are still written
+as a real spinning sensor stamps them); ``scan(..., T_world_sensor_end=...)`` moves it during the
+revolution instead (motion distortion).
 """
 from __future__ import annotations
 
@@ -116,13 +117,19 @@ def view_window(scene: RayScene, T_world_sensor: np.ndarray, margin_deg: float =
 
 
 def scan(scene: RayScene, sensor: SensorModel | str, T_world_sensor: np.ndarray, rng: np.random.Generator,
-         *, noise: bool = True, dropout: bool = True, windowed: bool = True) -> np.ndarray:
+         *, noise: bool = True, dropout: bool = True, windowed: bool = True,
+         T_world_sensor_end: np.ndarray | None = None) -> np.ndarray:
     """Simulate one revolution of ``sensor`` at ``T_world_sensor`` (4, 4) against ``scene``.
 
     Args:
         noise: add Gaussian range noise of ``sensor.range_sigma_m``.
         dropout: apply random dropout (grazing-incidence loss and range limits always apply).
         windowed: cast only the rays that can reach the scene's bounding sphere (same hits, faster).
+        T_world_sensor_end: pose one revolution later. When given, the sensor moves during the
+            revolution (rotation slerped, translation interpolated over the column times) and
+            each point is expressed in the sensor frame *at its own firing time*, as a real
+            driver publishes it; deskewing with the ``time`` field then undoes the distortion.
+            Without it the sensor is static for the whole revolution.
 
     Returns:
         (N,) structured array with dtype :func:`xyzirt_dtype`, points in the sensor frame, in
@@ -135,12 +142,18 @@ def scan(scene: RayScene, sensor: SensorModel | str, T_world_sensor: np.ndarray,
     directions_sensor, ring, time_s = sensor.rays(
         _round_window(az_window), _round_window(el_window))
     R = T_world_sensor[:3, :3]
-    if windowed and az_window is not None and len(directions_sensor) > _MASK_MIN_RAYS:
+    if windowed and az_window is not None and len(directions_sensor) > _MASK_MIN_RAYS and T_world_sensor_end is None:
         occupied = _occupied_rays(scene, T_world_sensor, directions_sensor)
         if occupied is not None:
             directions_sensor, ring, time_s = directions_sensor[occupied], ring[occupied], time_s[occupied]
-    directions_world = directions_sensor @ R.T
-    ranges, face = scene.cast(T_world_sensor[:3, 3], directions_world)
+    if T_world_sensor_end is None:
+        directions_world = directions_sensor @ R.T
+        origins_world = T_world_sensor[:3, 3]
+    else:
+        origins_world, rotations = _sweep_poses(T_world_sensor, np.asarray(T_world_sensor_end, dtype=np.float64),
+                                                time_s.astype(np.float64) / sensor.period_s)
+        directions_world = np.einsum("rij,rj->ri", rotations, directions_sensor)
+    ranges, face = scene.cast(origins_world, directions_world)
     n_rays = len(ranges)
     # draw the random numbers of every ray, so the stream (and thus the frame) does not depend on
     # which rays happened to hit; a noise-free, dropout-free scan draws nothing
@@ -166,6 +179,19 @@ def scan(scene: RayScene, sensor: SensorModel | str, T_world_sensor: np.ndarray,
     out["ring"] = ring[idx]
     out["time"] = time_s[idx]
     return out
+
+
+def _sweep_poses(T_start: np.ndarray, T_end: np.ndarray, fraction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-ray sensor origin (R, 3) and rotation (R, 3, 3) at ``fraction`` (R,) of the sweep from
+    ``T_start`` to ``T_end``: slerp on the rotation, linear on the translation (evaluated once per
+    distinct firing time)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    unique, inverse = np.unique(fraction, return_inverse=True)
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([T_start[:3, :3], T_end[:3, :3]])))
+    rotations = slerp(np.clip(unique, 0.0, 1.0)).as_matrix()
+    origins = T_start[:3, 3] + unique[:, None] * (T_end[:3, 3] - T_start[:3, 3])
+    return origins[inverse], rotations[inverse]
 
 
 #: below this many rays the occupancy mask costs more than it saves

@@ -37,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     vehicle.add_argument("--sensor", default="hdl64", choices=SENSOR_NAMES)
     vehicle.add_argument("--frames", type=int, default=100, help="number of frames (default 100)")
     vehicle.add_argument("--speed", type=float, default=8.0, help="driving speed in m/s (default 8)")
+    vehicle.add_argument("--motion-distortion", action="store_true",
+                         help="the sensor moves during each revolution (points in their firing-time frame)")
     _common_capture(vehicle)
 
     trainset = sub.add_parser("trainset", help="registration pairs or sampling sets for training the model")
@@ -128,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
                                     mesh_path=args.mesh, drift=drift, progress=bar)
         else:
             capture = simulate_vehicle(sensor=args.sensor, seed=args.seed, n_frames=args.frames,
-                                       speed_mps=args.speed, odometry=args.odometry, drift=drift, progress=bar)
+                                       speed_mps=args.speed, odometry=args.odometry, drift=drift,
+                                       motion_distortion=args.motion_distortion, progress=bar)
         bar("write bag", 0, 1)
         paths = write_capture(capture, args.out, storage=args.storage, overwrite=args.overwrite)
         bar("write bag", 1, 1)
