@@ -121,8 +121,10 @@ def test_backend_wraps_inference(tiny_weights):
         make_backend("dsmnet", {"iterations": 0})
 
 
-@pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="shipped weights not trained yet")
-def test_shipped_weights_reduce_pose_error_on_held_out_pair(tmp_path):
+@pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="shipped weights missing")
+def test_shipped_weights_reduce_pose_error_on_held_out_pairs(tmp_path):
+    """Held-out (EVAL_SEEDS) VLP-16 pairs, each source moved by a further 4 deg / 0.15 m: the
+    shipped model must remove most of the translation error and not worsen the rotation."""
     from dsmnet_ros.model.data import RegistrationData
     from dsmnet_ros.sim.datasets import generate_registration_set
     from dsmnet_ros.sim.splits import EVAL_SEEDS
@@ -130,14 +132,22 @@ def test_shipped_weights_reduce_pose_error_on_held_out_pair(tmp_path):
     generate_registration_set(tmp_path, n_pairs=4, regime="small", seeds=EVAL_SEEDS, rng_seed=7)
     data = RegistrationData.load(tmp_path)
     model = DSMNetInference.from_weights(iterations=2, num_threads=1)
+    rng = np.random.default_rng(0)
     before, after = [], []
     for i in range(len(data)):
         src, tgt = np.unique(data.source[i], axis=0), np.unique(data.target[i], axis=0)
-        out = model.refine([tgt, src], np.repeat(np.eye(4)[None], 2, 0), n_fixed=1)
-        before.append(pose_error(np.eye(4), data.T_target_source[i]))
-        after.append(pose_error(out.T_world_sensor[1], data.T_target_source[i]))
+        axis = rng.normal(size=3)
+        direction = rng.normal(size=3)
+        P = np.eye(4)
+        P[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.radians(4.0)).as_matrix()
+        P[:3, 3] = direction / np.linalg.norm(direction) * 0.15
+        moved = src @ invert(P)[:3, :3].T + invert(P)[:3, 3]  # T_target_moved = T_gt @ P
+        T_gt = data.T_target_source[i] @ P
+        out = model.refine([tgt, moved.astype(np.float32)], np.repeat(np.eye(4)[None], 2, 0), n_fixed=1)
+        before.append(pose_error(np.eye(4), T_gt))
+        after.append(pose_error(out.T_world_sensor[1], T_gt))
     before, after = np.array(before), np.array(after)
-    assert np.median(after[:, 1]) < 0.5 * np.median(before[:, 1])
+    assert np.median(after[:, 1]) < 0.4 * np.median(before[:, 1])
     assert np.median(after[:, 0]) < np.median(before[:, 0])
 
 

@@ -18,7 +18,10 @@ class PCRConfig:
     """Density-aware registration. n_points: every frame is brought to this size (distinct
     points, FPS or repeats) before PCR, in training and inference. refine_*: the inference-only
     nearest-neighbour weighted-SVD refinement (at most refine_points FPS points per frame; the
-    gate starts at refine_max_distance in cycle iteration 1, at refine_max_distance_later after). horizons: neighbourhood sizes k of the local encoder (one
+    gate starts at refine_max_distance in cycle iteration 1, at refine_max_distance_later after).
+    hypothesis_margin: how much better (alignment score) RANSAC's refined model must be than the
+    refined prior. max_correction_deg: refined corrections rotating more are discarded (the
+    prior is kept); raise it to 180 for global registration (the large-rotation evaluation). horizons: neighbourhood sizes k of the local encoder (one
     cross-attention per horizon); n_centres/centre_k: the global set abstraction."""
 
     n_points: int = 512
@@ -32,6 +35,8 @@ class PCRConfig:
     ransac_threshold: float = 0.08
     refine_iterations: int = 30
     refine_points: int = 1024
+    hypothesis_margin: float = 0.05
+    max_correction_deg: float = 10.0
     refine_max_distance: float = 0.6
     refine_max_distance_later: float = 0.25
     refine_min_distance: float = 0.1

@@ -46,7 +46,10 @@ def small_gicp_align(source: np.ndarray, target: np.ndarray, registration_type: 
 
 def evaluate_registration(model: DSMNetInference, data: RegistrationData, *, limit: int | None = None,
                           progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Per-method E_R (deg) / E_t (m) lists and summaries over the pairs."""
+    """Per-method E_R (deg) / E_t (m) summaries over the pairs.
+
+    Set ``model.model.config.pcr.max_correction_deg`` beforehand for global registration (the
+    default 10 deg keeps DSMNet a refiner of its prior)."""
     n = len(data) if limit is None else min(limit, len(data))
     methods: dict[str, list[tuple[float, float]]] = {"identity": [], "icp": [], "gicp": [], "dsmnet": []}
     times: dict[str, list[float]] = {k: [] for k in methods}

@@ -233,12 +233,20 @@ class PCRNet(nn.Module):
             pre = [self.alignment_score(source, target, T0, weights, target_index=index) for T0 in candidates]
             candidates = [candidates[0]] + [T0 for T0, score in zip(candidates[1:], pre[1:]) if score >= 0.5 * max(pre)]
         best, best_score = None, -1.0
-        for T0 in candidates:
+        max_cos = math.cos(math.radians(self.config.max_correction_deg))
+        for i, T0 in enumerate(candidates):
             T, fraction = self.refine_pose(source, target, T0, weights, target_index=index,
                                            max_distance=max_distance)
-            score = self.alignment_score(source, target, T, weights, target_index=index)
+            if float((torch.trace(T[:3, :3]) - 1.0) / 2.0) < max_cos:
+                continue  # a correction beyond max_correction_deg is not a refinement of the prior
+            # an alternative must beat the refined prior by a margin: on partial views a wrong
+            # model can slide onto another part of the surface and score about as well
+            score = self.alignment_score(source, target, T, weights, target_index=index) - \
+                (self.config.hypothesis_margin if i > 0 else 0.0)
             if score > best_score:
                 best, best_score = (T, fraction), score
+        if best is None:  # every candidate rotated too far: keep the prior
+            return candidates[0], 0.0
         return best
 
     def refine_pose(self, source: torch.Tensor, target: torch.Tensor, T: torch.Tensor,

@@ -64,16 +64,21 @@ def run(args: argparse.Namespace) -> int:
                      "sensor": args.sensor, "registration": {}, "sampling": None}
     md = [f"Weights: `{args.weights or 'shipped'}`, T = {args.iterations}, sensor {args.sensor}, "
           f"{args.threads} thread(s), EVAL_SEEDS objects.", ""]
+    default_max_correction = model.model.config.pcr.max_correction_deg
     for regime in regimes:
         data = RegistrationData.load(data_dir / f"registration_{regime}")
         if data.manifest.get("split") not in (None, "eval"):
             raise ConfigError(f"registration_{regime} split is {data.manifest.get('split')!r}, expected 'eval'")
         t0 = time.perf_counter()
+        # small residuals: DSMNet refines its prior (corrections <= 10 deg, the default); large
+        # rotations are a global registration problem: let RANSAC propose any rotation
+        model.model.config.pcr.max_correction_deg = 180.0 if regime == "large" else default_max_correction
         summary = evaluate_registration(model, data, limit=args.n_pairs)
         results["registration"][regime] = summary
         limits = data.manifest.get("regime_limits", {})
         md += [f"### PCR, {regime} regime ({summary['identity']['n']} pairs, rotation <= "
-               f"{limits.get('max_rotation_deg', '?')} deg, translation <= {limits.get('max_translation_m', '?')} m)",
+               f"{limits.get('max_rotation_deg', '?')} deg, translation <= {limits.get('max_translation_m', '?')} m; "
+               f"DSMNet max_correction_deg = {model.model.config.pcr.max_correction_deg:g})",
                "", registration_table(summary), ""]
         print(f"registration {regime}: {time.perf_counter() - t0:.0f} s", flush=True)
     if not args.skip_sampling:
