@@ -5,11 +5,10 @@ installed ``refiner`` node over loopback DDS and show the map before and after.
 Steps:
 
 1. simulate a small deterministic HPMB-like capture (an eval-seed chair 2 m from a VLP-16 on a
-   rail, 30 frames) whose priors come from the simulator's documented ``gt+drift`` odometry
-   model, and write it as an MCAP bag plus ground truth (``dsmnet_ros.sim``). Drifting priors are
-   the case a window refiner is for; with real ICP/GICP/KISS priors on this sparse capture the
-   classical fallback backend does not reliably beat the raw map (see docs/RESULTS.md), so
-   ``--odometry gicp`` is available but not the default;
+   rail, 30 frames) with KISS-ICP run on the simulated frames as the odometry (the priors), and
+   write it as an MCAP bag plus ground truth (``dsmnet_ros.sim``). ``--odometry gt+drift`` gives
+   the simulator's smooth drift model instead: there the classical BALM-style fallback gains and
+   DSMNet loses F-score (see docs/RESULTS.md);
 2. start the installed refiner (resolved like ``ros2 run dsmnet_ros refiner``) with
    object-scale parameters and the chosen backend;
 3. replay the bag's ``/points`` and ``/odom`` into it with ``dsmnet replay``;
@@ -64,8 +63,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--object", default="chair", help="procedural object (dsmnet_ros.sim.objects)")
     parser.add_argument("--seed", type=int, default=10_000, help="object seed (a held-out EVAL_SEEDS one)")
     parser.add_argument("--sensor", default="vlp16", help="vlp16 or xt32")
-    parser.add_argument("--odometry", default="gt+drift",
-                        help="odometry of the priors: gt+drift (default), icp, gicp, kiss")
+    parser.add_argument("--odometry", default="kiss",
+                        help="odometry of the priors: kiss (default), icp, gicp, gt+drift")
     parser.add_argument("--n-groups", type=int, default=6, help="rail groups (5 turntable steps each)")
     parser.add_argument("--backend", default="auto",
                         help="refiner backend; auto = dsmnet when its weights load, else balm")

@@ -19,8 +19,8 @@ def test_reduced_demo_refines_the_map_and_writes_its_files(tmp_path):
     out = tmp_path / "demo"
     results = tmp_path / "docs" / "RESULTS.md"
     proc = subprocess.run(
-        [sys.executable, str(REPO / "launch_scripts" / "demo.py"), "--out", str(out), "--n-groups", "6",
-         "--backend", "balm", "--rate", "4", "--timeout", "150", "--results", str(results)],
+        [sys.executable, str(REPO / "launch_scripts" / "demo.py"), "--out", str(out), "--rate", "4",
+         "--timeout", "150", "--results", str(results)],
         env=ros_env(), capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     for name in ("capture.mcap", "capture_gt_surface.ply", "demo_maps.png", "summary.json", "refiner.log",
@@ -33,7 +33,9 @@ def test_reduced_demo_refines_the_map_and_writes_its_files(tmp_path):
     assert summary["received"]["odometry"] == summary["capture"]["n_frames"] == 30
     assert summary["received"]["cloud"] >= 1 and summary["received"]["map"] >= 1
     assert summary["output_frame_ids"] == ["map"]
-    assert "| raw (gt+drift odometry) |" in proc.stdout and "| refined (balm) |" in proc.stdout
+    # the defaults: KISS-ICP priors, and the shipped DSMNet weights picked by --backend auto
+    assert summary["backend"] == "dsmnet", summary["backend_choice"]
+    assert "| raw (kiss odometry) |" in proc.stdout and "| refined (dsmnet) |" in proc.stdout
     # the saved files read back and re-score to the printed figures
     stamps, poses = read_tum(out / "refined" / "trajectory.tum")
     assert len(stamps) == 30 and np.all(np.isfinite(poses))
