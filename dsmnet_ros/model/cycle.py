@@ -15,13 +15,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 
 from dsmnet_ros.geometry.fps import farthest_point_sample
-from dsmnet_ros.geometry.knn import NeighbourIndex, gather_points, knn_points
+from dsmnet_ros.geometry.knn import NeighbourIndex, knn_points
 from dsmnet_ros.model.maps import d_weights, distribution_d, r_weights, s_weights, significance_s
 from dsmnet_ros.model.network import DSMNet
 

@@ -148,8 +148,9 @@ def plot_curves(csv_path: Path, png_path: Path) -> None:
             ax.plot(steps[w - 1:], smooth, label=key)
         ax.set_title(f"{module.upper()} training loss")
         ax.set_xlabel("step")
-        ax.set_yscale("log")
-        ax.legend()
+        if ax.lines:  # a very short run may have no step of one module
+            ax.set_yscale("log")
+            ax.legend()
     fig.tight_layout()
     with atomic_path(png_path) as tmp:
         fig.savefig(tmp, format="png", dpi=90)
