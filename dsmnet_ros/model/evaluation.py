@@ -164,3 +164,47 @@ def sampling_table(summary: dict[str, Any]) -> str:
         lines.append(f"| {name} | {s['fscore_mean']:.3f} | {s['precision_mean']:.3f} | {s['recall_mean']:.3f} "
                      f"| {1e6 * s['cd_l2_mean']:.1f} | {s['cd_l1_mm_mean']:.1f} |")
     return "\n".join(lines)
+
+
+def evaluate_windows(model: DSMNetInference, *, n_windows: int = 3, object_name: str = "chair",
+                     sensor: str = "vlp16", first_seed: int = 10_001, prior_rotation_deg: float = 1.5,
+                     prior_translation_m: float = 0.04) -> dict[str, Any]:
+    """5-frame HPMB windows (one rail group, turntable 5 deg steps; EVAL seeds): frames 1-4 get
+    priors perturbed by N(0, prior_rotation_deg) per axis and N(0, prior_translation_m) per axis,
+    frame 0 is the anchor. Returns mean per-frame pose errors before/after and the F-score@1% of
+    the raw map (priors) vs DSMNet's refined surface, against the capture's ground-truth surface."""
+    from dsmnet_ros.geometry.se3 import exp_se3, transform_points
+    from dsmnet_ros.sim.capture import simulate_hpmb
+
+    rows = []
+    for w in range(n_windows):
+        seed = first_seed + w
+        cap = simulate_hpmb(object_name, sensor=sensor, seed=seed, n_groups=1, turns_per_group=5, gt_max_views=5,
+                            gt_step_deg=0.25)
+        frames = cap.frames_xyz()
+        gt = cap.T_world_sensor_gt
+        rng = np.random.default_rng(seed)
+        priors = gt.copy()
+        for k in range(1, len(frames)):
+            priors[k] = exp_se3(np.r_[rng.normal(0, np.radians(prior_rotation_deg), 3),
+                                      rng.normal(0, prior_translation_m, 3)]) @ gt[k]
+        raw = np.concatenate([transform_points(priors[k], frames[k]) for k in range(len(frames))])
+        out = model.refine([f.astype(np.float32) for f in frames], priors, n_fixed=1)
+        before = np.mean([pose_error(priors[k], gt[k]) for k in range(1, len(frames))], axis=0)
+        after = np.mean([pose_error(out.T_world_sensor[k], gt[k]) for k in range(1, len(frames))], axis=0)
+        rows.append((*before, *after, surface_metrics(raw, cap.gt_surface).fscore,
+                     surface_metrics(out.points_world, cap.gt_surface).fscore))
+    arr = np.asarray(rows)
+    keys = ("E_R_deg_prior", "E_t_m_prior", "E_R_deg_dsmnet", "E_t_m_dsmnet", "fscore_raw_map", "fscore_dsmnet")
+    return {"per_window": [dict(zip(keys, map(float, r))) for r in arr], "mean": dict(zip(keys, map(float, arr.mean(0)))),
+            "object": object_name, "sensor": sensor, "seeds": [first_seed + w for w in range(n_windows)]}
+
+
+def windows_table(summary: dict[str, Any]) -> str:
+    lines = ["| window (seed) | prior E_R (deg) | prior E_t (cm) | DSMNet E_R (deg) | DSMNet E_t (cm) | F@1% raw map | F@1% DSMNet |",
+             "|---|---|---|---|---|---|---|"]
+    for seed, r in zip(summary["seeds"], summary["per_window"] + []):
+        lines.append(f"| {summary['object']} {seed} | {r['E_R_deg_prior']:.2f} | {100 * r['E_t_m_prior']:.1f} | "
+                     f"{r['E_R_deg_dsmnet']:.2f} | {100 * r['E_t_m_dsmnet']:.1f} | {r['fscore_raw_map']:.3f} | "
+                     f"{r['fscore_dsmnet']:.3f} |")
+    return "\n".join(lines)

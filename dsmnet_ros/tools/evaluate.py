@@ -29,6 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-seed", type=int, default=100, help="rng seed of the held-out sets")
     parser.add_argument("--regimes", default="small,large", help="comma-separated registration regimes")
     parser.add_argument("--skip-sampling", action="store_true")
+    parser.add_argument("--windows", type=int, default=0,
+                        help="also refine this many simulated 5-frame HPMB windows with perturbed priors")
     parser.add_argument("--json", default=None, help="write the results JSON here")
     parser.add_argument("--markdown", default=None, help="write the markdown tables here")
 
@@ -38,8 +40,8 @@ def run(args: argparse.Namespace) -> int:
 
     from dsmnet_ros.io.atomic import atomic_write_text
     from dsmnet_ros.model.data import RegistrationData, SamplingData
-    from dsmnet_ros.model.evaluation import (evaluate_registration, evaluate_sampling, registration_table,
-                                             sampling_table)
+    from dsmnet_ros.model.evaluation import (evaluate_registration, evaluate_sampling, evaluate_windows,
+                                             registration_table, sampling_table, windows_table)
     from dsmnet_ros.model.inference import DSMNetInference
     from dsmnet_ros.sim.splits import EVAL_SEEDS
 
@@ -87,6 +89,12 @@ def run(args: argparse.Namespace) -> int:
         results["sampling"] = summary
         md += [f"### PCS ({summary['fps']['n']} sets, output size = clean target size)", "",
                sampling_table(summary), ""]
+    if args.windows > 0:
+        model.model.config.pcr.max_correction_deg = default_max_correction
+        summary = evaluate_windows(model, n_windows=args.windows, sensor=args.sensor)
+        results["windows"] = summary
+        md += [f"### 5-frame HPMB windows (frame 0 anchor, priors of frames 1-4 perturbed by 1.5 deg / 4 cm "
+               f"per axis; mean over frames 1-4)", "", windows_table(summary), ""]
     text = "\n".join(md)
     print(text)
     if args.json:
