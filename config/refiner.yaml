@@ -45,10 +45,10 @@ refiner:
       diagnostics_period_s: 1.0
       log_throttle_s: 5.0
     backend:
-      # gicp until the dsmnet backend ships weights; switch with backend.name: "dsmnet".
-      # Every backend's options are ROS parameters backend.<name>.<field> (mls, balm and dsmnet
-      # too, at their defaults; add them here to override).
-      name: "gicp"
+      # dsmnet = the trained model shipped in dsmnet_ros/model/weights; the classical backends are
+      # gicp, passthrough, mls and balm. Every backend's options are ROS parameters
+      # backend.<name>.<field> (at their defaults unless listed here).
+      name: "dsmnet"
       gicp:
         registration_type: "GICP"
         downsampling_m: 0.25

@@ -131,8 +131,8 @@ class OutputConfig:
     log_throttle_s: float = _leaf(5.0, "minimum seconds between two warnings of one kind", lo=0.0, hi=3600.0)
 
 
-#: default backend while the dsmnet backend has no shipped weights (see docs/NODE.md)
-DEFAULT_BACKEND = "gicp"
+#: the trained DSMNet model (shipped weights); gicp/passthrough/mls/balm are one parameter away
+DEFAULT_BACKEND = "dsmnet"
 
 
 @dataclass
@@ -180,7 +180,9 @@ class RefinerConfig:
         if self.backend.name not in available_backends():
             raise ConfigError(f"backend.name={self.backend.name!r} is unknown; "
                               f"choose from {available_backends()}")
-        self.backend.options_for()  # loads the backend module and validates its options
+        # the selected backend's options, and every other backend's options the user set
+        for name in sorted({self.backend.name, *self.backend.options}):
+            self.backend.options_for(name)
         return self
 
 

@@ -48,7 +48,7 @@ fi
 # Rebuild only when packaging inputs change: colcon uses --symlink-install, so edits to Python
 # sources are live without a rebuild.
 build_stamp="$ROOT/install/.dsmnet_build_stamp"
-build_hash="$( (cat setup.py setup.cfg package.xml; { ls -d */ 2>/dev/null | grep -v -E "^(build|install|log)/" || true; }; { find config launch_scripts dsmnet_ros/model/weights -maxdepth 1 -type f 2>/dev/null || true; } | sort) | sha256sum | cut -c1-16)"
+build_hash="$( (cat setup.py setup.cfg package.xml; { ls -d */__init__.py 2>/dev/null || true; }; { find config launch_scripts dsmnet_ros/model/weights -maxdepth 1 -type f 2>/dev/null || true; } | sort) | sha256sum | cut -c1-16)"
 if [ ! -x "$ROOT/install/dsmnet_ros/lib/dsmnet_ros/refiner" ] || \
    [ "$(cat "$build_stamp" 2>/dev/null || true)" != "$build_hash" ]; then
   say "colcon build (dsmnet_ros -> install/)"

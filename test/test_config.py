@@ -17,7 +17,7 @@ def test_shipped_yaml_equals_the_dataclass_defaults():
     loaded = load_config(REPO / "config" / "refiner.yaml")
     defaults = RefinerConfig().validate()
     assert to_flat(loaded, backends=["gicp", "passthrough"]) == to_flat(defaults, backends=["gicp", "passthrough"])
-    assert loaded.backend.name == "gicp"
+    assert loaded.backend.name == "dsmnet"
 
 
 def test_plain_and_ros_parameter_forms_give_the_same_config(tmp_path):
@@ -36,6 +36,7 @@ def test_plain_and_ros_parameter_forms_give_the_same_config(tmp_path):
 def test_dotted_names_round_trip():
     config = RefinerConfig()
     config.keyframes.min_translation_m = 0.25
+    config.backend.name = "gicp"
     config.backend.options["gicp"] = {"max_iterations": 7}
     flat = to_flat(config.validate())
     assert flat["keyframes.min_translation_m"] == 0.25

@@ -472,14 +472,16 @@ def main(argv: list[str] | None = None) -> int:
     """
     rclpy.init(args=argv if argv is not None else sys.argv,
                signal_handler_options=SignalHandlerOptions.NO)
+    # Installed before the node is built: loading a backend (torch, weights) takes seconds, and a
+    # signal in that time must still end in the ordered shutdown below, not a traceback.
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         node = RefinerNode()
     except (DsmnetError, ParameterException) as err:
         rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {err}")
         rclpy.try_shutdown()
         return 2
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     executor = MultiThreadedExecutor(num_threads=4)
     executor.add_node(node)
     spin_thread = threading.Thread(target=_spin, args=(executor, stop), name="executor", daemon=True)
