@@ -162,14 +162,19 @@ def sample_surface(model: DSMNet, union: torch.Tensor, weights: torch.Tensor, *,
 
 @torch.no_grad()
 def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int = 0,
-              settings: CycleSettings | None = None, generator: torch.Generator | None = None
-              ) -> CycleOutput:
+              settings: CycleSettings | None = None, generator: torch.Generator | None = None,
+              dense_frames_world: list[torch.Tensor] | None = None) -> CycleOutput:
     """Run T PCR+PCS iterations over K frames (each (N_k, 3), world frame, prior poses applied).
 
     The first max(n_fixed, 1) frames are anchors and keep an identity correction. PCR features,
     RANSAC and the maps use each frame's ``pcr.n_points`` subset; the weighted-SVD refinement
     uses up to ``pcr.refine_points`` FPS points of each frame and PCS the full frames (weights
     carried over by nearest neighbour).
+
+    dense_frames_world: optionally the same K frames before a (vehicle-scale) downsampling of
+    ``frames_world``, each (N'_k, 3) in the same frame; the weighted-SVD refinement then draws
+    its source points from them and, in iteration 1, aligns to the dense anchor frames (a
+    nearest-neighbour refinement against voxel centroids is biased by the voxel size).
     """
     settings = settings or CycleSettings()
     model.eval()
@@ -179,13 +184,17 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
     n_anchor = min(max(n_fixed, 1), K)
     n_pcr = model.config.pcr.n_points
     frames = [fixed_size_torch(f, n_pcr, generator) for f in frames_world]
-    refine_subsets = [_downsample(f, model.config.pcr.refine_points) for f in frames_world]
+    dense = dense_frames_world if dense_frames_world is not None else frames_world
+    if len(dense) != K:
+        raise ValueError(f"run_cycle: {len(dense)} dense frames for {K} frames")
+    refine_subsets = [_downsample(f, model.config.pcr.refine_points) for f in dense]
     corrections = torch.eye(4, dtype=torch.float64, device=device).repeat(K, 1, 1)
     ones = [torch.ones(f.shape[0], dtype=f.dtype, device=device) for f in frames]
     s_w = list(ones)  # S-derived PCR weights on the subsets
     rd_w = list(ones)  # R*D-derived PCS weights on the subsets
     r_map, d_map, s_map = list(ones), [torch.zeros_like(o) for o in ones], [torch.zeros_like(o) for o in ones]
-    target_full = torch.cat(frames_world[:n_anchor])
+    target_full = torch.cat(dense[:n_anchor])
+    target_feature = torch.cat(frames_world[:n_anchor])  # the PCR feature target (n_pcr points)
     timings = {"pcr": 0.0, "maps": 0.0, "pcs": 0.0}
     out_points = out_conf = None
     for iteration in range(max(settings.iterations, 1)):
@@ -193,7 +202,7 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
         movable = list(range(n_anchor, K))
         if movable:
             norm = Normaliser.of(target_full)
-            target_n = norm.apply(fixed_size_torch(target_full, n_pcr, generator))[None]
+            target_n = norm.apply(fixed_size_torch(target_feature, n_pcr, generator))[None]
             sources = torch.stack([norm.apply(_apply(corrections[k], frames[k])) for k in movable])
             weights = torch.stack([s_w[k] for k in movable])
             reg, enc_s = pcr.register(sources, target_n, source_weights=weights, refine=False,
@@ -202,9 +211,9 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
             target_full_n = norm.apply(target_full).double()
             target_index = NeighbourIndex(target_full_n)
             for i, k in enumerate(movable):
-                dense = refine_subsets[k]
-                full_n = norm.apply(_apply(corrections[k], dense)).double()
-                full_w = _propagate(confidence[i], frames[k], dense).double()
+                subset = refine_subsets[k]
+                full_n = norm.apply(_apply(corrections[k], subset)).double()
+                full_w = _propagate(confidence[i], frames[k], subset).double()
                 eye = torch.eye(4, dtype=torch.float64, device=device)
                 T_n, _ = pcr.refine_best([eye, reg.T_ransac[i]], full_n, target_full_n, full_w,
                                          target_index=target_index,
@@ -236,7 +245,7 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
         # would weight the next registration towards a few points
         out_points, first = _unique_rows(out_points)
         out_conf = out_conf[first]
-        target_full = out_points
+        target_full = target_feature = out_points
         timings["maps"] += time.perf_counter() - t3
     frame_index = torch.cat([torch.full((f.shape[0],), k, dtype=torch.long, device=device)
                              for k, f in enumerate(frames_world)])

@@ -8,6 +8,20 @@ surface (with per-point confidence and the weighting maps) out.
 Object-level windows run as one patch; windows whose union spans more than ``patch_extent``
 metres are sampled in spatial patches (see :func:`dsmnet_ros.model.cycle.sample_surface`), and
 PCR always runs on ``pcr.n_points`` points per frame.
+
+Vehicle-scale windows (union bounding-box diagonal above ``patch_extent``) are first voxel
+downsampled, frame by frame, to at most ``max_frame_points`` voxel centroids: PCR only ever reads
+``pcr.n_points`` / ``pcr.refine_points`` points of a frame and the patched PCS output is about
+``n_output`` points for the whole window, so the raw 30k-point scans only cost time (kNN trees,
+distinct-row tests, FPS and, above all, the number of PCS patches). The per-point maps are
+carried back to every input point through the voxel each point fell in. The weighted-SVD
+refinement still reads the raw frames (its sources are FPS points of them, its iteration-1
+target the dense anchor frames), because aligning to voxel centroids is biased by the voxel size.
+Such windows run ``vehicle_iterations`` cycle iterations (1 by default): in a second iteration
+PCR would register to the patched PCS output O, about n_output points over tens of metres, a
+target far sparser than the anchor scans (measured on the benchmark street: median E_t 6.6 cm
+with T = 2 vs 1.0 cm with T = 1, from 18 cm priors; see docs/MODEL.md, Speed).
+Object-level windows never take this path, so their results are unchanged.
 """
 from __future__ import annotations
 
@@ -40,16 +54,59 @@ class RefineOutput(NamedTuple):
     timings_s: dict[str, float]
 
 
+def voxel_centroids(points: np.ndarray, max_points: int, voxel_m: float
+                    ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Voxel-grid downsampling of one frame to at most ``max_points`` centroids.
+
+    The voxel edge starts at ``voxel_m`` and grows (by the square root of the overshoot, as
+    for a surface, and at least 5 %) until the frame fits, so the result depends only on the
+    input (deterministic).
+
+    Args:
+        points: (N, 3) float64, any frame (the window-local world frame here).
+        max_points: the cap on the output size (>= 1).
+        voxel_m: the initial voxel edge in metres (> 0).
+    Returns:
+        (centroids (V, 3) float64 in the same frame, voxel_of_point (N,) int64 index into the
+        centroids, the voxel edge used in metres).
+    """
+    if len(points) <= max_points:
+        return points, np.arange(len(points), dtype=np.int64), 0.0
+    lo = points.min(0)
+    edge = float(voxel_m)
+    while True:
+        cells = np.floor((points - lo) / edge).astype(np.int64)
+        dims = cells.max(0) + 1
+        keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+        _, voxel_of_point, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        if len(counts) <= max_points:
+            break
+        # surfaces fill voxels about as 1 / edge^2: jump near the fitting edge, then creep up
+        edge *= max(1.05, 0.98 * float(np.sqrt(len(counts) / max_points)))
+    voxel_of_point = voxel_of_point.reshape(-1).astype(np.int64)
+    sums = np.zeros((len(counts), 3))
+    for axis in range(3):
+        sums[:, axis] = np.bincount(voxel_of_point, weights=points[:, axis], minlength=len(counts))
+    return sums / counts[:, None], voxel_of_point, edge
+
+
 class DSMNetInference:
     """A loaded DSMNet in eval mode, ready to refine windows."""
 
     def __init__(self, model: DSMNet, *, device: str | torch.device = "cpu", iterations: int = 2,
                  num_threads: int | None = None, patch_extent: float = 8.0, patch_batch: int = 8,
-                 seed: int = 0, meta: dict | None = None) -> None:
+                 seed: int = 0, max_frame_points: int = 2048, voxel_m: float = 0.1,
+                 vehicle_iterations: int | None = 1, meta: dict | None = None) -> None:
         if int(iterations) < 1:
             raise ConfigError(f"iterations must be >= 1, got {iterations}")
         if num_threads is not None and int(num_threads) < 1:
             raise ConfigError(f"num_threads must be >= 1, got {num_threads}")
+        if int(max_frame_points) < 16:
+            raise ConfigError(f"max_frame_points must be >= 16, got {max_frame_points}")
+        if vehicle_iterations is not None and int(vehicle_iterations) < 1:
+            raise ConfigError(f"vehicle_iterations must be >= 1 (or None), got {vehicle_iterations}")
+        if not float(voxel_m) > 0:
+            raise ConfigError(f"voxel_m must be > 0, got {voxel_m}")
         self.device = device if isinstance(device, torch.device) else resolve_device(device)
         self.model = model.to(self.device).eval()
         self.iterations = int(iterations)
@@ -57,6 +114,9 @@ class DSMNetInference:
         self.patch_extent = float(patch_extent)
         self.patch_batch = int(patch_batch)
         self.seed = int(seed)
+        self.max_frame_points = int(max_frame_points)
+        self.voxel_m = float(voxel_m)
+        self.vehicle_iterations = None if vehicle_iterations is None else int(vehicle_iterations)
         self.meta = meta or {}
 
     @classmethod
@@ -106,16 +166,34 @@ class DSMNetInference:
         # work in a window-local frame: float32 world coordinates of a vehicle-scale map (km)
         # would lose millimetres
         origin = np.mean([f.mean(0) for f in frames_world], axis=0)
-        frames_t = [torch.from_numpy((f - origin).astype(np.float32)).to(self.device) for f in frames_world]
+        frames_local = [f - origin for f in frames_world]
+        t_voxel = time.perf_counter()
+        voxel_of_point: list[np.ndarray] | None = None
+        lo = np.min([f.min(0) for f in frames_local], axis=0)
+        hi = np.max([f.max(0) for f in frames_local], axis=0)
+        if float(np.linalg.norm(hi - lo)) > self.patch_extent:
+            voxel_of_point = []
+            for k, f in enumerate(frames_local):
+                frames_local[k], inverse, _ = voxel_centroids(f, self.max_frame_points, self.voxel_m)
+                voxel_of_point.append(inverse)
+        t_voxel = time.perf_counter() - t_voxel
+        frames_t = [torch.from_numpy(f.astype(np.float32)).to(self.device) for f in frames_local]
+        dense_t = None
+        if voxel_of_point is not None:
+            dense_t = [torch.from_numpy((f - origin).astype(np.float32)).to(self.device) for f in frames_world]
         previous_threads = torch.get_num_threads()
         if self.num_threads is not None:
             torch.set_num_threads(self.num_threads)
         try:
             generator = torch.Generator().manual_seed(self.seed)
-            settings = CycleSettings(iterations=self.iterations, n_output=n_output, patch_extent=self.patch_extent,
+            iterations = self.iterations
+            if voxel_of_point is not None and self.vehicle_iterations is not None:
+                iterations = self.vehicle_iterations
+            settings = CycleSettings(iterations=iterations, n_output=n_output, patch_extent=self.patch_extent,
                                      patch_batch=self.patch_batch)
             with torch.inference_mode():
-                out = run_cycle(self.model, frames_t, n_fixed=n_fixed, settings=settings, generator=generator)
+                out = run_cycle(self.model, frames_t, n_fixed=n_fixed, settings=settings, generator=generator,
+                                dense_frames_world=dense_t)
         finally:
             if self.num_threads is not None:
                 torch.set_num_threads(previous_threads)
@@ -127,6 +205,11 @@ class DSMNetInference:
         refined[:n_fixed] = poses[:n_fixed]
         points_world = (out.points.cpu().numpy().astype(np.float64) + origin).astype(np.float32)
         maps = {k: v.cpu().numpy().astype(np.int64 if k == "frame" else np.float32) for k, v in out.maps.items()}
+        if voxel_of_point is not None:  # per voxel centroid -> per input point
+            offsets = np.cumsum([0] + [len(f) for f in frames_local[:-1]])
+            gather = np.concatenate([off + inv for off, inv in zip(offsets, voxel_of_point)])
+            maps = {k: v[gather] for k, v in maps.items()}
         timings = dict(out.timings_s)
+        timings["voxel"] = t_voxel
         timings["total"] = time.perf_counter() - t_start
         return RefineOutput(refined, points_world, out.confidence.cpu().numpy().astype(np.float32), maps, timings)

@@ -23,6 +23,10 @@ class DsmnetOptions:
     (0 = the model's default; patched windows: approximate total). patch_extent_m: windows whose
     union spans more than this are sampled in spatial patches. patch_batch: patches per forward.
     seed: RNG seed of the sampling steps (RANSAC, D map), so a window always gives one answer.
+    max_frame_points / voxel_m: vehicle-scale windows (union wider than patch_extent_m) are
+    voxel downsampled per frame to at most max_frame_points centroids, the voxel edge starting
+    at voxel_m metres and growing until the frame fits (object-level windows are not touched),
+    and run vehicle_iterations cycle iterations (0 = ``iterations``; see model/inference.py).
     """
 
     weights: str = ""
@@ -33,6 +37,9 @@ class DsmnetOptions:
     patch_extent_m: float = 8.0
     patch_batch: int = 8
     seed: int = 0
+    max_frame_points: int = 2048
+    voxel_m: float = 0.1
+    vehicle_iterations: int = 1
 
     def validate(self) -> None:
         if self.device not in _DEVICES and not self.device.startswith("cuda:"):
@@ -47,6 +54,12 @@ class DsmnetOptions:
             raise ConfigError(f"backend.dsmnet.patch_extent_m={self.patch_extent_m} must be > 0")
         if not 1 <= self.patch_batch <= 256:
             raise ConfigError(f"backend.dsmnet.patch_batch={self.patch_batch} must be in [1, 256]")
+        if not 16 <= self.max_frame_points <= 1_000_000:
+            raise ConfigError(f"backend.dsmnet.max_frame_points={self.max_frame_points} must be in [16, 1000000]")
+        if not 0 <= self.vehicle_iterations <= 10:
+            raise ConfigError(f"backend.dsmnet.vehicle_iterations={self.vehicle_iterations} must be in [0, 10]")
+        if not self.voxel_m > 0:
+            raise ConfigError(f"backend.dsmnet.voxel_m={self.voxel_m} must be > 0")
 
 
 @register_backend
@@ -68,7 +81,8 @@ class DsmnetBackend(Backend):
             self._model = DSMNetInference.from_weights(
                 opts.weights or None, device=opts.device, iterations=opts.iterations,
                 num_threads=opts.num_threads or None, patch_extent=opts.patch_extent_m,
-                patch_batch=opts.patch_batch, seed=opts.seed)
+                patch_batch=opts.patch_batch, seed=opts.seed, max_frame_points=opts.max_frame_points,
+                voxel_m=opts.voxel_m, vehicle_iterations=opts.vehicle_iterations or None)
         return self._model
 
     @property
