@@ -6,6 +6,12 @@ docs/bench_model.md and docs/bench_model.json.
 
 Frames: 2048 surface points of a procedural object (dsmnet_ros.sim.objects, EVAL seed), each
 seen with 1.5 cm noise and a small pose perturbation, so RANSAC and the refinement do real work.
+
+It also times one vehicle-scale window through ``make_backend('dsmnet')`` (the refiner's path):
+5 keyframes 0.5 s apart of benchmarks/bench_node.py's 30k-point street-like stream, priors
+perturbed by 1 deg / 10 cm (3 draws), with the backend defaults and with the pre-downsampling
+switched off (max_frame_points 10^6, T = 2: the behaviour before it existed), and reports the
+per-stage medians and the median pose errors against the stream's true poses.
 """
 from __future__ import annotations
 
@@ -45,12 +51,74 @@ def make_window(n_frames: int = 5, n_points: int = 2048, seed: int = 0):
     return points_sensor, np.stack(poses)
 
 
+def vehicle_windows(n_draws: int = 3):
+    """K=5 keyframes of bench_node's stream (sensor-frame clouds (30000, 3)), true poses
+    (5, 4, 4) and ``n_draws`` perturbed prior sets (frame 0 exact: the anchor)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import bench_node  # noqa: E402  (a sibling script)
+
+    clouds, poses = bench_node._frames(21)
+    pick = [0, 5, 10, 15, 20]
+    clouds, poses = [clouds[i] for i in pick], poses[pick]
+    priors = []
+    for draw in range(n_draws):
+        rng = np.random.default_rng(100 + draw)
+        prior = poses.copy()
+        for k in range(1, len(pick)):
+            xi = np.concatenate([rng.normal(0, np.radians(1.0), 3), rng.normal(0, 0.1, 3)])
+            prior[k] = exp_se3(xi) @ poses[k]
+        priors.append(prior)
+    return clouds, poses, priors
+
+
+def bench_vehicle(runs: int, weights: str | None) -> dict[str, dict]:
+    """Per-stage medians and pose errors of the dsmnet backend on a vehicle-scale window."""
+    from dsmnet_ros.pipeline.backend import Window, make_backend
+
+    clouds, truth, priors = vehicle_windows()
+    variants = {"default (voxel <= 2048/frame, T = 1)": {},
+                "no pre-downsampling (T = 2, before)": {"max_frame_points": 10 ** 6, "vehicle_iterations": 0}}
+    out = {}
+    for name, overrides in variants.items():
+        backend = make_backend("dsmnet")
+        backend.options.weights = weights or ""
+        for key, value in overrides.items():
+            setattr(backend.options, key, value)
+        timings, e_t, e_r = [], [], []
+        for run in range(runs + 1):
+            prior = priors[run % len(priors)]
+            window = Window(stamps_ns=np.arange(5, dtype=np.int64), points_sensor=clouds, T_world_sensor=prior,
+                            n_fixed=1)
+            cpu0 = time.process_time()
+            result = backend.refine(window)
+            if run == 0:
+                continue  # warm-up (weights load)
+            t = {k: v for k, v in result.timings_s.items() if k != "load"}
+            t["cpu_total"] = time.process_time() - cpu0
+            timings.append(t)
+            if run <= len(priors):
+                for k in range(1, 5):
+                    e_t.append(float(np.linalg.norm(result.T_world_sensor[k, :3, 3] - truth[k, :3, 3])))
+                    R = result.T_world_sensor[k, :3, :3].T @ truth[k, :3, :3]
+                    e_r.append(float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
+        stages = sorted(timings[0])
+        med = {s: statistics.median(t.get(s, 0.0) for t in timings) for s in stages}
+        med["E_t_cm"] = 100 * statistics.median(e_t)
+        med["E_R_deg"] = statistics.median(e_r)
+        out[name] = med
+        print(f"vehicle {name}: " + ", ".join(f"{s} {v:.3f}" for s, v in med.items()))
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=7)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--weights", default=None)
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument("--no-vehicle", action="store_true", help="skip the vehicle-scale window")
     args = parser.parse_args()
     weights = args.weights or (str(SHIPPED_WEIGHTS) if SHIPPED_WEIGHTS.is_file() else None)
     points, poses = make_window()
@@ -71,6 +139,7 @@ def main() -> int:
         stages = sorted(runs[0])
         results[threads] = {s: statistics.median(r[s] for r in runs) for s in stages}
         print(f"threads={threads}: " + ", ".join(f"{s} {1000 * v:.0f} ms" for s, v in results[threads].items()))
+    vehicle = {} if args.no_vehicle else bench_vehicle(max(args.runs, 3), args.weights)
     load = os.getloadavg()
     meta = {"window": "5 frames x 2048 points (chair, EVAL seed 10000)", "iterations": 1, "runs": args.runs,
             "weights": weights or "untrained default config", "cpu": platform.processor() or platform.machine(),
@@ -90,8 +159,22 @@ def main() -> int:
         lines += ["", "Stage times are wall-clock medians; with other jobs on the machine the wall time exceeds "
                   "the process CPU time (for 1 thread, CPU time is the figure an idle core would give).", "",
                   "Command: `python benchmarks/bench_model.py`", ""]
+        if vehicle:
+            lines += ["## Vehicle-scale window (the refiner's dsmnet backend)", "",
+                      "5 keyframes (0.5 s apart) of benchmarks/bench_node.py's 30k-point street-like stream, priors "
+                      "perturbed by 1 deg / 10 cm (3 draws; median prior error 18.0 cm / 1.94 deg), "
+                      f"`make_backend('dsmnet')`, 1 thread, median of {max(args.runs, 3)} runs after a warm-up; "
+                      "pose errors against the stream's true poses (frames 1-4).", "",
+                      "| variant | voxel | PCR | maps | PCS | total (wall) | process CPU | median E_t | median E_R |",
+                      "|---|---|---|---|---|---|---|---|---|"]
+            for name, r in vehicle.items():
+                lines.append(f"| {name} | {1000 * r.get('voxel', 0.0):.0f} ms | {1000 * r['pcr']:.0f} ms | "
+                             f"{1000 * r['maps']:.0f} ms | {1000 * r['pcs']:.0f} ms | {1000 * r['total']:.0f} ms | "
+                             f"{1000 * r['cpu_total']:.0f} ms | {r['E_t_cm']:.1f} cm | {r['E_R_deg']:.2f} deg |")
+            lines.append("")
         atomic_write_text(DOCS / "bench_model.md", "\n".join(lines))
-        atomic_write_text(DOCS / "bench_model.json", json.dumps({"meta": meta, "median_s": results}, indent=2) + "\n")
+        atomic_write_text(DOCS / "bench_model.json", json.dumps({"meta": meta, "median_s": results,
+                                                                   "vehicle_window": vehicle}, indent=2) + "\n")
     return 0
 
 

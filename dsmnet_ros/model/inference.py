@@ -54,37 +54,41 @@ class RefineOutput(NamedTuple):
     timings_s: dict[str, float]
 
 
-def voxel_centroids(points: np.ndarray, max_points: int, voxel_m: float
+def voxel_centroids(points: np.ndarray, max_points: int, voxel_m: float, origin: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, float]:
     """Voxel-grid downsampling of one frame to at most ``max_points`` centroids.
 
-    The voxel edge starts at ``voxel_m`` and grows (by the square root of the overshoot, as
-    for a surface, and at least 5 %) until the frame fits, so the result depends only on the
-    input (deterministic).
+    The voxel edge starts at ``voxel_m`` and grows (by the square root of the overshoot, as for
+    a surface, and at least 5 % a step) until the frame fits, so the result depends only on
+    the inputs (deterministic).
 
     Args:
         points: (N, 3) float64, any frame (the window-local world frame here).
         max_points: the cap on the output size (>= 1).
         voxel_m: the initial voxel edge in metres (> 0).
+        origin: (3,) a corner of the grid (default: the points' minimum), so that the frames
+            of one window can share one grid.
     Returns:
         (centroids (V, 3) float64 in the same frame, voxel_of_point (N,) int64 index into the
-        centroids, the voxel edge used in metres).
+        centroids, the voxel edge used in metres; 0.0 when the frame already fits).
     """
     if len(points) <= max_points:
         return points, np.arange(len(points), dtype=np.int64), 0.0
-    lo = points.min(0)
+    corner = points.min(0) if origin is None else np.minimum(np.asarray(origin, dtype=np.float64), points.min(0))
     edge = float(voxel_m)
     while True:
-        cells = np.floor((points - lo) / edge).astype(np.int64)
+        cells = np.floor((points - corner) / edge).astype(np.int64)
         dims = cells.max(0) + 1
         keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
         _, voxel_of_point, counts = np.unique(keys, return_inverse=True, return_counts=True)
         if len(counts) <= max_points:
             break
-        # surfaces fill voxels about as 1 / edge^2: jump near the fitting edge, then creep up
+        # a surface fills voxels about as 1 / edge^2: jump near the fitting edge, then creep up
+        # (a bolder secant step overshoots: the count falls faster as voxels grow past the
+        # point spacing)
         edge *= max(1.05, 0.98 * float(np.sqrt(len(counts) / max_points)))
     voxel_of_point = voxel_of_point.reshape(-1).astype(np.int64)
-    sums = np.zeros((len(counts), 3))
+    sums = np.empty((len(counts), 3))
     for axis in range(3):
         sums[:, axis] = np.bincount(voxel_of_point, weights=points[:, axis], minlength=len(counts))
     return sums / counts[:, None], voxel_of_point, edge
@@ -172,9 +176,13 @@ class DSMNetInference:
         lo = np.min([f.min(0) for f in frames_local], axis=0)
         hi = np.max([f.max(0) for f in frames_local], axis=0)
         if float(np.linalg.norm(hi - lo)) > self.patch_extent:
+            # one grid for the window (shared corner; the edge found for a frame is where the
+            # next one's search starts), so the frames of a window have the same density
             voxel_of_point = []
+            edge = self.voxel_m
             for k, f in enumerate(frames_local):
-                frames_local[k], inverse, _ = voxel_centroids(f, self.max_frame_points, self.voxel_m)
+                frames_local[k], inverse, edge_k = voxel_centroids(f, self.max_frame_points, edge, origin=lo)
+                edge = max(edge, edge_k)
                 voxel_of_point.append(inverse)
         t_voxel = time.perf_counter() - t_voxel
         frames_t = [torch.from_numpy(f.astype(np.float32)).to(self.device) for f in frames_local]
