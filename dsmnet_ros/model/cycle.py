@@ -30,12 +30,13 @@ from dsmnet_ros.model.network import DSMNet
 class CycleSettings:
     """iterations: T. n_output: size of O (None: the config's pcs.n_output; patch mode: total).
     patch_extent: a union whose bounding-box diagonal exceeds this (metres) is sampled in spatial
-    patches of pcs.n_input points. patch_batch: patches per PCS forward."""
+    patches of ``patch_points`` points (None: pcs.n_input). patch_batch: patches per PCS forward."""
 
     iterations: int = 2
     n_output: int | None = None
     patch_extent: float = 8.0
     patch_batch: int = 8
+    patch_points: int | None = None
 
 
 class Normaliser(NamedTuple):
@@ -121,15 +122,17 @@ def sample_surface(model: DSMNet, union: torch.Tensor, weights: torch.Tensor, *,
                    n_output: int | None, settings: CycleSettings) -> tuple[torch.Tensor, torch.Tensor]:
     """PCS over a union (N, 3) world with weights (N,) -> (O (S, 3), confidence (S,)).
 
-    Object-level unions are pre-selected to pcs.n_input points (weighted FPS) and sampled in one
-    patch; larger ones are cut into FPS-seeded kNN patches, sampled as batches and merged by
+    Object-level unions (and any of at most ``settings.patch_points`` points) are pre-selected
+    to pcs.n_input points (weighted FPS) and sampled in one patch; larger ones are cut into
+    FPS-seeded kNN patches of ``settings.patch_points`` (default pcs.n_input) points, sampled as batches and merged by
     keeping each output point only in the patch whose seed is nearest to it.
     """
     cfg = model.config.pcs
     n_out = int(n_output or cfg.n_output)
     diag = float((union.amax(0) - union.amin(0)).norm())
     uniform = bool(torch.all(weights == weights[0]))
-    if diag <= settings.patch_extent or union.shape[0] <= cfg.n_input:
+    patch_points = int(settings.patch_points or cfg.n_input)
+    if diag <= settings.patch_extent or union.shape[0] <= patch_points:
         n_in = max(cfg.n_input, n_out)
         if union.shape[0] > n_in:
             sel = farthest_point_sample(union, n_in, weights=None if uniform else weights + 1e-3)
@@ -141,10 +144,12 @@ def sample_surface(model: DSMNet, union: torch.Tensor, weights: torch.Tensor, *,
         norm = Normaliser.of(union)
         out = model.pcs(norm.apply(union)[None], weights[None], n_output=min(n_out, union.shape[0]))
         return norm.undo(out.points[0]), out.confidence[0]
-    n_patches = max(2, math.ceil(union.shape[0] / cfg.n_input * 1.5))
+    # smaller patches span less space: PCS's offsets are bounded in units of the patch radius,
+    # so a patch of 4096 sparse vehicle-scale points would let them reach metres
+    n_patches = max(2, math.ceil(union.shape[0] / patch_points * 1.5))
     per_patch = max(16, math.ceil(n_out / n_patches))
     seeds = union[farthest_point_sample(union, n_patches)]
-    members = knn_points(seeds[None], union[None], min(cfg.n_input, union.shape[0])).idx[0]  # (P, n_in)
+    members = knn_points(seeds[None], union[None], min(patch_points, union.shape[0])).idx[0]  # (P, n_in)
     outs, confs = [], []
     for start in range(0, n_patches, settings.patch_batch):
         idx = members[start:start + settings.patch_batch]
@@ -187,7 +192,8 @@ def run_cycle(model: DSMNet, frames_world: list[torch.Tensor], *, n_fixed: int =
     dense = dense_frames_world if dense_frames_world is not None else frames_world
     if len(dense) != K:
         raise ValueError(f"run_cycle: {len(dense)} dense frames for {K} frames")
-    refine_subsets = [_downsample(f, model.config.pcr.refine_points) for f in dense]
+    # only the movable frames are ever refined; the anchors' subsets would be dead FPS work
+    refine_subsets = {k: _downsample(dense[k], model.config.pcr.refine_points) for k in range(n_anchor, K)}
     corrections = torch.eye(4, dtype=torch.float64, device=device).repeat(K, 1, 1)
     ones = [torch.ones(f.shape[0], dtype=f.dtype, device=device) for f in frames]
     s_w = list(ones)  # S-derived PCR weights on the subsets

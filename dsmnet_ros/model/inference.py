@@ -21,6 +21,10 @@ Such windows run ``vehicle_iterations`` cycle iterations (1 by default): in a se
 PCR would register to the patched PCS output O, about n_output points over tens of metres, a
 target far sparser than the anchor scans (measured on the benchmark street: median E_t 6.6 cm
 with T = 2 vs 1.0 cm with T = 1, from 18 cm priors; see docs/MODEL.md, Speed).
+The patched PCS of such windows uses patches of ``patch_points`` (1024) points rather than
+pcs.n_input: PCS offsets are bounded in units of a patch's radius, and 4096 sparse points span
+most of the window (median distance of the refined points to the true surface on a synthetic
+hall: 13.5 cm with 4096-point patches, 5.4 cm with 1024, vs 6.4 cm before any downsampling).
 Object-level windows never take this path, so their results are unchanged.
 """
 from __future__ import annotations
@@ -54,8 +58,8 @@ class RefineOutput(NamedTuple):
     timings_s: dict[str, float]
 
 
-def voxel_centroids(points: np.ndarray, max_points: int, voxel_m: float, origin: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, float]:
+def voxel_centroids(points: np.ndarray, max_points: int, voxel_m: float, origin: np.ndarray | None = None,
+                    representatives: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """Voxel-grid downsampling of one frame to at most ``max_points`` centroids.
 
     The voxel edge starts at ``voxel_m`` and grows (by the square root of the overshoot, as for
@@ -68,6 +72,9 @@ def voxel_centroids(points: np.ndarray, max_points: int, voxel_m: float, origin:
         voxel_m: the initial voxel edge in metres (> 0).
         origin: (3,) a corner of the grid (default: the points' minimum), so that the frames
             of one window can share one grid.
+        representatives: return, per voxel, the input point nearest to the centroid instead of
+            the centroid (a point on the scanned surface: coarse voxels put the centroids of
+            edges and corners off the surface).
     Returns:
         (centroids (V, 3) float64 in the same frame, voxel_of_point (N,) int64 index into the
         centroids, the voxel edge used in metres; 0.0 when the frame already fits).
@@ -91,7 +98,14 @@ def voxel_centroids(points: np.ndarray, max_points: int, voxel_m: float, origin:
     sums = np.empty((len(counts), 3))
     for axis in range(3):
         sums[:, axis] = np.bincount(voxel_of_point, weights=points[:, axis], minlength=len(counts))
-    return sums / counts[:, None], voxel_of_point, edge
+    centroids = sums / counts[:, None]
+    if not representatives:
+        return centroids, voxel_of_point, edge
+    # the input point nearest to its voxel's centroid (ties: lowest index)
+    d2 = ((points - centroids[voxel_of_point]) ** 2).sum(1)
+    order = np.lexsort((np.arange(len(points)), d2, voxel_of_point))
+    first = order[np.r_[0, np.flatnonzero(np.diff(voxel_of_point[order])) + 1]]
+    return points[first], voxel_of_point, edge
 
 
 class DSMNetInference:
@@ -100,7 +114,8 @@ class DSMNetInference:
     def __init__(self, model: DSMNet, *, device: str | torch.device = "cpu", iterations: int = 2,
                  num_threads: int | None = None, patch_extent: float = 8.0, patch_batch: int = 8,
                  seed: int = 0, max_frame_points: int = 2048, voxel_m: float = 0.1,
-                 vehicle_iterations: int | None = 1, meta: dict | None = None) -> None:
+                 vehicle_iterations: int | None = 1, patch_points: int | None = 1024,
+                 meta: dict | None = None) -> None:
         if int(iterations) < 1:
             raise ConfigError(f"iterations must be >= 1, got {iterations}")
         if num_threads is not None and int(num_threads) < 1:
@@ -109,6 +124,8 @@ class DSMNetInference:
             raise ConfigError(f"max_frame_points must be >= 16, got {max_frame_points}")
         if vehicle_iterations is not None and int(vehicle_iterations) < 1:
             raise ConfigError(f"vehicle_iterations must be >= 1 (or None), got {vehicle_iterations}")
+        if patch_points is not None and int(patch_points) < 32:
+            raise ConfigError(f"patch_points must be >= 32 (or None), got {patch_points}")
         if not float(voxel_m) > 0:
             raise ConfigError(f"voxel_m must be > 0, got {voxel_m}")
         self.device = device if isinstance(device, torch.device) else resolve_device(device)
@@ -121,6 +138,7 @@ class DSMNetInference:
         self.max_frame_points = int(max_frame_points)
         self.voxel_m = float(voxel_m)
         self.vehicle_iterations = None if vehicle_iterations is None else int(vehicle_iterations)
+        self.patch_points = None if patch_points is None else int(patch_points)
         self.meta = meta or {}
 
     @classmethod
@@ -198,7 +216,7 @@ class DSMNetInference:
             if voxel_of_point is not None and self.vehicle_iterations is not None:
                 iterations = self.vehicle_iterations
             settings = CycleSettings(iterations=iterations, n_output=n_output, patch_extent=self.patch_extent,
-                                     patch_batch=self.patch_batch)
+                                     patch_batch=self.patch_batch, patch_points=self.patch_points)
             with torch.inference_mode():
                 out = run_cycle(self.model, frames_t, n_fixed=n_fixed, settings=settings, generator=generator,
                                 dense_frames_world=dense_t)

@@ -27,6 +27,7 @@ class DsmnetOptions:
     voxel downsampled per frame to at most max_frame_points centroids, the voxel edge starting
     at voxel_m metres and growing until the frame fits (object-level windows are not touched),
     and run vehicle_iterations cycle iterations (0 = ``iterations``; see model/inference.py).
+    patch_points: points per PCS patch of patched windows (0 = the model's pcs.n_input).
     """
 
     weights: str = ""
@@ -40,6 +41,7 @@ class DsmnetOptions:
     max_frame_points: int = 2048
     voxel_m: float = 0.1
     vehicle_iterations: int = 1
+    patch_points: int = 1024
 
     def validate(self) -> None:
         if self.device not in _DEVICES and not self.device.startswith("cuda:"):
@@ -58,6 +60,8 @@ class DsmnetOptions:
             raise ConfigError(f"backend.dsmnet.max_frame_points={self.max_frame_points} must be in [16, 1000000]")
         if not 0 <= self.vehicle_iterations <= 10:
             raise ConfigError(f"backend.dsmnet.vehicle_iterations={self.vehicle_iterations} must be in [0, 10]")
+        if self.patch_points != 0 and not 32 <= self.patch_points <= 65536:
+            raise ConfigError(f"backend.dsmnet.patch_points={self.patch_points} must be 0 or in [32, 65536]")
         if not self.voxel_m > 0:
             raise ConfigError(f"backend.dsmnet.voxel_m={self.voxel_m} must be > 0")
 
@@ -82,7 +86,8 @@ class DsmnetBackend(Backend):
                 opts.weights or None, device=opts.device, iterations=opts.iterations,
                 num_threads=opts.num_threads or None, patch_extent=opts.patch_extent_m,
                 patch_batch=opts.patch_batch, seed=opts.seed, max_frame_points=opts.max_frame_points,
-                voxel_m=opts.voxel_m, vehicle_iterations=opts.vehicle_iterations or None)
+                voxel_m=opts.voxel_m, vehicle_iterations=opts.vehicle_iterations or None,
+                patch_points=opts.patch_points or None)
         return self._model
 
     @property
