@@ -25,7 +25,8 @@ def update_section(path: str | os.PathLike[str], name: str, body: str) -> Path:
     text = p.read_text(encoding="utf-8") if p.is_file() else _HEADER
     begin, end = _markers(name)
     block = f"{begin}\n{body.rstrip()}\n{end}"
-    i, j = text.find(begin), text.find(end)
+    i = text.find(begin)
+    j = text.find(end, i) if i >= 0 else -1
     if i >= 0 and j > i:
         text = text[:i] + block + text[j + len(end):]
     else:
@@ -40,7 +41,8 @@ def read_section(path: str | os.PathLike[str], name: str) -> str | None:
         return None
     text = p.read_text(encoding="utf-8")
     begin, end = _markers(name)
-    i, j = text.find(begin), text.find(end)
+    i = text.find(begin)
+    j = text.find(end, i) if i >= 0 else -1
     if i < 0 or j < i:
         return None
     return text[i + len(begin):j].strip("\n")
