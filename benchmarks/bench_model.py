@@ -10,8 +10,9 @@ seen with 1.5 cm noise and a small pose perturbation, so RANSAC and the refineme
 It also times one vehicle-scale window through ``make_backend('dsmnet')`` (the refiner's path):
 5 keyframes 0.5 s apart of benchmarks/bench_node.py's 30k-point street-like stream, priors
 perturbed by 1 deg / 10 cm (3 draws), with the backend defaults and with the pre-downsampling
-switched off (max_frame_points 10^6, T = 2: the behaviour before it existed), and reports the
-per-stage medians and the median pose errors against the stream's true poses.
+switched off (max_frame_points 10^6, T = 2, 4096-point PCS patches: the behaviour before),
+and reports the per-stage medians, the median pose errors against the stream's true poses and
+the median distance of the refined points to the hall's analytic surfaces.
 """
 from __future__ import annotations
 
@@ -73,20 +74,32 @@ def vehicle_windows(n_draws: int = 3):
     return clouds, poses, priors
 
 
+def hall_distance(points_world: np.ndarray) -> np.ndarray:
+    """(M, 3) world points -> (M,) distance to bench_node's hall (its walls, floor, ceiling and
+    pillars, analytically)."""
+    p = np.asarray(points_world, dtype=np.float64)
+    walls = np.min(np.abs(np.stack([p[:, 0] + 15, p[:, 0] - 15, p[:, 1] + 8, p[:, 1] - 8,
+                                    p[:, 2], p[:, 2] - 4], 1)), axis=1)
+    centres = np.array([(x, y) for x in np.arange(-12.0, 13.0, 4.0) for y in (-4.0, 4.0)])
+    pillars = np.abs(np.linalg.norm(p[:, None, :2] - centres[None], axis=2) - 0.3).min(1)
+    return np.minimum(walls, pillars)
+
+
 def bench_vehicle(runs: int, weights: str | None) -> dict[str, dict]:
     """Per-stage medians and pose errors of the dsmnet backend on a vehicle-scale window."""
     from dsmnet_ros.pipeline.backend import Window, make_backend
 
     clouds, truth, priors = vehicle_windows()
-    variants = {"default (voxel <= 2048/frame, T = 1)": {},
-                "no pre-downsampling (T = 2, before)": {"max_frame_points": 10 ** 6, "vehicle_iterations": 0}}
+    variants = {"default (voxel <= 4096/frame, 512-point PCS patches, T = 1)": {},
+                "no pre-downsampling (T = 2, before)": {"max_frame_points": 10 ** 6, "vehicle_iterations": 0,
+                                                        "patch_points": 0}}
     out = {}
     for name, overrides in variants.items():
         backend = make_backend("dsmnet")
         backend.options.weights = weights or ""
         for key, value in overrides.items():
             setattr(backend.options, key, value)
-        timings, e_t, e_r = [], [], []
+        timings, e_t, e_r, surface = [], [], [], []
         for run in range(runs + 1):
             prior = priors[run % len(priors)]
             window = Window(stamps_ns=np.arange(5, dtype=np.int64), points_sensor=clouds, T_world_sensor=prior,
@@ -99,6 +112,7 @@ def bench_vehicle(runs: int, weights: str | None) -> dict[str, dict]:
             t["cpu_total"] = time.process_time() - cpu0
             timings.append(t)
             if run <= len(priors):
+                surface.append(float(np.median(hall_distance(result.points_world))))
                 for k in range(1, 5):
                     e_t.append(float(np.linalg.norm(result.T_world_sensor[k, :3, 3] - truth[k, :3, 3])))
                     R = result.T_world_sensor[k, :3, :3].T @ truth[k, :3, :3]
@@ -107,6 +121,8 @@ def bench_vehicle(runs: int, weights: str | None) -> dict[str, dict]:
         med = {s: statistics.median(t.get(s, 0.0) for t in timings) for s in stages}
         med["E_t_cm"] = 100 * statistics.median(e_t)
         med["E_R_deg"] = statistics.median(e_r)
+        med["surface_cm"] = 100 * statistics.median(surface)
+        med["output_points"] = int(len(result.points_world))
         out[name] = med
         print(f"vehicle {name}: " + ", ".join(f"{s} {v:.3f}" for s, v in med.items()))
     return out
@@ -162,15 +178,19 @@ def main() -> int:
         if vehicle:
             lines += ["## Vehicle-scale window (the refiner's dsmnet backend)", "",
                       "5 keyframes (0.5 s apart) of benchmarks/bench_node.py's 30k-point street-like stream, priors "
-                      "perturbed by 1 deg / 10 cm (3 draws; median prior error 18.0 cm / 1.94 deg), "
+                      "perturbed by 1 deg / 10 cm (3 draws; median prior error 18.0 cm / 1.94 deg; n_fixed = 1, "
+                      "4 frames to register), "
                       f"`make_backend('dsmnet')`, 1 thread, median of {max(args.runs, 3)} runs after a warm-up; "
-                      "pose errors against the stream's true poses (frames 1-4).", "",
-                      "| variant | voxel | PCR | maps | PCS | total (wall) | process CPU | median E_t | median E_R |",
-                      "|---|---|---|---|---|---|---|---|---|"]
+                      "pose errors against the stream's true poses (frames 1-4); the raw scans lie 2 cm "
+                      "(their noise) from the hall's analytic surfaces.", "",
+                      "| variant | voxel | PCR | maps | PCS | total (wall) | process CPU | median E_t | median E_R | "
+                      "refined points | their median distance to the hall |",
+                      "|---|---|---|---|---|---|---|---|---|---|---|"]
             for name, r in vehicle.items():
                 lines.append(f"| {name} | {1000 * r.get('voxel', 0.0):.0f} ms | {1000 * r['pcr']:.0f} ms | "
                              f"{1000 * r['maps']:.0f} ms | {1000 * r['pcs']:.0f} ms | {1000 * r['total']:.0f} ms | "
-                             f"{1000 * r['cpu_total']:.0f} ms | {r['E_t_cm']:.1f} cm | {r['E_R_deg']:.2f} deg |")
+                             f"{1000 * r['cpu_total']:.0f} ms | {r['E_t_cm']:.1f} cm | {r['E_R_deg']:.2f} deg | "
+                             f"{r['output_points']} | {r['surface_cm']:.1f} cm |")
             lines.append("")
         atomic_write_text(DOCS / "bench_model.md", "\n".join(lines))
         atomic_write_text(DOCS / "bench_model.json", json.dumps({"meta": meta, "median_s": results,

@@ -77,7 +77,7 @@ def _street_window(n_points: int = 8000, seed: int = 0):
 @pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason="shipped weights not present")
 def test_vehicle_window_maps_every_point_is_deterministic_and_refines():
     clouds, truth, priors = _street_window()
-    model = DSMNetInference.from_weights(None, num_threads=1)  # T = 2, vehicle windows T = 1
+    model = DSMNetInference.from_weights(None, num_threads=1, max_frame_points=2048)  # T = 2, vehicle windows T = 1
     out = model.refine(clouds, priors, n_fixed=1)
     again = model.refine(clouds, priors, n_fixed=1)
     # pre-downsampled, yet the maps cover every input point, frame by frame
@@ -104,7 +104,7 @@ def test_vehicle_window_maps_every_point_is_deterministic_and_refines():
 def test_backend_vehicle_options_are_validated():
     backend = make_backend("dsmnet")
     opts = backend.options
-    assert (opts.max_frame_points, opts.vehicle_iterations, opts.patch_points) == (2048, 1, 1024)
+    assert (opts.max_frame_points, opts.vehicle_iterations, opts.patch_points) == (4096, 1, 512)
     for field, bad in (("max_frame_points", 8), ("voxel_m", 0.0), ("vehicle_iterations", -1), ("patch_points", 8)):
         options = type(opts)(**{field: bad})
         with pytest.raises(ConfigError, match=field):

@@ -19,12 +19,14 @@ refinement still reads the raw frames (its sources are FPS points of them, its i
 target the dense anchor frames), because aligning to voxel centroids is biased by the voxel size.
 Such windows run ``vehicle_iterations`` cycle iterations (1 by default): in a second iteration
 PCR would register to the patched PCS output O, about n_output points over tens of metres, a
-target far sparser than the anchor scans (measured on the benchmark street: median E_t 6.6 cm
+target far sparser than the anchor scans (measured once on the benchmark hall, 2048 points per
+frame: median E_t 6.6 cm
 with T = 2 vs 1.0 cm with T = 1, from 18 cm priors; see docs/MODEL.md, Speed).
-The patched PCS of such windows uses patches of ``patch_points`` (1024) points rather than
+The patched PCS of such windows uses patches of ``patch_points`` (512) points rather than
 pcs.n_input: PCS offsets are bounded in units of a patch's radius, and 4096 sparse points span
-most of the window (median distance of the refined points to the true surface on a synthetic
-hall: 13.5 cm with 4096-point patches, 5.4 cm with 1024, vs 6.4 cm before any downsampling).
+most of the window (median distance of the refined points to the true surface of
+benchmarks/bench_node.py's hall: 3.0 cm with 512-point patches, 4.3 cm with 1024; 3.3 cm
+before any downsampling; the raw scans: 2 cm, their noise).
 Object-level windows never take this path, so their results are unchanged.
 """
 from __future__ import annotations
@@ -113,8 +115,8 @@ class DSMNetInference:
 
     def __init__(self, model: DSMNet, *, device: str | torch.device = "cpu", iterations: int = 2,
                  num_threads: int | None = None, patch_extent: float = 8.0, patch_batch: int = 8,
-                 seed: int = 0, max_frame_points: int = 2048, voxel_m: float = 0.1,
-                 vehicle_iterations: int | None = 1, patch_points: int | None = 1024,
+                 seed: int = 0, max_frame_points: int = 4096, voxel_m: float = 0.1,
+                 vehicle_iterations: int | None = 1, patch_points: int | None = 512,
                  meta: dict | None = None) -> None:
         if int(iterations) < 1:
             raise ConfigError(f"iterations must be >= 1, got {iterations}")

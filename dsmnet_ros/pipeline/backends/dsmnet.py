@@ -38,10 +38,10 @@ class DsmnetOptions:
     patch_extent_m: float = 8.0
     patch_batch: int = 8
     seed: int = 0
-    max_frame_points: int = 2048
+    max_frame_points: int = 4096
     voxel_m: float = 0.1
     vehicle_iterations: int = 1
-    patch_points: int = 1024
+    patch_points: int = 512
 
     def validate(self) -> None:
         if self.device not in _DEVICES and not self.device.startswith("cuda:"):
