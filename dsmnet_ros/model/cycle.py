@@ -30,7 +30,8 @@ from dsmnet_ros.model.network import DSMNet
 class CycleSettings:
     """iterations: T. n_output: size of O (None: the config's pcs.n_output; patch mode: total).
     patch_extent: a union whose bounding-box diagonal exceeds this (metres) is sampled in spatial
-    patches of ``patch_points`` points (None: pcs.n_input). patch_batch: patches per PCS forward."""
+    patches of ``patch_points`` points (None: pcs.n_input; capped at it). patch_batch: patches
+    per PCS forward."""
 
     iterations: int = 2
     n_output: int | None = None
@@ -124,14 +125,15 @@ def sample_surface(model: DSMNet, union: torch.Tensor, weights: torch.Tensor, *,
 
     Object-level unions (and any of at most ``settings.patch_points`` points) are pre-selected
     to pcs.n_input points (weighted FPS) and sampled in one patch; larger ones are cut into
-    FPS-seeded kNN patches of ``settings.patch_points`` (default pcs.n_input) points, sampled as batches and merged by
-    keeping each output point only in the patch whose seed is nearest to it.
+    FPS-seeded kNN patches of ``settings.patch_points`` points (default and at most
+    pcs.n_input), sampled as batches and merged by keeping each output point only in the patch
+    whose seed is nearest to it.
     """
     cfg = model.config.pcs
     n_out = int(n_output or cfg.n_output)
     diag = float((union.amax(0) - union.amin(0)).norm())
     uniform = bool(torch.all(weights == weights[0]))
-    patch_points = int(settings.patch_points or cfg.n_input)
+    patch_points = min(int(settings.patch_points or cfg.n_input), cfg.n_input)  # never above the trained size
     if diag <= settings.patch_extent or union.shape[0] <= patch_points:
         n_in = max(cfg.n_input, n_out)
         if union.shape[0] > n_in:

@@ -20,8 +20,7 @@ target the dense anchor frames), because aligning to voxel centroids is biased b
 Such windows run ``vehicle_iterations`` cycle iterations (1 by default): in a second iteration
 PCR would register to the patched PCS output O, about n_output points over tens of metres, a
 target far sparser than the anchor scans (measured once on the benchmark hall, 2048 points per
-frame: median E_t 6.6 cm
-with T = 2 vs 1.0 cm with T = 1, from 18 cm priors; see docs/MODEL.md, Speed).
+frame: median E_t 6.6 cm with T = 2 vs 1.0 cm with T = 1, from 18 cm priors).
 The patched PCS of such windows uses patches of ``patch_points`` (512) points rather than
 pcs.n_input: PCS offsets are bounded in units of a patch's radius, and 4096 sparse points span
 most of the window (median distance of the refined points to the true surface of
