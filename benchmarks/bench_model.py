@@ -90,7 +90,7 @@ def bench_vehicle(runs: int, weights: str | None) -> dict[str, dict]:
     from dsmnet_ros.pipeline.backend import Window, make_backend
 
     clouds, truth, priors = vehicle_windows()
-    variants = {"default (voxel <= 4096/frame, 512-point PCS patches, T = 1)": {},
+    variants = {"default (voxel <= 2048/frame, 512-point PCS patches, T = 1)": {},
                 "no pre-downsampling (T = 2, before)": {"max_frame_points": 10 ** 6, "vehicle_iterations": 0,
                                                         "patch_points": 0}}
     out = {}

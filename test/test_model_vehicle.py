@@ -104,7 +104,7 @@ def test_vehicle_window_maps_every_point_is_deterministic_and_refines():
 def test_backend_vehicle_options_are_validated():
     backend = make_backend("dsmnet")
     opts = backend.options
-    assert (opts.max_frame_points, opts.vehicle_iterations, opts.patch_points) == (4096, 1, 512)
+    assert (opts.max_frame_points, opts.vehicle_iterations, opts.patch_points) == (2048, 1, 512)
     for field, bad in (("max_frame_points", 8), ("voxel_m", 0.0), ("vehicle_iterations", -1), ("patch_points", 8)):
         options = type(opts)(**{field: bad})
         with pytest.raises(ConfigError, match=field):

@@ -24,8 +24,9 @@ frame: median E_t 6.6 cm with T = 2 vs 1.0 cm with T = 1, from 18 cm priors).
 The patched PCS of such windows uses patches of ``patch_points`` (512) points rather than
 pcs.n_input: PCS offsets are bounded in units of a patch's radius, and 4096 sparse points span
 most of the window (median distance of the refined points to the true surface of
-benchmarks/bench_node.py's hall: 3.0 cm with 512-point patches, 4.3 cm with 1024; 3.3 cm
-before any downsampling; the raw scans: 2 cm, their noise).
+benchmarks/bench_node.py's hall, 2048 points per frame: 3.5 cm with 512-point patches, 4.4 cm
+with 1024; 3.3 cm before any downsampling; the raw scans: 2 cm, their noise; 4096 points per
+frame reach 3.0 cm for about 35 ms more per window).
 Object-level windows never take this path, so their results are unchanged.
 """
 from __future__ import annotations
@@ -114,7 +115,7 @@ class DSMNetInference:
 
     def __init__(self, model: DSMNet, *, device: str | torch.device = "cpu", iterations: int = 2,
                  num_threads: int | None = None, patch_extent: float = 8.0, patch_batch: int = 8,
-                 seed: int = 0, max_frame_points: int = 4096, voxel_m: float = 0.1,
+                 seed: int = 0, max_frame_points: int = 2048, voxel_m: float = 0.1,
                  vehicle_iterations: int | None = 1, patch_points: int | None = 512,
                  meta: dict | None = None) -> None:
         if int(iterations) < 1:

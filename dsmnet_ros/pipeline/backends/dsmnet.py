@@ -38,7 +38,7 @@ class DsmnetOptions:
     patch_extent_m: float = 8.0
     patch_batch: int = 8
     seed: int = 0
-    max_frame_points: int = 4096
+    max_frame_points: int = 2048
     voxel_m: float = 0.1
     vehicle_iterations: int = 1
     patch_points: int = 512
