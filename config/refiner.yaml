@@ -45,10 +45,11 @@ refiner:
       diagnostics_period_s: 1.0
       log_throttle_s: 5.0
     backend:
-      # dsmnet = the trained model shipped in dsmnet_ros/model/weights; the classical backends are
-      # gicp, passthrough, mls and balm. Every backend's options are ROS parameters
-      # backend.<name>.<field> (at their defaults unless listed here).
-      name: "dsmnet"
+      # gicp by default. dsmnet (the trained model in dsmnet_ros/model/weights) is opt-in:
+      # with the shipped weights it makes maps worse than the raw odometry on our benchmark
+      # (docs/RESULTS.md). Others: passthrough, mls, balm. Every backend's options are ROS
+      # parameters backend.<name>.<field> (at their defaults unless listed here).
+      name: "gicp"
       gicp:
         registration_type: "GICP"
         downsampling_m: 0.25

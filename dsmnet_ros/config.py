@@ -131,8 +131,10 @@ class OutputConfig:
     log_throttle_s: float = _leaf(5.0, "minimum seconds between two warnings of one kind", lo=0.0, hi=3600.0)
 
 
-#: the trained DSMNet model (shipped weights); gicp/passthrough/mls/balm are one parameter away
-DEFAULT_BACKEND = "dsmnet"
+#: gicp, not dsmnet: with the shipped weights the dsmnet backend degrades maps that odometry got
+#: right (vehicle scale, GICP priors: ATE 0.01 -> 0.93 m; docs/RESULTS.md), so it is opt-in,
+#: one parameter away (backend.name: dsmnet), until a model that beats the raw map ships.
+DEFAULT_BACKEND = "gicp"
 
 
 @dataclass

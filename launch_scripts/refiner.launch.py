@@ -1,7 +1,7 @@
 """Launch the refiner with its inputs remapped (for installs that have ros2 launch / launch_ros).
 
     ros2 launch dsmnet_ros refiner.launch.py points:=/velodyne_points odom:=/kiss/odometry \
-        backend:=dsmnet params_file:=/path/to/refiner.yaml use_sim_time:=true
+        backend:=gicp params_file:=/path/to/refiner.yaml use_sim_time:=true
 
 launch and launch_ros are not on PyPI, so this file is not exercised by the test suite; the
 node it starts is (test/test_node_*.py start the same installed executable).
@@ -23,7 +23,7 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument("points", default_value="/points", description="input PointCloud2 topic"),
         DeclareLaunchArgument("odom", default_value="/odom", description="input nav_msgs/Odometry topic"),
         DeclareLaunchArgument("params_file", default_value=default_params, description="ros__parameters YAML"),
-        DeclareLaunchArgument("backend", default_value="dsmnet", description="dsmnet, gicp, passthrough, mls, balm"),
+        DeclareLaunchArgument("backend", default_value="gicp", description="dsmnet, gicp, passthrough, mls, balm"),
         DeclareLaunchArgument("reliability", default_value="best_effort",
                               description="input QoS reliability: best_effort or reliable"),
         DeclareLaunchArgument("use_sim_time", default_value="false", description="follow /clock (bag replay)"),

@@ -17,7 +17,7 @@ def test_shipped_yaml_equals_the_dataclass_defaults():
     loaded = load_config(REPO / "config" / "refiner.yaml")
     defaults = RefinerConfig().validate()
     assert to_flat(loaded, backends=["gicp", "passthrough"]) == to_flat(defaults, backends=["gicp", "passthrough"])
-    assert loaded.backend.name == "dsmnet"
+    assert loaded.backend.name == "gicp"
 
 
 def test_plain_and_ros_parameter_forms_give_the_same_config(tmp_path):
