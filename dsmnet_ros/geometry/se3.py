@@ -121,3 +121,21 @@ def interpolate(stamps_ns: np.ndarray, poses: np.ndarray, query_ns: np.ndarray) 
     for k in range(3):
         out[:, k, 3] = np.interp(relq, rel, poses[:, k, 3])
     return out
+
+
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """The nearest rigid transform: the rotation block projected onto SO(3) (SVD), last row exact.
+
+    Products of many float64 transforms (and small_gicp results, which carry their initial
+    guess's rounding) drift off SO(3); compounded, that drift grows, and message builders that
+    check rotations reject such poses.
+    """
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = T[:3, 3]
+    return out

@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from dsmnet_ros.errors import ConfigError
-from dsmnet_ros.geometry.se3 import check_T, invert, transform_points
+from dsmnet_ros.geometry.se3 import check_T, invert, orthonormalize, transform_points
 
 ODOMETRY_METHODS: tuple[str, ...] = ("icp", "gicp", "kiss")
 
@@ -157,28 +157,13 @@ def _run_small_gicp(frames: list[np.ndarray], registration_type: str, config: Od
                                       max_iterations=config.max_iterations, num_threads=1)
             T = np.asarray(result.T_target_source, dtype=np.float64)
             if _plausible(T, prediction, config):
-                poses[k] = _rigid(T)
-        velocity = _rigid(invert(poses[k - 1]) @ poses[k])
+                poses[k] = orthonormalize(T)
+        velocity = orthonormalize(invert(poses[k - 1]) @ poses[k])
         if len(frames[k]):
             local_map.append(transform_points(poses[k], frames[k]))
         if progress is not None:
             progress(k + 1, len(frames))
     return poses
-
-
-def _rigid(T: np.ndarray) -> np.ndarray:
-    """Project the rotation block onto SO(3) (SVD). small_gicp's result carries the init's
-    rounding error and slightly amplifies it; compounded through the constant-velocity model,
-    the drift from orthonormality grows geometrically unless it is removed at every step."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        U[:, -1] *= -1
-        R = U @ Vt
-    out = np.eye(4)
-    out[:3, :3] = R
-    out[:3, 3] = T[:3, 3]
-    return out
 
 
 def _plausible(T: np.ndarray, prediction: np.ndarray, config: OdometryConfig) -> bool:

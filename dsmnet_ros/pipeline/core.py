@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dsmnet_ros.config import RefinerConfig
-from dsmnet_ros.geometry.se3 import invert, transform_points
+from dsmnet_ros.geometry.se3 import invert, orthonormalize, transform_points
 from dsmnet_ros.pipeline.backend import Backend, Window, make_backend
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
 from dsmnet_ros.pipeline.map_fusion import VoxelMap
@@ -112,23 +112,6 @@ class WindowOutput:
     def stamp_ns(self) -> int:
         """Stamp of the newest keyframe (the stamp the node publishes the window with)."""
         return int(self.stamps_ns[-1])
-
-
-def _orthonormalized(T: np.ndarray) -> np.ndarray:
-    """The nearest rigid transform: rotation projected onto SO(3) (SVD), last row exact.
-
-    Products of many float64 transforms drift off SO(3) by ~1e-6; message builders that check
-    rotations (msgs_adapters) would reject such poses.
-    """
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        U[:, -1] *= -1
-        R = U @ Vt
-    out = np.eye(4)
-    out[:3, :3] = R
-    out[:3, 3] = T[:3, 3]
-    return out
 
 
 @dataclass
@@ -410,13 +393,13 @@ class RefinerCore:
             T_map_sensor = window.T_world_sensor.copy()
             points_map = np.concatenate([transform_points(T, p) for T, p in
                                          zip(T_map_sensor, window.points_sensor)]).astype(np.float32)
-        T_map_sensor = np.stack([_orthonormalized(T) for T in T_map_sensor])
+        T_map_sensor = np.stack([orthonormalize(T) for T in T_map_sensor])
         for k, T in zip(keyframes, T_map_sensor):
             k.T_map_sensor = T.copy()
             k.refined = True
             self._traj_poses[self._traj_index[k.stamp_ns]] = T.copy()
         newest = keyframes[-1]
-        self._T_map_odom = _orthonormalized(newest.T_map_sensor @ invert(newest.T_odom_sensor))
+        self._T_map_odom = orthonormalize(newest.T_map_sensor @ invert(newest.T_odom_sensor))
         self.map.insert(points_map)
         self.counters.windows += 1
         output = WindowOutput(

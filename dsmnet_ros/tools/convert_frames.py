@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import re
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ from dsmnet_ros.geometry.se3 import invert, transform_points
 from dsmnet_ros.io.bags import BagWriter
 from dsmnet_ros.io.frames import FRAME_SUFFIXES, Frame, read_frame, read_poses, read_times
 from dsmnet_ros.io.trajectory import write_tum
+from dsmnet_ros.tools.progress import progress_bar
 
 ODOMETRY_SOURCES = ("poses", "gt", "gt+drift", "icp", "gicp", "kiss", "none")
 LAYOUTS = ("xyz", "xyzi", "velodyne")
@@ -175,7 +175,7 @@ def write_scan_bag(out_path: Path, *, stamps_ns: np.ndarray, load_frame: Callabl
     if gt is not None and not overwrite and gt[0].exists():
         raise ConvertError(f"output exists already: {gt[0]} (pass --overwrite)")
     summary = ScanBagSummary()
-    bar = _progress(len(stamps_ns), progress)
+    bar = progress_bar(len(stamps_ns), progress, unit="frame")
     written: list[Path] = []
     try:
         with BagWriter(out_path, overwrite=overwrite) as bag:
@@ -212,22 +212,6 @@ def write_scan_bag(out_path: Path, *, stamps_ns: np.ndarray, load_frame: Callabl
         bar.close()
     summary.outputs = [out_path, *written]
     return summary
-
-
-class _NoBar:
-    def update(self, n: int = 1) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _progress(total: int, enabled: bool) -> Any:
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="frame", file=sys.stderr, mininterval=0.5, dynamic_ncols=True)
 
 
 def stamps_from_rate(count: int, rate_hz: float, start_time_s: float) -> np.ndarray:

@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -39,6 +38,7 @@ from dsmnet_ros.errors import DsmnetError, InputFileError
 from dsmnet_ros.io.bags import BagReader, BagWriter, open_bag
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
+from dsmnet_ros.tools.progress import progress_bar
 
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
 ODOM_TYPE = "nav_msgs/msg/Odometry"
@@ -200,7 +200,7 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
         topics = bag.topics
         total = topics[points_topic].count + topics[odom_topic].count
         read_topics = list(topics) if copy_input else [points_topic, odom_topic]
-        bar = _progress_bar(total, progress)
+        bar = progress_bar(total, progress, unit="msg", desc="refine-bag")
         try:
             with BagWriter(out_path, overwrite=overwrite) as writer:
                 out = _OutputTopics(writer, namespace, config)
@@ -283,23 +283,6 @@ def _write_windows(out: _OutputTopics, core: Any, windows: Sequence[Any], record
         # the path as the node publishes it: every keyframe so far, refined where refined
         upto = int(np.searchsorted(stamps, window.stamp_ns, side="right"))
         out.path(record_ns, window.stamp_ns, stamps[:upto], poses[:upto])
-
-
-class _NoBar:
-    def update(self, n: int = 1) -> None:
-        pass
-
-    def close(self) -> None:
-        pass
-
-
-def _progress_bar(total: int, enabled: bool) -> Any:
-    if not enabled:
-        return _NoBar()
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="msg", desc="refine-bag", file=sys.stderr, mininterval=0.5,
-                dynamic_ncols=True)
 
 
 def config_from_args(args: argparse.Namespace) -> RefinerConfig:
