@@ -30,6 +30,8 @@ def test_reduced_demo_refines_the_map_and_writes_its_files(tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     raw, refined = summary["scores"]
     assert refined["fscore"] >= raw["fscore"], summary["scores"]
+    # the refined keyframe path is closer to the ground truth than the input odometry
+    assert refined["ate_mm"] < raw["ate_mm"] and refined["E_R_deg"] < raw["E_R_deg"], summary["scores"]
     assert summary["received"]["odometry"] == summary["capture"]["n_frames"] == 30
     assert summary["received"]["cloud"] >= 1 and summary["received"]["map"] >= 1
     assert summary["output_frame_ids"] == ["map"]
