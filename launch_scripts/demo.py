@@ -40,6 +40,9 @@ REPO = Path(__file__).resolve().parents[1]
 #: clouds, a map voxel well below tau (1% of the object's diagonal, ~1.5 cm), no input drops
 OBJECT_PARAMS: dict[str, object] = {
     "input.reliability": "reliable",
+    # a deep reader history: while a window is refined the executor can be starved for seconds,
+    # and a keep-last-10 reader then loses replayed clouds (seen: 25 of 30 arrived)
+    "input.qos_depth": 200,
     "input.cloud_queue_size": 400,
     "keyframes.min_translation_m": 0.001,
     "keyframes.min_rotation_deg": 0.5,
