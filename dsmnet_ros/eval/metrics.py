@@ -138,6 +138,12 @@ def fscore(pred: np.ndarray, gt: np.ndarray, tau: float | None = None) -> FScore
     A point counts as matched when its nearest neighbour in the other set is within ``tau``
     (inclusive). ``tau`` defaults to 1% of the gt bounding-box diagonal. F is 0 when P + R = 0.
     """
+    return _fscore_and_distances(pred, gt, tau)[0]
+
+
+def _fscore_and_distances(pred: np.ndarray, gt: np.ndarray,
+                          tau: float | None) -> tuple[FScore, np.ndarray, np.ndarray]:
+    """F-score@tau plus the two nearest-neighbour distance arrays (pred->gt, gt->pred) behind it."""
     pred = _check_points(pred, "pred")
     gt = _check_points(gt, "gt")
     if tau is None:
@@ -150,7 +156,7 @@ def fscore(pred: np.ndarray, gt: np.ndarray, tau: float | None = None) -> FScore
     precision = float(np.mean(d_pred <= tau))
     recall = float(np.mean(d_gt <= tau))
     f = 0.0 if precision + recall == 0.0 else 2.0 * precision * recall / (precision + recall)
-    return FScore(precision, recall, f, tau)
+    return FScore(precision, recall, f, tau), d_pred, d_gt
 
 
 def chamfer(pred: np.ndarray, gt: np.ndarray) -> Chamfer:
@@ -179,20 +185,9 @@ def chamfer_l1(pred: np.ndarray, gt: np.ndarray) -> float:
 
 def surface_metrics(pred: np.ndarray, gt: np.ndarray, tau: float | None = None) -> SurfaceMetrics:
     """F-score@tau (default 1% of the gt bbox diagonal), CD-L2 (m^2) and CD-L1 (mm) in one pass."""
-    pred = _check_points(pred, "pred")
-    gt = _check_points(gt, "gt")
-    if tau is None:
-        tau = default_tau(gt)
-    tau = float(tau)
-    if not np.isfinite(tau) or tau <= 0.0:
-        raise MetricError(f"tau must be a positive distance in metres, got {tau}")
-    d_pred = nn_distances(pred, gt)
-    d_gt = nn_distances(gt, pred)
-    precision = float(np.mean(d_pred <= tau))
-    recall = float(np.mean(d_gt <= tau))
-    f = 0.0 if precision + recall == 0.0 else 2.0 * precision * recall / (precision + recall)
+    fs, d_pred, d_gt = _fscore_and_distances(pred, gt, tau)
     return SurfaceMetrics(
-        precision=precision, recall=recall, fscore=f, tau=tau,
+        precision=fs.precision, recall=fs.recall, fscore=fs.fscore, tau=fs.tau,
         cd_l2=float(np.mean(d_pred**2) + np.mean(d_gt**2)),
         cd_l1_mm=1000.0 * float(np.mean(d_pred) + np.mean(d_gt)),
     )
