@@ -49,3 +49,12 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def discard(paths: list[Path]) -> None:
+    """Remove already-written outputs of a run that failed later, so none is left half-done."""
+    for path in paths:
+        try:
+            Path(path).unlink()
+        except OSError:
+            pass

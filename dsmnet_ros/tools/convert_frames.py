@@ -22,7 +22,6 @@ The shared writer :func:`write_scan_bag` is also what ``dsmnet convert-kitti`` u
 from __future__ import annotations
 
 import argparse
-import contextlib
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -33,6 +32,7 @@ import numpy as np
 
 from dsmnet_ros.errors import DsmnetError, InputFileError
 from dsmnet_ros.geometry.se3 import invert, transform_points
+from dsmnet_ros.io.atomic import discard
 from dsmnet_ros.io.bags import BagWriter
 from dsmnet_ros.io.frames import FRAME_SUFFIXES, Frame, read_frame, read_poses, read_times
 from dsmnet_ros.io.trajectory import write_tum
@@ -204,9 +204,7 @@ def write_scan_bag(out_path: Path, *, stamps_ns: np.ndarray, load_frame: Callabl
                 write_tum(gt[0], stamps_ns, gt[1])
                 written.append(gt[0])
     except BaseException:
-        for path in written:
-            with contextlib.suppress(OSError):
-                path.unlink()
+        discard(written)
         raise
     finally:
         bar.close()

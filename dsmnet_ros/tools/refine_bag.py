@@ -23,7 +23,6 @@ several, the error lists the candidates for ``--points-topic`` / ``--odom-topic`
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import time
 from collections.abc import Sequence
@@ -35,6 +34,7 @@ import numpy as np
 
 from dsmnet_ros.config import RefinerConfig, apply_flat, load_config
 from dsmnet_ros.errors import DsmnetError, InputFileError
+from dsmnet_ros.io.atomic import discard
 from dsmnet_ros.io.bags import BagReader, BagWriter, open_bag
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
@@ -258,9 +258,7 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                 write_tum(trajectory_path, stamps, poses)
                 written.append(trajectory_path)
         except BaseException:
-            for path in written:
-                with contextlib.suppress(OSError):
-                    path.unlink()
+            discard(written)
             raise
         finally:
             bar.close()
