@@ -17,3 +17,8 @@ class ConfigError(DsmnetError):
 
 class InputFileError(DsmnetError):
     """An input file or directory is missing, unreadable, corrupt or of the wrong kind."""
+
+
+class OutputFileError(DsmnetError):
+    """An output cannot be written as asked (it would replace something the tool did not write,
+    the data to write is invalid, or the place is not writable); the message names the path."""

@@ -1,11 +1,104 @@
-"""Atomic file output: a file the project writes is complete or absent, never half-written."""
+"""Atomic file output: a file the project writes is complete or absent, never half-written.
+
+It also decides what an output may replace: :func:`check_replaceable` accepts only what the
+project's tools themselves write (a rosbag2 directory, an MCAP, a PLY, a TUM trajectory, a JSON
+side file), recognised by content, and :func:`atomic_path` never removes any other directory.
+"""
 from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+
+from dsmnet_ros.errors import OutputFileError
+
+#: what a rosbag2 directory written by rosbags / ros2 bag may hold
+_BAG_DIR_SUFFIXES = (".yaml", ".mcap", ".db3", ".db3-shm", ".db3-wal", ".zstd")
+OUTPUT_KINDS = ("bag", "ply", "tum", "json")
+
+
+def is_rosbag2_dir(path: str | os.PathLike[str]) -> bool:
+    """A directory holding a rosbag2 ``metadata.yaml`` and nothing but bag storage files."""
+    p = Path(path)
+    if not p.is_dir() or p.is_symlink() or not (p / "metadata.yaml").is_file():
+        return False
+    try:
+        head = (p / "metadata.yaml").read_bytes()[:4096]
+    except OSError:
+        return False
+    if b"rosbag2_bagfile_information" not in head:
+        return False
+    return all(entry.is_file() and not entry.is_symlink() and entry.name.endswith(_BAG_DIR_SUFFIXES)
+               for entry in p.iterdir())
+
+
+def output_kind(path: str | os.PathLike[str]) -> str | None:
+    """Which of :data:`OUTPUT_KINDS` the existing ``path`` is, by its content (None: none)."""
+    p = Path(path)
+    if is_rosbag2_dir(p):
+        return "bag"
+    if not p.is_file() or p.is_symlink():
+        return None
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(65536)
+    except OSError:
+        return None
+    if head.startswith(b"\x89MCAP"):
+        return "bag"
+    if head.startswith(b"ply\n") or head.startswith(b"ply\r\n"):
+        return "ply"
+    if head.lstrip().startswith(b"{") and p.suffix == ".json":
+        return "json"
+    if _looks_like_tum(head):
+        return "tum"
+    return None
+
+
+def _looks_like_tum(head: bytes) -> bool:
+    try:
+        text = head.decode("ascii")
+    except UnicodeDecodeError:
+        return False
+    lines = text.splitlines()
+    if len(head) == 65536 and lines:
+        lines = lines[:-1]  # the last line may be cut
+    rows = 0
+    for line in lines:
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        cols = line.split()
+        if len(cols) != 8:
+            return False
+        try:
+            [float(c) for c in cols]
+        except ValueError:
+            return False
+        rows += 1
+    return rows > 0 or not text.strip()
+
+
+def check_replaceable(path: str | os.PathLike[str], kind: str, *, option: str = "output") -> None:
+    """Raise :class:`OutputFileError` unless the existing ``path`` is a ``kind`` output that a
+    tool of this project would write (so ``--overwrite`` never replaces a user's folder or file).
+    A path that does not exist is fine."""
+    if kind not in OUTPUT_KINDS:
+        raise ValueError(f"check_replaceable: kind must be one of {OUTPUT_KINDS}, got {kind!r}")
+    p = Path(path)
+    if not p.exists() and not p.is_symlink():
+        return
+    found = output_kind(p)
+    if found == kind:
+        return
+    what = {"bag": "a rosbag2 directory or an MCAP file", "ply": "a PLY file", "tum": "a TUM trajectory",
+            "json": "a JSON file"}[kind]
+    is_what = "a directory" if p.is_dir() else ("a symlink" if p.is_symlink() else "a file")
+    raise OutputFileError(f"{option} {str(p)!r} exists and is {is_what} that is not {what}: "
+                          "--overwrite replaces only outputs this tool writes; refusing to replace it")
 
 
 @contextlib.contextmanager
@@ -16,23 +109,31 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     directory, so the final ``os.replace`` is atomic on POSIX file systems.
     """
     final = Path(path)
-    final.parent.mkdir(parents=True, exist_ok=True)
+    if final.is_dir() and not final.is_symlink() and not is_rosbag2_dir(final):
+        raise OutputFileError(f"{str(final)!r} is a directory that is not a rosbag2 bag: refusing to replace it")
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputFileError(f"cannot create the folder of {str(final)!r}: {err.strerror or err}") from err
+    if not os.access(final.parent, os.W_OK | os.X_OK):
+        raise OutputFileError(f"cannot write {str(final)!r}: folder {str(final.parent)!r} is not writable")
     fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     tmp.unlink()  # the writer creates it (some writers refuse an existing path)
+    _TEMPORARIES.add(tmp)
     try:
         yield tmp
         if final.is_dir() and not final.is_symlink():
-            import shutil
-
+            if not is_rosbag2_dir(final):  # it changed while we wrote: still never a user folder
+                raise OutputFileError(f"{str(final)!r} is a directory that is not a rosbag2 bag: "
+                                      "refusing to replace it")
             shutil.rmtree(final)
         os.replace(tmp, final)
     finally:
+        _TEMPORARIES.discard(tmp)
         if tmp.exists():
             if tmp.is_dir():
-                import shutil
-
                 shutil.rmtree(tmp, ignore_errors=True)
             else:
                 tmp.unlink(missing_ok=True)
@@ -58,3 +159,24 @@ def discard(paths: list[Path]) -> None:
             Path(path).unlink()
         except OSError:
             pass
+
+
+#: temporaries of the atomic writes in progress, so a signal handler can remove them
+_TEMPORARIES: set[Path] = set()
+
+
+def remove_temporaries() -> list[Path]:
+    """Remove every ``.partial`` temporary of an atomic write still in progress (for signal
+    handlers that end the process without unwinding: SIGTERM, SIGHUP). Returns what it removed."""
+    removed = []
+    for tmp in list(_TEMPORARIES):
+        try:
+            if tmp.is_dir() and not tmp.is_symlink():
+                shutil.rmtree(tmp, ignore_errors=True)
+            elif tmp.exists() or tmp.is_symlink():
+                tmp.unlink()
+            removed.append(tmp)
+        except OSError:
+            pass
+        _TEMPORARIES.discard(tmp)
+    return removed

@@ -32,7 +32,7 @@ import numpy as np
 
 from dsmnet_ros.errors import DsmnetError, InputFileError
 from dsmnet_ros.geometry.se3 import invert, transform_points
-from dsmnet_ros.io.atomic import discard
+from dsmnet_ros.io.atomic import check_replaceable, discard
 from dsmnet_ros.io.bags import BagWriter
 from dsmnet_ros.io.frames import FRAME_SUFFIXES, Frame, read_frame, read_poses, read_times
 from dsmnet_ros.io.trajectory import write_tum
@@ -174,6 +174,10 @@ def write_scan_bag(out_path: Path, *, stamps_ns: np.ndarray, load_frame: Callabl
 
     if gt is not None and not overwrite and gt[0].exists():
         raise ConvertError(f"output exists already: {gt[0]} (pass --overwrite)")
+    if overwrite:  # replace only what this tool itself writes, never a user's folder or file
+        check_replaceable(out_path, "bag", option="--out")
+        if gt is not None:
+            check_replaceable(gt[0], "tum", option="ground-truth TUM")
     summary = ScanBagSummary()
     bar = progress_bar(len(stamps_ns), progress, unit="frame")
     written: list[Path] = []

@@ -34,7 +34,7 @@ import numpy as np
 
 from dsmnet_ros.config import RefinerConfig, apply_flat, load_config
 from dsmnet_ros.errors import DsmnetError, InputFileError
-from dsmnet_ros.io.atomic import discard
+from dsmnet_ros.io.atomic import check_replaceable, discard
 from dsmnet_ros.io.bags import BagReader, BagWriter, open_bag
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
@@ -191,6 +191,10 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
         existing = [str(p) for p in outputs if p.exists()]
         if existing:
             raise RefineBagError(f"output exists already: {', '.join(existing)} (pass --overwrite)")
+    else:  # replace only what refine-bag itself writes, never a user's folder or file
+        for path, kind, option in ((out_path, "bag", "--out"), (map_path, "ply", "--map"),
+                                   (trajectory_path, "tum", "--trajectory")):
+            check_replaceable(path, kind, option=option)
 
     core = RefinerCore(config)
     written: list[Path] = []

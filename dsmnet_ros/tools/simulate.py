@@ -119,6 +119,12 @@ def run(args: argparse.Namespace) -> int:
     bag_path = capture_paths(args.out)["bag"]
     if bag_path.exists() and not args.overwrite:
         raise BagError(f"output {str(bag_path)!r} exists already (pass --overwrite)")
+    if args.overwrite:  # replace only what simulate itself writes, never a user's folder or file
+        from dsmnet_ros.io.atomic import check_replaceable
+
+        kinds = {"bag": "bag", "gt_surface": "ply", "gt_tum": "tum", "odom_tum": "tum", "meta": "json"}
+        for key, path in capture_paths(args.out).items():
+            check_replaceable(path, kinds[key], option=key)
     drift = DriftModel(rotation_sigma_deg=args.drift_rotation_deg, translation_sigma_per_m=args.drift_translation_per_m)
     bar = _Bar(not args.quiet)
     t_start = time.perf_counter()
