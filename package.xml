@@ -24,7 +24,9 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
-  <!-- optional: map->odom TF is broadcast only when tf2_ros imports -->
+  <!-- /tf and /tf_static messages; built by launch_scripts/build_tf2_msgs.sh where no ROS provides it -->
+  <exec_depend>tf2_msgs</exec_depend>
+  <!-- optional: its broadcaster is used when tf2_ros imports -->
   <exec_depend condition="$ROS_DISTRO != ''">tf2_ros</exec_depend>
 
   <exec_depend>python3-numpy</exec_depend>

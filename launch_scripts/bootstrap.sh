@@ -2,8 +2,9 @@
 # One idempotent set-up used by both README commands (make demo, make test):
 #   1. creates .venv (Python >= 3.11),
 #   2. installs torch (TORCH_SPEC, default torch==2.13.0), ROS 2 Jazzy wheels and requirements.txt,
-#   3. colcon-builds dsmnet_ros into install/ (so ament finds it and lib/dsmnet_ros/refiner exists),
-#   4. puts `refiner` and `dsmnet` wrappers into .venv/bin.
+#   3. builds the tf2_msgs interface package into .venv (launch_scripts/build_tf2_msgs.sh),
+#   4. colcon-builds dsmnet_ros into install/ (so ament finds it and lib/dsmnet_ros/refiner exists),
+#   5. puts `refiner` and `dsmnet` wrappers into .venv/bin.
 # A second run with nothing changed only checks stamps (a few seconds).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -44,6 +45,10 @@ if [ "$(cat "$deps_stamp" 2>/dev/null || true)" != "$deps_hash" ]; then
 else
   say "Python dependencies up to date"
 fi
+
+# tf2_msgs (TFMessage) from its .msg with the rosidl wheels: the PyPI wheels ship none, and the
+# node needs it for /tf and /tf_static. Skipped where a tf2_msgs is importable already.
+bash "$ROOT/launch_scripts/build_tf2_msgs.sh"
 
 # Rebuild only when packaging inputs change: colcon uses --symlink-install, so edits to Python
 # sources are live without a rebuild.
