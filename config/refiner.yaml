@@ -11,6 +11,8 @@ refiner:
       odom_frame: "odom"
       sensor_frame: ""
       cloud_frame: "auto"
+      # T_child_cloud "x y z roll pitch yaw" (m, rad) when nobody publishes it on /tf_static
+      cloud_extrinsic: ""
     input:
       reliability: "best_effort"
       qos_depth: 10

@@ -46,6 +46,10 @@ class FramesConfig:
         "auto", "frame of input clouds: 'sensor', 'odom', or 'auto' (odom when the cloud's "
         "frame_id equals odom_frame or the odometry's frame_id, else sensor)",
         choices=("auto", "sensor", "odom"))
+    cloud_extrinsic: str = _leaf(
+        "", "T_child_cloud by hand, 'x y z roll pitch yaw' (m, rad): brings clouds whose frame is "
+        "neither the odometry frame nor its child frame into the child frame (instead of "
+        "/tf_static); empty: none", read_only=True)
 
 
 @dataclass
@@ -174,6 +178,9 @@ class RefinerConfig:
             _check_leaf(name, value, f)
         if self.window.stride > self.window.size:
             raise ConfigError(f"window.stride={self.window.stride} exceeds window.size={self.window.size}")
+        from dsmnet_ros.pipeline.frames import parse_xyz_rpy  # no import cycle: frames is config-free
+
+        parse_xyz_rpy(self.frames.cloud_extrinsic)
         if self.input.min_range_m >= self.input.max_range_m:
             raise ConfigError(f"input.min_range_m={self.input.min_range_m} must be below "
                               f"input.max_range_m={self.input.max_range_m}")
