@@ -28,6 +28,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", _files("config/*.yaml")),
+        (f"share/{PACKAGE}/config/profiles", _files("config/profiles/*.yaml")),
         (f"share/{PACKAGE}/launch", _files("launch_scripts/*.launch.py")),
         (f"share/{PACKAGE}/launch_scripts", _files("launch_scripts/*.xml") + _files("launch_scripts/*.sh")),
     ],

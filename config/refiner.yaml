@@ -6,6 +6,9 @@
 # Floats are written with a decimal point: ROS rejects an integer for a double parameter.
 refiner:
   ros__parameters:
+    # settings for one scale (config/profiles/object.yaml, vehicle.yaml); 'auto' chooses from
+    # the first cloud. A value set below that differs from the built-in default wins over it.
+    profile: "auto"
     frames:
       map_frame: "map"
       odom_frame: "odom"

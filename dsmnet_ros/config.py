@@ -135,6 +135,9 @@ class OutputConfig:
     log_throttle_s: float = _leaf(5.0, "minimum seconds between two warnings of one kind", lo=0.0, hi=3600.0)
 
 
+#: values of the top-level ``profile`` leaf (config/profiles/<name>.yaml, 'auto' chooses one)
+PROFILE_CHOICES = ("auto", "object", "vehicle")
+
 #: gicp, not dsmnet: with the shipped weights the dsmnet backend degrades maps that odometry got
 #: right (vehicle scale, GICP priors: ATE 0.01 -> 0.93 m; docs/RESULTS.md), so it is opt-in,
 #: one parameter away (backend.name: dsmnet), until a model that beats the raw map ships.
@@ -171,6 +174,12 @@ class RefinerConfig:
     map: MapConfig = field(default_factory=MapConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
+    #: a top-level leaf (ROS parameter ``profile``): named settings for one scale, the files
+    #: config/profiles/<name>.yaml; applied by :mod:`dsmnet_ros.pipeline.profiles` (issue 16)
+    profile: str = _leaf(
+        "auto", "settings profile: 'object' (an object of ~1 m at ~2 m), 'vehicle' (streets, "
+        "KITTI-like) or 'auto' (chosen from the first cloud); explicitly set parameters override "
+        "the profile's values", choices=PROFILE_CHOICES)
 
     def validate(self) -> RefinerConfig:
         """Check every leaf's type and range; raise ConfigError naming the first bad one."""
@@ -196,6 +205,7 @@ class RefinerConfig:
 
 
 _SECTIONS = ("frames", "input", "sync", "keyframes", "window", "map", "output")
+_PROFILE_FIELD = next(f for f in dataclasses.fields(RefinerConfig) if f.name == "profile")
 
 
 def iter_leaves(config: RefinerConfig) -> list[tuple[str, Any, dataclasses.Field]]:
@@ -207,6 +217,7 @@ def iter_leaves(config: RefinerConfig) -> list[tuple[str, Any, dataclasses.Field
             out.append((f"{section}.{f.name}", getattr(sub, f.name), f))
     backend_name = next(f for f in dataclasses.fields(BackendConfig) if f.name == "name")
     out.append(("backend.name", config.backend.name, backend_name))
+    out.append(("profile", config.profile, _PROFILE_FIELD))
     return out
 
 
@@ -253,6 +264,9 @@ def apply_flat(config: RefinerConfig, flat: Mapping[str, Any]) -> RefinerConfig:
     """
     for key, value in flat.items():
         parts = key.split(".")
+        if key == "profile":
+            config.profile = value
+            continue
         if parts[0] == "backend" and len(parts) == 3:
             opts = config.backend.options.setdefault(parts[1], {})
             if not isinstance(opts, dict):

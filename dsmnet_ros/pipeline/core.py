@@ -52,6 +52,7 @@ from dsmnet_ros.config import RefinerConfig
 from dsmnet_ros.geometry.se3 import invert, orthonormalize, transform_points
 from dsmnet_ros.pipeline.backend import Backend, Window, make_backend
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
+from dsmnet_ros.pipeline.profiles import ProfileChoice, ProfileHook
 from dsmnet_ros.pipeline.map_fusion import VoxelMap
 from dsmnet_ros.pipeline.sync import OdometryBuffer
 from dsmnet_ros.pipeline.window import SlidingWindow
@@ -126,7 +127,10 @@ class RefinerCore:
     """Stamped clouds and odometry in, refined keyframe poses, window clouds and map out."""
 
     def __init__(self, config: RefinerConfig | None = None, backend: Backend | None = None) -> None:
-        self.config = (config or RefinerConfig()).validate()
+        # profile (issue 16, pipeline/profiles.py): a named one applies now, 'auto' on the first cloud
+        self._profiles = ProfileHook()
+        self._backend_given = backend is not None
+        self.config = self._profiles.resolve((config or RefinerConfig()).validate())
         self.backend = backend or make_backend(self.config.backend.name, self.config.backend.options_for())
         self.counters = Counters()
         self._events: collections.deque[tuple[str, str]] = collections.deque(maxlen=1000)
@@ -160,7 +164,7 @@ class RefinerCore:
     def set_config(self, config: RefinerConfig) -> None:
         """Apply a new (validated) config; the backend is rebuilt when its name or options
         changed, and the state resets when the window, sync or map geometry changed."""
-        config.validate()
+        config = self._profiles.resolve(config.validate())  # the profile in force, under the user's values
         old = self.config
         new_options = config.backend.options_for()
         if config.backend.name != old.backend.name or new_options != old.backend.options_for():
@@ -265,6 +269,11 @@ class RefinerCore:
         return self.map.points()
 
     @property
+    def profile_choice(self) -> ProfileChoice | None:
+        """The profile in force and why (None while 'auto' has seen no cloud)."""
+        return self._profiles.choice
+
+    @property
     def pending_clouds(self) -> int:
         return len(self._pending)
 
@@ -348,6 +357,13 @@ class RefinerCore:
             points = transform_points(invert(T_odom_sensor), points.astype(np.float64)).astype(np.float32)
         elif self.config.input.deskew and cloud.point_times_s is not None:
             points = self._deskew(cloud, T_odom_sensor, points)
+        # ---- profile hook (issue 16): the auto choice on the first cloud, settings warnings ----
+        chosen = self._profiles.observe(self.config, points, T_odom_sensor, self.counters.keyframes)
+        for kind, message in self._profiles.drain_events():
+            self._event(kind, message)
+        if chosen is not None:
+            self._apply_chosen_profile(chosen)
+        # ---- end of the profile hook ----
         if not self.selector.is_keyframe(cloud.stamp_ns, T_odom_sensor):
             return None
         points_sensor = preprocess_cloud(points, self.config.input, self.config.keyframes)
@@ -365,6 +381,16 @@ class RefinerCore:
         if keyframes is None:
             return None
         return self._run_window(keyframes)
+
+    def _apply_chosen_profile(self, config: RefinerConfig) -> None:
+        """Switch to the config 'auto' chose on the first cloud (issue 16). No keyframe exists
+        yet, so the state is rebuilt from the new config, keeping the odometry and the inputs."""
+        kept = (self.odometry, self._pending, self._newest_cloud_ns, self._newest_odom_ns)
+        self.config = config
+        if not self._backend_given:
+            self.backend = make_backend(config.backend.name, config.backend.options_for())
+        self._build_state()
+        self.odometry, self._pending, self._newest_cloud_ns, self._newest_odom_ns = kept
 
     def _run_window(self, keyframes: list[Keyframe]) -> WindowOutput:
         t0 = time.perf_counter()

@@ -1,0 +1,51 @@
+# Profile 'object': an object of about 1 m scanned at about 2 m by a sparse 16/32-beam LiDAR
+# (the HPMB protocol: rail steps of 5 cm, turntable steps of 5 deg).
+#   refiner --ros-args -p profile:=object        (or: --params-file config/profiles/object.yaml)
+#   dsmnet refine-bag capture.mcap --out refined.mcap --profile object
+# A profile sets only the keys below; any parameter you set yourself (a value that differs from
+# the built-in default, or a refine-bag --set) wins over the profile's value. dsmnet_ros.eval's
+# benchmark reads this file for its object-scale table, so these are the benchmark's settings.
+# Floats are written with a decimal point: ROS rejects an integer for a double parameter.
+refiner:
+  ros__parameters:
+    keyframes:
+      # every rail / turntable step is a keyframe; clouds keep every point (a frame has ~500)
+      min_translation_m: 0.001
+      min_rotation_deg: 0.5
+      voxel_size_m: 0.0
+      max_points: 20000
+    window:
+      size: 5
+      stride: 2
+    map:
+      # finer than tau (1% of a ~1 m diagonal = 1 cm)
+      voxel_size_m: 0.004
+    input:
+      max_range_m: 100.0
+    backend:
+      passthrough:
+        voxel_size_m: 0.0
+      gicp:
+        downsampling_m: 0.02
+        max_correspondence_m: 0.1
+        max_correction_m: 0.1
+        max_correction_deg: 5.0
+        output_voxel_m: 0.0
+      mls:
+        # 4 cm and 8 cm radii gave the same mean F on the training seeds; 4 cm is cheaper
+        search_radius: 0.04
+        polynomial_order: 2
+        max_neighbors: 40
+      balm:
+        # few points per voxel and 1-3 cm range noise: large voxels, many points per plane, a
+        # weak plane term and a tight odometry prior. Chosen on TRAINING seeds (chair#1,
+        # quadruped#2, table#3; VLP-16; GICP and KISS priors) among 11 variants, never on
+        # the held-out EVAL_SEEDS.
+        voxel_size: 0.35
+        max_depth: 1
+        min_points_per_voxel: 30
+        planarity_ratio: 0.1
+        plane_sigma_m: 0.05
+        prior_sigma_m: 0.02
+        prior_sigma_deg: 1.0
+        max_points_per_frame: 3000
