@@ -1,4 +1,4 @@
-"""Sensor trajectories: the HPMB rail-and-turntable protocol and a driving trajectory.
+"""Sensor trajectories: the HPMB rail-and-turntable protocol, a driving trajectory and a corridor walk.
 
 HPMB protocol (see docs/SIMULATOR.md). The world frame is the object's (turntable) frame: the
 object stands on z = 0 around the turntable axis (the world z axis). In the lab, the sensor
@@ -101,3 +101,40 @@ def driving_poses(centreline_xy: np.ndarray, *, n_frames: int, speed_mps: float,
     return np.stack([make_T(Rotation.from_euler("zyx", [a, p, r], degrees=False).as_matrix(),
                             np.array([xi, yi, sensor_height_m + h]))
                      for xi, yi, a, p, r, h in zip(x, y, yaw, np.radians(pitch), np.radians(roll), heave)])
+
+
+def corridor_poses(*, n_frames: int, speed_mps: float, rate_hz: float = 10.0, start_x_m: float = 5.0,
+                   sensor_height_m: float = 0.8, wobble_m: float = 0.05, wobble_yaw_deg: float = 0.5,
+                   sway_deg: float = 0.2, seed: int = 0, start_accel_mps2: float = 1.0) -> np.ndarray:
+    """Poses of a robot (or a walking person) going down a corridor along +x.
+
+    The platform starts from rest at ``x = start_x_m`` on the corridor's axis (y = 0), accelerates
+    at ``start_accel_mps2`` up to ``speed_mps`` and keeps that speed. It wobbles sideways: the
+    lateral offset is two seeded sinusoids of the distance travelled (wavelengths 6 to 12 m and 4
+    to 8 m, amplitudes ``wobble_m`` and half of it), the heading follows that path and adds a
+    seeded yaw wobble of ``wobble_yaw_deg`` (period 1.5 to 4 s); pitch and roll sway by
+    ``sway_deg``.
+
+    Returns:
+        T_world_sensor (n_frames, 4, 4): the sensor near ``sensor_height_m``, x forward, z up.
+    """
+    if n_frames < 1:
+        raise ConfigError(f"n_frames={n_frames} must be >= 1")
+    if not speed_mps > 0:
+        raise ConfigError(f"speed_mps={speed_mps} must be > 0")
+    s = drive_distances(n_frames, speed_mps=speed_mps, rate_hz=rate_hz, start_accel_mps2=start_accel_mps2)
+    t = np.arange(n_frames) / rate_hz
+    rng = np.random.default_rng([0xC0A, int(seed)])
+    waves = [(wobble_m, rng.uniform(6.0, 12.0), rng.uniform(0, 2 * np.pi)),
+             (wobble_m / 2, rng.uniform(4.0, 8.0), rng.uniform(0, 2 * np.pi))]
+    y = sum(a * np.sin(2 * np.pi * s / lam + phase) for a, lam, phase in waves)
+    dy_ds = sum(a * 2 * np.pi / lam * np.cos(2 * np.pi * s / lam + phase) for a, lam, phase in waves)
+
+    def sway(amplitude: float, lo: float, hi: float) -> np.ndarray:
+        return amplitude * np.sin(2 * np.pi * t / rng.uniform(lo, hi) + rng.uniform(0, 2 * np.pi))
+
+    yaw = np.arctan(dy_ds) + np.radians(sway(wobble_yaw_deg, 1.5, 4.0))
+    pitch, roll, heave = np.radians(sway(sway_deg, 1.0, 2.0)), np.radians(sway(sway_deg, 1.0, 2.0)), sway(0.01, 0.5, 1.0)
+    return np.stack([make_T(Rotation.from_euler("zyx", [a, p, r]).as_matrix(),
+                            np.array([start_x_m + si, yi, sensor_height_m + h]))
+                     for si, yi, a, p, r, h in zip(s, y, yaw, pitch, roll, heave)])

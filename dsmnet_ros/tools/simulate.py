@@ -1,9 +1,11 @@
-"""``dsmnet simulate``: HPMB object captures, vehicle-scale drives and training sets.
+"""``dsmnet simulate``: HPMB object captures, vehicle-scale drives, a street loop, a corridor and training sets.
 
 Examples (docs/SIMULATOR.md has more)::
 
     dsmnet simulate hpmb --object quadruped --sensor vlp16 --odometry gicp --seed 0 --out capture.mcap
     dsmnet simulate vehicle --sensor hdl64 --frames 100 --odometry kiss --out drive.mcap
+    dsmnet simulate corridor --frames 200 --odometry gt+noise --out corridor.mcap
+    dsmnet simulate loop --frames 200 --speed 7 --odometry gt+drift --out loop.mcap
     dsmnet simulate trainset --kind registration --regime small --count 5000 --out data/reg_small
     dsmnet simulate trainset --kind sampling --count 2000 --out data/sampling
 """
@@ -13,7 +15,7 @@ import argparse
 import sys
 import time
 
-from dsmnet_ros.odometry.drift import DriftModel
+from dsmnet_ros.odometry.drift import DriftModel, PoseNoiseModel
 from dsmnet_ros.sim.capture import ODOMETRY_SOURCES
 from dsmnet_ros.sim.objects import OBJECT_NAMES
 from dsmnet_ros.sim.sensors import SENSOR_NAMES
@@ -41,6 +43,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                          help="the sensor moves during each revolution (points in their firing-time frame)")
     _common_capture(vehicle)
 
+    corridor = sub.add_parser("corridor", help="a robot down a long corridor with few features along its axis")
+    corridor.add_argument("--sensor", default="vlp16", choices=SENSOR_NAMES)
+    corridor.add_argument("--frames", type=int, default=200, help="number of frames (default 200)")
+    corridor.add_argument("--speed", type=float, default=1.0, help="walking speed in m/s (default 1)")
+    corridor.add_argument("--length", type=float, default=None,
+                          help="corridor length in metres (default 50, or longer when the walk needs it)")
+    corridor.add_argument("--width", type=float, default=2.5, help="corridor width in metres (default 2.5)")
+    corridor.add_argument("--height", type=float, default=3.0, help="corridor height in metres (default 3)")
+    corridor.add_argument("--doors", type=int, default=4, help="door recesses along the corridor (default 4)")
+    corridor.add_argument("--motion-distortion", action="store_true",
+                          help="the sensor moves during each revolution (points in their firing-time frame)")
+    _common_capture(corridor)
+
+    loop = sub.add_parser("loop", help="one drive around a city block, back to the start (a loop closure)")
+    loop.add_argument("--sensor", default="vlp16", choices=SENSOR_NAMES)
+    loop.add_argument("--frames", type=int, default=200, help="number of frames (default 200)")
+    loop.add_argument("--speed", type=float, default=7.0, help="driving speed in m/s (default 7)")
+    loop.add_argument("--overlap", type=float, default=0.0,
+                      help="metres driven on past the start (default 0: the last frame is at the start)")
+    loop.add_argument("--motion-distortion", action="store_true",
+                      help="the sensor moves during each revolution (points in their firing-time frame)")
+    _common_capture(loop)
+
     trainset = sub.add_parser("trainset", help="registration pairs or sampling sets for training the model")
     trainset.add_argument("--kind", required=True, choices=("registration", "sampling"))
     trainset.add_argument("--count", type=int, required=True, help="number of pairs / sets")
@@ -65,6 +90,10 @@ def _common_capture(parser: argparse.ArgumentParser) -> None:
                         help="gt+drift: white rotation noise per frame in degrees")
     parser.add_argument("--drift-translation-per-m", type=float, default=DriftModel.translation_sigma_per_m,
                         help="gt+drift: white translation noise per metre travelled")
+    parser.add_argument("--noise-translation-m", type=float, default=PoseNoiseModel.translation_sigma_m,
+                        help="gt+noise: white noise on each pose, sigma per axis in metres (default 0.05)")
+    parser.add_argument("--noise-rotation-deg", type=float, default=PoseNoiseModel.rotation_sigma_deg,
+                        help="gt+noise: white noise on each pose, sigma per axis in degrees (default 0.5)")
     parser.add_argument("--seed", type=int, default=0, help="object/scene and noise seed (default 0)")
     parser.add_argument("--out", required=True, help="output .mcap file, or a bag directory")
     parser.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
@@ -114,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
         return _run_trainset(args)
     from dsmnet_ros.io.bags import BagError
     from dsmnet_ros.sim.bagout import capture_paths, write_capture
-    from dsmnet_ros.sim.capture import simulate_hpmb, simulate_vehicle
+    from dsmnet_ros.sim.capture import simulate_corridor, simulate_hpmb, simulate_loop, simulate_vehicle
 
     bag_path = capture_paths(args.out)["bag"]
     if bag_path.exists() and not args.overwrite:
@@ -126,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         for key, path in capture_paths(args.out).items():
             check_replaceable(path, kinds[key], option=key)
     drift = DriftModel(rotation_sigma_deg=args.drift_rotation_deg, translation_sigma_per_m=args.drift_translation_per_m)
+    noise = PoseNoiseModel(translation_sigma_m=args.noise_translation_m, rotation_sigma_deg=args.noise_rotation_deg)
     bar = _Bar(not args.quiet)
     t_start = time.perf_counter()
     try:
@@ -133,10 +163,19 @@ def run(args: argparse.Namespace) -> int:
             capture = simulate_hpmb(args.object, sensor=args.sensor, seed=args.seed, n_groups=args.groups,
                                     turns_per_group=args.turns, rail_step_m=args.rail_step,
                                     turn_step_deg=args.turn_step, distance_m=args.distance, odometry=args.odometry,
-                                    mesh_path=args.mesh, drift=drift, progress=bar)
+                                    mesh_path=args.mesh, drift=drift, noise=noise, progress=bar)
+        elif args.what == "corridor":
+            capture = simulate_corridor(sensor=args.sensor, seed=args.seed, n_frames=args.frames,
+                                        speed_mps=args.speed, odometry=args.odometry, drift=drift, noise=noise,
+                                        length_m=args.length, width_m=args.width, height_m=args.height,
+                                        n_doors=args.doors, motion_distortion=args.motion_distortion, progress=bar)
+        elif args.what == "loop":
+            capture = simulate_loop(sensor=args.sensor, seed=args.seed, n_frames=args.frames, speed_mps=args.speed,
+                                    odometry=args.odometry, drift=drift, noise=noise, overlap_m=args.overlap,
+                                    motion_distortion=args.motion_distortion, progress=bar)
         else:
             capture = simulate_vehicle(sensor=args.sensor, seed=args.seed, n_frames=args.frames,
-                                       speed_mps=args.speed, odometry=args.odometry, drift=drift,
+                                       speed_mps=args.speed, odometry=args.odometry, drift=drift, noise=noise,
                                        motion_distortion=args.motion_distortion, progress=bar)
         bar("write bag", 0, 1)
         paths = write_capture(capture, args.out, storage=args.storage, overwrite=args.overwrite)
