@@ -17,8 +17,8 @@ refiner:
       # T_child_cloud "x y z roll pitch yaw" (m, rad) when nobody publishes it on /tf_static
       cloud_extrinsic: ""
     input:
-      reliability: "best_effort"
-      qos_depth: 10
+      reliability: "reliable"   # best_effort for drivers that publish best-effort (docs/NODE.md)
+      qos_depth: 50
       cloud_queue_size: 20
       odom_queue_size: 2000
       min_range_m: 0.0
@@ -49,6 +49,10 @@ refiner:
       publish_tf: true
       diagnostics_period_s: 1.0
       log_throttle_s: 5.0
+      shutdown_drain_s: 10.0
+      diagnostics_window: 100
+      drop_warn_fraction: 0.1
+      stall_timeout_s: 10.0
     backend:
       # gicp by default. dsmnet (the trained model in dsmnet_ros/model/weights) is opt-in:
       # with the shipped weights it makes maps worse than the raw odometry on our benchmark

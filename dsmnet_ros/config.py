@@ -56,11 +56,12 @@ class FramesConfig:
 class InputConfig:
     """Subscriptions and the bounded input queue."""
 
-    reliability: str = _leaf("best_effort", "QoS reliability of the inputs; 'reliable' makes bag "
-                             "replay lossless (it needs a reliable publisher)",
+    reliability: str = _leaf("reliable", "QoS reliability of the inputs: 'reliable' (default) loses "
+                             "nothing a reliable publisher sends (replays, large clouds) but gets "
+                             "nothing from a best-effort one (many drivers): set 'best_effort' then",
                              choices=("best_effort", "reliable"), read_only=True)
-    qos_depth: int = _leaf(10, "QoS history depth of the input subscriptions", lo=1, hi=1000,
-                           read_only=True)
+    qos_depth: int = _leaf(50, "QoS history depth of the cloud subscription (odometry gets 10x, "
+                           "at least 100)", lo=1, hi=1000, read_only=True)
     cloud_queue_size: int = _leaf(20, "clouds waiting for the worker (2 s at 10 Hz); the oldest "
                                   "is dropped when full",
                                   lo=1, hi=10000)
@@ -133,6 +134,15 @@ class OutputConfig:
     diagnostics_period_s: float = _leaf(1.0, "period of /diagnostics (0 disables)", lo=0.0, hi=3600.0,
                                         read_only=True)
     log_throttle_s: float = _leaf(5.0, "minimum seconds between two warnings of one kind", lo=0.0, hi=3600.0)
+    shutdown_drain_s: float = _leaf(10.0, "on SIGINT/SIGTERM, wait up to this long for the queued "
+                                    "input to be processed before saving (the rest is dropped)",
+                                    lo=0.0, hi=3600.0)
+    diagnostics_window: int = _leaf(100, "/diagnostics WARN when more than drop_warn_fraction of the "
+                                    "last this many inputs were dropped", lo=1, hi=100000)
+    drop_warn_fraction: float = _leaf(0.1, "fraction of dropped inputs (over diagnostics_window) that "
+                                      "turns /diagnostics to WARN", lo=0.0, hi=1.0)
+    stall_timeout_s: float = _leaf(10.0, "/diagnostics ERROR when input arrives but nothing was "
+                                   "processed for this long", lo=0.1, hi=3600.0)
 
 
 #: values of the top-level ``profile`` leaf (config/profiles/<name>.yaml, 'auto' chooses one)

@@ -24,11 +24,8 @@ def _set(driver: Driver, client, name: str, value) -> tuple[bool, str]:
     return result.successful, result.reason
 
 
-# Known intermittent failure (1 to 3 runs in 5 here, 2026-12-13): the /diagnostics snapshot the
-# test waits on goes stale (frames_in stuck near 20 while the node has processed more), i.e. the
-# node's sim-time diagnostics timer stops firing around the /clock jumps of this test. Not
-# root-caused yet; rerun until it is (see the closing note of issue 6).
-@pytest.mark.flaky(reruns=4, reruns_delay=1)
+# Once flaky: the diagnostics timer ran on ROS time and stalled around the /clock jumps of this
+# test. The node's timers now run on a steady clock (issue 12), so no rerun marker.
 def test_malformed_input_is_dropped_counted_and_outputs_continue(tmp_path):
     capture = make_capture(30, seed=5)
     log_path = tmp_path / "refiner.log"
@@ -71,25 +68,23 @@ def test_malformed_input_is_dropped_counted_and_outputs_continue(tmp_path):
             driver.pub_odom.publish(odometry(T[i], s[i]))
             driver.pub_points.publish(cloud_xyz(clouds[i], s[i]))
             driver.pace(0.02)
-        clock_ns = [int(s[19])]
+        # /clock stays frozen from here on: the diagnostics timer runs on a steady clock, so the
+        # snapshots keep coming under use_sim_time (on ROS time they stopped: the old flaky test)
+        n_core_clouds = 30 + 20 + 1 + 24 - 12  # truncated and no-z clouds never reach the core
+        n_core_odom = 30 + 20
 
-        def ticking(predicate):
-            """With use_sim_time the diagnostics timer runs on /clock: keep the clock moving."""
-            def check() -> bool:
-                clock_ns[0] = min(clock_ns[0] + NS // 20, int(s[-1]))
-                driver.publish_clock(clock_ns[0])
-                driver.pace(0.02)
-                return predicate()
-            return check
+        def settled() -> bool:
+            diag = driver.diagnostics()
+            return (diag.get("resets") == "1" and int(diag.get("frames_in", 0)) == 30 + 20 + 1 + 24
+                    and int(diag.get("frames_processed", 0)) == n_core_clouds
+                    and int(diag.get("odom_in", 0)) == n_core_odom and diag.get("queue_depth_clouds") == "0")
 
-        assert driver.wait(ticking(lambda: driver.diagnostics().get("resets") == "1"
-                                   and int(driver.diagnostics().get("frames_in", 0)) == 30 + 20 + 1 + 24), 20.0), \
-            driver.diagnostics()
+        assert driver.wait(settled, 20.0), driver.diagnostics()
         diag = driver.diagnostics()
         assert int(diag["drops.malformed"]) == n_injected["malformed"]
         assert int(diag["drops.empty"]) == n_injected["empty"]
         assert int(diag["drops.out_of_order"]) >= 1
-        assert int(diag["windows"]) >= 5 and len(driver.received["cloud"]) >= 5
+        assert int(diag["windows"]) >= 5 and len(driver.received["cloud"]) >= 5, diag
         # outputs kept coming after the loop: a path restarted at the first stamp
         last_path = driver.received["path"][-1]
         assert ma.stamp_ns_from_header(last_path.poses[0].header) == s[0]
@@ -116,7 +111,7 @@ def test_malformed_input_is_dropped_counted_and_outputs_continue(tmp_path):
         assert not ok and "nonexistent" in reason
         ok, reason = _set(driver, set_client, "backend.name", "gicp")
         assert ok, reason
-        assert driver.wait(ticking(lambda: driver.diagnostics().get("backend") == "gicp"), 10.0)
+        assert driver.wait(lambda: driver.diagnostics().get("backend") == "gicp", 10.0)
     finally:
         driver.close()
         rc, _ = interrupt(proc, timeout_s=10.0)

@@ -177,3 +177,30 @@ def test_a_still_sensor_does_not_warn_about_keyframes():
     core.flush()
     assert core.counters.keyframes == 1
     assert not [m for k, m in core.drain_events() if k == "settings"]
+
+
+# ---- the benchmark reads the same files -----------------------------------------------------------
+def test_benchmark_settings_come_from_the_profile_files():
+    from dsmnet_ros.eval import benchmark as bench
+
+    for scale, options in (("object", bench.OBJECT_OPTIONS), ("vehicle", bench.VEHICLE_OPTIONS)):
+        from_file = profiles.backend_options(scale)
+        for backend in ("passthrough", "mls", "balm"):
+            assert options[backend] == from_file[backend]
+        settings = bench.PipelineSettings.from_profile(scale)
+        assert settings.map_voxel_m == profiles.load_profile(scale)["map.voxel_size_m"]
+    assert bench.PipelineSettings() == bench.PipelineSettings.from_profile("object")
+    assert bench.BenchmarkConfig().vehicle_pipeline == bench.PipelineSettings.from_profile("vehicle")
+
+
+@pytest.mark.parametrize("method", ["none", "mls"])
+def test_benchmark_auto_equals_the_hand_set_settings_on_an_hpmb_capture(hpmb, method):
+    from dsmnet_ros.eval import benchmark as bench
+
+    capture = bench._adapt(hpmb, "chair#10000/vlp16")
+    backend = bench.METHOD_BACKENDS[method]
+    hand = bench.run_method(capture, method, bench.OBJECT_OPTIONS[backend], bench.PipelineSettings(), "object")
+    auto = bench.run_method(capture, method, {}, None, "auto")
+    assert auto.profile == "object"
+    np.testing.assert_allclose(auto.T_world_sensor, hand.T_world_sensor)
+    np.testing.assert_allclose(auto.points_world, hand.points_world)

@@ -45,25 +45,24 @@ SENSORS: tuple[str, ...] = ("vlp16", "xt32")
 ODOMETRIES: tuple[str, ...] = ("icp", "gicp", "kiss")
 CLASSICAL: tuple[str, ...] = ("none", "mls", "balm")
 
-#: backend options per scale; object scale: ~1 m objects at 2 m, vehicle scale: streets
-OBJECT_OPTIONS: dict[str, dict[str, Any]] = {
-    "passthrough": {"voxel_size_m": 0.0},
-    # 4 cm and 8 cm radii gave the same mean F on the training seeds; 4 cm is cheaper
-    "mls": {"search_radius": 0.04, "polynomial_order": 2, "max_neighbors": 40},
-    # object scale: few points per voxel and 1-3 cm range noise, so large voxels, many points
-    # per plane, a weak plane term and a tight odometry prior. Chosen on TRAINING seeds (chair#1,
-    # quadruped#2, table#3; VLP-16; GICP and KISS priors) among 11 variants, never on EVAL_SEEDS.
-    "balm": {"voxel_size": 0.35, "max_depth": 1, "min_points_per_voxel": 30, "planarity_ratio": 0.1,
-             "plane_sigma_m": 0.05, "prior_sigma_m": 0.02, "prior_sigma_deg": 1.0, "max_points_per_frame": 3000},
-    "dsmnet": {},
-}
-VEHICLE_OPTIONS: dict[str, dict[str, Any]] = {
-    "passthrough": {"voxel_size_m": 0.0},
-    "mls": {"search_radius": 0.3, "polynomial_order": 2, "max_neighbors": 30},
-    "balm": {"voxel_size": 1.0, "max_depth": 2, "min_points_per_voxel": 10, "planarity_ratio": 0.04,
-             "max_points_per_frame": 6000},
-    "dsmnet": {},
-}
+#: how the core is configured: 'scale' = each table with its own profile file's values set
+#: explicitly (object for the HPMB captures, vehicle for the street: the hand-set settings);
+#: 'auto', 'object', 'vehicle' = that profile given to the core, nothing else set (a user's run)
+PROFILE_MODES: tuple[str, ...] = ("scale", "auto", "object", "vehicle")
+
+
+def _scale_options(profile: str) -> dict[str, dict[str, Any]]:
+    """Backend options of every method at one scale: those of config/profiles/<profile>.yaml."""
+    from dsmnet_ros.pipeline.profiles import backend_options
+
+    options = backend_options(profile)
+    return {backend: dict(options.get(backend, {})) for backend in METHOD_BACKENDS.values()}
+
+
+#: backend options per scale, read from config/profiles/object.yaml and vehicle.yaml (the
+#: reasons for each value are there); object scale: ~1 m objects at 2 m, vehicle scale: streets
+OBJECT_OPTIONS: dict[str, dict[str, Any]] = _scale_options("object")
+VEHICLE_OPTIONS: dict[str, dict[str, Any]] = _scale_options("vehicle")
 
 
 class BenchmarkError(DsmnetError):
@@ -91,22 +90,43 @@ class EvalCapture:
     gt_points: np.ndarray
 
 
+def _profile_value(profile: str, key: str) -> Any:
+    from dsmnet_ros.pipeline.profiles import load_profile
+
+    return load_profile(profile)[key]
+
+
+#: PipelineSettings field -> the config key it sets (the profile files hold the values)
+_SETTING_KEYS: dict[str, str] = {
+    "window_size": "window.size", "window_stride": "window.stride",
+    "keyframe_min_translation_m": "keyframes.min_translation_m",
+    "keyframe_min_rotation_deg": "keyframes.min_rotation_deg", "keyframe_voxel_m": "keyframes.voxel_size_m",
+    "keyframe_max_points": "keyframes.max_points", "map_voxel_m": "map.voxel_size_m",
+    "max_range_m": "input.max_range_m"}
+
+
 @dataclass
 class PipelineSettings:
-    """How the refiner core is configured for a capture (same for every method).
+    """How the refiner core is configured for a capture (same for every method); the defaults
+    are config/profiles/object.yaml's, :meth:`from_profile` reads any profile.
 
     Every frame becomes a keyframe at object scale (the rail and turntable steps are the
     keyframes), clouds are kept at full resolution and the map voxel is finer than tau.
     """
 
-    window_size: int = 5
-    window_stride: int = 2
-    keyframe_min_translation_m: float = 0.001
-    keyframe_min_rotation_deg: float = 0.5
-    keyframe_voxel_m: float = 0.0
-    keyframe_max_points: int = 20000
-    map_voxel_m: float = 0.004
-    max_range_m: float = 100.0
+    window_size: int = _profile_value("object", "window.size")
+    window_stride: int = _profile_value("object", "window.stride")
+    keyframe_min_translation_m: float = _profile_value("object", "keyframes.min_translation_m")
+    keyframe_min_rotation_deg: float = _profile_value("object", "keyframes.min_rotation_deg")
+    keyframe_voxel_m: float = _profile_value("object", "keyframes.voxel_size_m")
+    keyframe_max_points: int = _profile_value("object", "keyframes.max_points")
+    map_voxel_m: float = _profile_value("object", "map.voxel_size_m")
+    max_range_m: float = _profile_value("object", "input.max_range_m")
+
+    @classmethod
+    def from_profile(cls, profile: str) -> PipelineSettings:
+        """The settings of config/profiles/<profile>.yaml."""
+        return cls(**{name: _profile_value(profile, key) for name, key in _SETTING_KEYS.items()})
 
 
 @dataclass
@@ -118,6 +138,7 @@ class MethodRun:
     points_world: np.ndarray
     window_times_s: list[float]
     backend_errors: int = 0
+    profile: str = ""
 
 
 @dataclass
@@ -144,6 +165,7 @@ class Row:
     s_per_window: float = float("nan")
     n_windows: int = 0
     n_map_points: int = 0
+    profile: str = ""
 
 
 @dataclass
@@ -165,16 +187,18 @@ class BenchmarkConfig:
     vehicle_tau_m: float = 0.1
     #: per-backend option overrides applied at both scales, e.g. {"dsmnet": {"weights": "my.pt"}}
     backend_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: one of PROFILE_MODES: 'scale' (the hand-set settings) or a profile given to the core
+    profile: str = "scale"
 
     def options(self, scale: str) -> dict[str, dict[str, Any]]:
         """Backend options for ``scale`` ('object' or 'vehicle') with the overrides applied."""
         base = OBJECT_OPTIONS if scale == "object" else VEHICLE_OPTIONS
         return {name: {**opts, **self.backend_overrides.get(name, {})} for name, opts in base.items()}
-    vehicle_pipeline: PipelineSettings = field(default_factory=lambda: PipelineSettings(
-        window_size=5, window_stride=2, keyframe_min_translation_m=0.5, keyframe_min_rotation_deg=5.0,
-        keyframe_voxel_m=0.1, map_voxel_m=0.1))
+    vehicle_pipeline: PipelineSettings = field(default_factory=lambda: PipelineSettings.from_profile("vehicle"))
 
     def validate(self) -> BenchmarkConfig:
+        if self.profile not in PROFILE_MODES:
+            raise BenchmarkError(f"profile={self.profile!r} is unknown (choose from {', '.join(PROFILE_MODES)})")
         for method in self.methods:
             if method not in METHOD_BACKENDS:
                 raise BenchmarkError(f"method={method!r} is unknown (choose from {', '.join(METHODS)})")
@@ -273,13 +297,24 @@ def backend_available(method: str, options: dict[str, Any] | None = None) -> tup
     return True, ""
 
 
-def refiner_config(method: str, options: dict[str, Any], settings: PipelineSettings):
-    """The RefinerConfig the benchmark drives the core with (one per method and scale)."""
+def refiner_config(method: str, options: dict[str, Any], settings: PipelineSettings | None,
+                   profile: str = "object"):
+    """The RefinerConfig the benchmark drives the core with (one per method and scale).
+
+    With ``settings`` (the hand-set mode) every setting is set explicitly and ``profile`` names
+    the scale's profile (the same file, so it changes nothing else); with ``settings=None`` only
+    the backend and ``options`` are set and the core applies ``profile`` ('auto' chooses).
+    """
     from dsmnet_ros.config import RefinerConfig
 
     config = RefinerConfig()
+    config.profile = profile
     config.backend.name = METHOD_BACKENDS[method]
     config.backend.options = {config.backend.name: dict(options)}
+    # offline: every frame waits for its odometry, nothing is dropped for lag
+    config.sync.max_pending_clouds = max(config.sync.max_pending_clouds, 1000)
+    if settings is None:
+        return config.validate()
     config.window.size = settings.window_size
     config.window.stride = settings.window_stride
     config.keyframes.min_translation_m = settings.keyframe_min_translation_m
@@ -288,16 +323,16 @@ def refiner_config(method: str, options: dict[str, Any], settings: PipelineSetti
     config.keyframes.max_points = settings.keyframe_max_points
     config.map.voxel_size_m = settings.map_voxel_m
     config.input.max_range_m = settings.max_range_m
-    # offline: every frame waits for its odometry, nothing is dropped for lag
-    config.sync.max_pending_clouds = max(config.sync.max_pending_clouds, 1000)
     return config.validate()
 
 
-def run_method(capture: EvalCapture, method: str, options: dict[str, Any], settings: PipelineSettings) -> MethodRun:
-    """Drive the refiner core over the capture in stamp order (odometry first, then the cloud)."""
+def run_method(capture: EvalCapture, method: str, options: dict[str, Any], settings: PipelineSettings | None,
+               profile: str = "object") -> MethodRun:
+    """Drive the refiner core over the capture in stamp order (odometry first, then the cloud);
+    ``settings``/``profile`` as in :func:`refiner_config`."""
     from dsmnet_ros.pipeline.core import RefinerCore
 
-    core = RefinerCore(refiner_config(method, options, settings))
+    core = RefinerCore(refiner_config(method, options, settings, profile))
     T_odom = capture.T_world_sensor_odom
     times: list[float] = []
     outputs = []
@@ -307,9 +342,11 @@ def run_method(capture: EvalCapture, method: str, options: dict[str, Any], setti
     outputs += core.flush()
     times = [float(out.process_s) for out in outputs]
     stamps_ns, T_world_sensor = core.trajectory()
+    choice = core.profile_choice
     return MethodRun(np.asarray(stamps_ns, dtype=np.int64), np.asarray(T_world_sensor, dtype=np.float64),
                      np.asarray(core.map_points(), dtype=np.float32), times,
-                     backend_errors=int(core.counters.drops.get("backend_error", 0)))
+                     backend_errors=int(core.counters.drops.get("backend_error", 0)),
+                     profile=choice.name if choice else "")
 
 
 def score(capture: EvalCapture, run: MethodRun, row: Row, *, with_trajectory: bool = False,
@@ -319,6 +356,7 @@ def score(capture: EvalCapture, run: MethodRun, row: Row, *, with_trajectory: bo
     ``fixed_tau_m`` adds an F-score at that absolute threshold (``row.fscore_fixed``): at street
     scale 1% of the bounding-box diagonal is tens of centimetres and saturates.
     """
+    row.profile = run.profile
     if run.backend_errors:
         # the core keeps the priors of a window whose backend raised: those are not its figures
         row.status = f"error: backend failed on {run.backend_errors} window(s)"
@@ -409,8 +447,14 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
             pending[method] = why
             say(f"[benchmark] {method}: pending ({why})")
 
-    def run_all(capture: EvalCapture, make_row: Callable[[str], Row], options: dict[str, dict[str, Any]],
-                settings: PipelineSettings, trajectory: bool, fixed_tau_m: float | None = None) -> list[Row]:
+    def run_all(capture: EvalCapture, make_row: Callable[[str], Row], scale: str, trajectory: bool,
+                fixed_tau_m: float | None = None) -> list[Row]:
+        if config.profile == "scale":  # the hand-set settings of the scale's profile
+            options, profile = config.options(scale), scale
+            settings = config.pipeline if scale == "object" else config.vehicle_pipeline
+        else:  # what the core makes of the profile, as a user's run: only the overrides are set
+            options, profile, settings = ({name: dict(config.backend_overrides.get(name, {}))
+                                           for name in METHOD_BACKENDS.values()}, config.profile, None)
         rows = []
         failure = _odometry_failure(capture.T_world_sensor_odom)
         for method in config.methods:
@@ -420,11 +464,11 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
             elif failure:
                 row.status = failure
             else:
-                run = run_method(capture, method, options[METHOD_BACKENDS[method]], settings)
+                run = run_method(capture, method, options[METHOD_BACKENDS[method]], settings, profile)
                 score(capture, run, row, with_trajectory=trajectory, fixed_tau_m=fixed_tau_m)
                 say(f"[benchmark]   {method:7s} F@1% {row.fscore:.3f}  CD-L1 {row.cd_l1_mm:6.1f} mm  "
                     f"E_R {row.E_R_deg:.2f} deg  E_t {row.E_t_mm:.1f} mm  ATE {row.ate_m:.3f} m  "
-                    f"{row.s_per_window:.3f} s/window")
+                    f"{row.s_per_window:.3f} s/window  profile {row.profile}")
             rows.append(row)
         if failure:
             say(f"[benchmark]   {capture.name}: {failure}")
@@ -445,7 +489,7 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
                     say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
                     object_rows += run_all(
                         capture, lambda m, o=object_name, s=seed, se=sensor, od=odometry: Row(o, s, se, od, m),
-                        config.options("object"), config.pipeline, trajectory=False)
+                        "object", trajectory=False)
     vehicle_rows: list[Row] = []
     if config.vehicle:
         t0 = time.perf_counter()
@@ -457,7 +501,7 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
             say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
             vehicle_rows += run_all(
                 capture, lambda m, od=odometry: Row("vehicle", config.vehicle_seed, config.vehicle_sensor, od, m),
-                config.options("vehicle"), config.vehicle_pipeline, trajectory=True, fixed_tau_m=config.vehicle_tau_m)
+                "vehicle", trajectory=True, fixed_tau_m=config.vehicle_tau_m)
     return BenchmarkResults(object_rows, vehicle_rows, config, pending, time.perf_counter() - t_start,
                             machine_description())
 
@@ -595,6 +639,10 @@ def results_markdown(results: BenchmarkResults, command: str, chart_name: str | 
         f"{cfg.n_groups} rail groups x 5 turntable steps; sensors {', '.join(cfg.sensors)}; "
         f"window K={cfg.pipeline.window_size}, stride {cfg.pipeline.window_stride}; map voxel "
         f"{cfg.pipeline.map_voxel_m * 1000:.0f} mm. Means over objects (n = objects x seeds).",
+        "",
+        ("Settings: config/profiles/object.yaml (object tables) and vehicle.yaml (vehicle table), "
+         "set explicitly." if cfg.profile == "scale" else
+         f"Settings: profile `{cfg.profile}` given to the core, nothing else set (as a user's run)."),
         "",
         object_table_markdown(results),
         "",

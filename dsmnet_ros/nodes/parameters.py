@@ -14,6 +14,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 
 from dsmnet_ros.config import RefinerConfig, apply_flat, iter_leaves
+from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.pipeline.backend import available_backends, backend_options_cls
 
 _TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
@@ -69,6 +70,29 @@ def declare_config_parameters(node: Node, defaults: RefinerConfig) -> list[str]:
     specs, notes = parameter_specs(defaults)
     node.declare_parameters("", [(name, default, desc) for name, (default, desc) in specs.items()])
     return notes
+
+
+def check_parameter_overrides(node: Node) -> None:
+    """Raise ConfigError for a parameter given at start (``-p``, ``--params-file``) that the node
+    does not declare, naming the closest declared one: a typo must not be ignored silently.
+
+    Call after :func:`declare_config_parameters`. rclpy keeps the overrides of the context's
+    arguments in ``Node._parameter_overrides`` (there is no public accessor in Jazzy).
+    """
+    import difflib
+
+    given = getattr(node, "_parameter_overrides", {}) or {}
+    unknown = sorted(name for name in given
+                     if not node.has_parameter(name) and not name.startswith("qos_overrides."))
+    if not unknown:
+        return
+    known = sorted(node._parameters) if hasattr(node, "_parameters") else []
+    parts = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        parts.append(f"{name!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    raise ConfigError(f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(parts)}; "
+                      "the node's parameters are listed in docs/NODE.md")
 
 
 def config_from_parameters(node: Node, overrides: dict[str, Any] | None = None) -> RefinerConfig:

@@ -31,10 +31,14 @@ from typing import Any
 
 import numpy as np
 import rclpy
+import rclpy.utilities
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry, Path as PathMsg
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
@@ -47,16 +51,40 @@ from std_srvs.srv import Trigger
 from dsmnet_ros.config import RefinerConfig
 from dsmnet_ros.errors import DsmnetError
 from dsmnet_ros.geometry.se3 import xyz_quat_from_T
+from dsmnet_ros.io.atomic import remove_temporaries
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
 from dsmnet_ros.nodes import messages
-from dsmnet_ros.nodes.parameters import config_from_parameters, declare_config_parameters
+from dsmnet_ros.nodes.parameters import (check_parameter_overrides, config_from_parameters,
+                                         declare_config_parameters)
 from dsmnet_ros.nodes.queues import InputQueues, QueueItem
+from dsmnet_ros.pipeline.backend import make_backend
 from dsmnet_ros.pipeline.core import Counters, RefinerCore, WindowOutput
+from dsmnet_ros.pipeline.stream_time import StreamClock
 
 NODE_NAME = "refiner"
 #: window latencies kept for the p50/p95 in /diagnostics
 LATENCY_HISTORY = 200
+#: exit status when output.save_on_shutdown could not write its files
+EXIT_SAVE_FAILED = 1
+#: exit status for an invalid configuration or an unusable backend at start
+EXIT_CONFIG = 2
+
+
+class BackendUnavailableError(DsmnetError):
+    """The configured backend cannot run (missing or corrupt weights, no such device)."""
+
+
+def backend_problem(backend: Any) -> str | None:
+    """None when ``backend`` can run, else one line saying why (loads its model, if any)."""
+    try:
+        str(backend.device)
+    except Exception as err:  # noqa: BLE001 - any failure to load means the backend cannot run
+        lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+        first = lines[0] if lines else "no message"
+        cut = first.find(". ", 40)  # torch's load errors run on for lines: keep their first sentence
+        return f"{type(err).__name__}: {first[:cut + 1] if cut > 0 else first}"[:300]
+    return None
 
 
 class _Throttle:
@@ -98,10 +126,17 @@ class RefinerNode(Node):
 
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
-        for note in declare_config_parameters(self, RefinerConfig()):
+        notes = declare_config_parameters(self, RefinerConfig())
+        check_parameter_overrides(self)  # a misspelled -p name stops the node, naming the closest
+        for note in notes:
             self.get_logger().info(note)
         self.config = config_from_parameters(self)
         self.core = RefinerCore(self.config)
+        problem = backend_problem(self.core.backend)
+        if problem is not None:
+            raise BackendUnavailableError(
+                f"backend {self.config.backend.name!r} cannot run: {problem} (fix its options, or "
+                "choose another backend, e.g. -p backend.name:=gicp)")
         self._core_lock = threading.Lock()
         self._snapshot = self._take_snapshot(None)
         self._pending_config: RefinerConfig | None = None
@@ -109,9 +144,21 @@ class RefinerNode(Node):
         self._counts_lock = threading.Lock()
         self._node_drops: collections.Counter[str] = collections.Counter()
         self._clouds_received = 0
+        self._odom_received = 0
         self._callback_s: collections.deque[float] = collections.deque(maxlen=LATENCY_HISTORY * 5)
         self._latencies_s: collections.deque[float] = collections.deque(maxlen=LATENCY_HISTORY)
         self._T_map_odom = np.eye(4)  # swapped atomically by the worker, read by the odom callback
+        # ~/odometry never goes back in time: out-of-order input is not republished (loops are)
+        self._odom_out_clock = StreamClock(int(self.config.sync.time_jump_back_s * 1e9))
+        self._accepting = True  # False once shutdown began: late input is counted, not queued
+        self._ignored_at_shutdown = 0
+        self._worker_busy = False
+        self._handled = 0
+        self._last_input_s = 0.0  # monotonic times for the stall check of /diagnostics
+        self._last_handled_s = time.monotonic()
+        self._drop_history: collections.deque[tuple[int, dict[str, int]]] = collections.deque(maxlen=10000)
+        self._transport_lost = 0
+        self._qos_warned: set[str] = set()
         self._odom_frame_seen = ""
         self._stamp_ns = 0
         self._queues = InputQueues(self.config.input.cloud_queue_size, self.config.input.odom_queue_size)
@@ -119,11 +166,14 @@ class RefinerNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
 
-        qos_in = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=self.config.input.qos_depth,
-            reliability=(ReliabilityPolicy.RELIABLE if self.config.input.reliability == "reliable"
-                         else ReliabilityPolicy.BEST_EFFORT),
-            durability=DurabilityPolicy.VOLATILE)
+        reliability = (ReliabilityPolicy.RELIABLE if self.config.input.reliability == "reliable"
+                       else ReliabilityPolicy.BEST_EFFORT)
+        qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.config.input.qos_depth,
+                            reliability=reliability, durability=DurabilityPolicy.VOLATILE)
+        # odometry is small and ~10x as frequent: a deeper history costs little and keeps it whole
+        qos_odom = QoSProfile(history=HistoryPolicy.KEEP_LAST,
+                              depth=max(100, 10 * self.config.input.qos_depth),
+                              reliability=reliability, durability=DurabilityPolicy.VOLATILE)
         qos_map = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -137,8 +187,11 @@ class RefinerNode(Node):
         self.pub_odom = self.create_publisher(Odometry, "~/odometry", 50)
         self.pub_path = self.create_publisher(PathMsg, "~/path", 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(PointCloud2, "points", self._on_points, qos_in, callback_group=inputs)
-        self.create_subscription(Odometry, "odom", self._on_odom, qos_in, callback_group=odom_group)
+        self._subscriptions_in = [
+            self.create_subscription(PointCloud2, "points", self._on_points, qos_in, callback_group=inputs,
+                                     event_callbacks=self._input_events("points")),
+            self.create_subscription(Odometry, "odom", self._on_odom, qos_odom, callback_group=odom_group,
+                                     event_callbacks=self._input_events("odom"))]
         self.create_service(Trigger, "~/save_map", self._on_save_map, callback_group=services)
         self.create_service(Trigger, "~/reset", self._on_reset, callback_group=services)
         self._map_timer = None
@@ -171,12 +224,34 @@ class RefinerNode(Node):
             f"frames {c.frames.map_frame}<-{c.frames.odom_frame}")
 
     def _make_timers(self, group: MutuallyExclusiveCallbackGroup) -> None:
+        # A steady clock, not ROS time: under use_sim_time a ROS-time timer stops without /clock
+        # and misfires around /clock jumps (bag loops), and /diagnostics must report exactly then.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
         if self.config.map.publish_period_s > 0:
             self._map_timer = self.create_timer(self.config.map.publish_period_s, self._publish_map,
-                                                callback_group=group)
+                                                callback_group=group, clock=steady)
         if self.config.output.diagnostics_period_s > 0:
             self._diag_timer = self.create_timer(self.config.output.diagnostics_period_s,
-                                                 self._publish_diagnostics, callback_group=group)
+                                                 self._publish_diagnostics, callback_group=group,
+                                                 clock=steady)
+
+    def _input_events(self, topic: str) -> SubscriptionEventCallbacks:
+        """QoS events of an input: an incompatible publisher is named with the fix; DDS-reported
+        lost messages are counted (``transport_lost`` in /diagnostics)."""
+        def incompatible(status: Any) -> None:
+            if topic not in self._qos_warned:
+                self._qos_warned.add(topic)
+                other = "best_effort" if self.config.input.reliability == "reliable" else "reliable"
+                self.get_logger().warning(
+                    f"a publisher on {self.resolve_topic_name(topic)!r} offers a QoS incompatible with "
+                    f"input.reliability={self.config.input.reliability!r}: nothing is received from it; "
+                    f"restart with -p input.reliability:={other} (see docs/NODE.md)")
+
+        def lost(status: Any) -> None:
+            with self._counts_lock:
+                self._transport_lost += int(getattr(status, "total_count_change", 0))
+
+        return SubscriptionEventCallbacks(incompatible_qos=incompatible, message_lost=lost)
 
     # ---- callbacks: convert and enqueue only ---------------------------------------------------
     def _count_drop(self, reason: str) -> None:
@@ -192,6 +267,10 @@ class RefinerNode(Node):
 
     def _on_points(self, msg: PointCloud2) -> None:
         t0 = time.perf_counter()
+        if not self._accepting:
+            self._ignored_at_shutdown += 1
+            return
+        self._last_input_s = time.monotonic()
         self._clouds_received += 1  # only this callback (one mutually exclusive group) writes it
         try:
             self._convert_points(msg)
@@ -224,6 +303,7 @@ class RefinerNode(Node):
                        f"(input.cloud_queue_size={self.config.input.cloud_queue_size})")
 
     def _on_odom(self, msg: Odometry) -> None:
+        self._odom_received += 1  # only this callback (its own mutually exclusive group) writes it
         try:
             stamp_ns = messages.stamp_ns_from_header(msg.header)
             T_odom_sensor = messages.T_from_odometry(msg)
@@ -232,6 +312,19 @@ class RefinerNode(Node):
             self._warn("malformed", f"dropped a malformed Odometry on 'odom': {err}")
             return
         self._odom_frame_seen = msg.header.frame_id
+        if not self._accepting:
+            self._ignored_at_shutdown += 1
+            return
+        self._last_input_s = time.monotonic()
+        verdict = self._odom_out_clock.judge(stamp_ns)
+        republish = verdict.kind in ("first", "ok", "loop")  # never back in time, except a loop
+        dropped = self._queues.put(QueueItem("odom", (stamp_ns, T_odom_sensor)))
+        if dropped is not None:
+            self._count_drop("queue_full")
+            self._warn("queue_full", "worker is behind: dropped the oldest queued odometry "
+                       f"(input.odom_queue_size={self.config.input.odom_queue_size})")
+        if not republish:
+            return
         out = Odometry()
         out.header.frame_id = self.config.frames.map_frame
         out.header.stamp = msg.header.stamp
@@ -240,19 +333,24 @@ class RefinerNode(Node):
         out.pose.covariance = msg.pose.covariance
         out.twist = msg.twist  # body-frame twist: unchanged by a map correction
         self.pub_odom.publish(out)
-        dropped = self._queues.put(QueueItem("odom", (stamp_ns, T_odom_sensor)))
-        if dropped is not None:
-            self._count_drop("queue_full")
-            self._warn("queue_full", "worker is behind: dropped the oldest queued odometry "
-                       f"(input.odom_queue_size={self.config.input.odom_queue_size})")
 
     # ---- parameters --------------------------------------------------------------------------
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         overrides = {p.name: p.value for p in params}
         try:
-            config_from_parameters(self, overrides)
+            config = config_from_parameters(self, overrides)
         except DsmnetError as err:
             return SetParametersResult(successful=False, reason=str(err))
+        old = self.config
+        options = config.backend.options_for()
+        if config.backend.name != old.backend.name or options != old.backend.options_for():
+            try:
+                problem = backend_problem(make_backend(config.backend.name, options))
+            except DsmnetError as err:
+                problem = str(err)
+            if problem is not None:
+                return SetParametersResult(successful=False, reason=(
+                    f"backend {config.backend.name!r} cannot run with these parameters: {problem}"))
         return SetParametersResult(successful=True)
 
     def _after_set_parameters(self, params: list) -> None:
@@ -272,11 +370,16 @@ class RefinerNode(Node):
             item = self._queues.get(timeout_s=0.1)
             if item is None:
                 continue
+            self._worker_busy = True
             try:
                 self._handle(item)
             except Exception as err:  # noqa: BLE001 - the worker must survive anything
                 self._count_drop("worker_error")
                 self.get_logger().error(f"worker: {type(err).__name__}: {err}")
+            finally:
+                self._handled += 1
+                self._last_handled_s = time.monotonic()
+                self._worker_busy = False
 
     def _handle(self, item: QueueItem) -> None:
         with self._core_lock:
@@ -363,8 +466,11 @@ class RefinerNode(Node):
         depth = self._queues.depth()
         latencies = np.array(self._latencies_s, dtype=np.float64)
         callbacks_ms = 1e3 * np.array(self._callback_s, dtype=np.float64)
+        with self._counts_lock:
+            transport_lost = self._transport_lost
         return {
             "frames_in": self._clouds_received, "frames_processed": c.frames_in, "odom_in": c.odom_in,
+            "odom_received": self._odom_received, "transport_lost": transport_lost,
             "keyframes": c.keyframes, "windows": c.windows, "resets": c.resets,
             "clouds_with_nan": c.clouds_with_nan, "deskewed": c.deskewed,
             "dropped": sum(drops.values()), "drops": drops,
@@ -377,14 +483,58 @@ class RefinerNode(Node):
             "cloud_callback_max_ms": float(callbacks_ms.max()) if len(callbacks_ms) else 0.0,
         }
 
+    def health(self, counts: dict[str, Any]) -> tuple[int, str]:
+        """(DiagnosticStatus level, message naming the reason) from the counters.
+
+        ERROR: the backend cannot run (it failed on every window lately), or input arrives but
+        the worker handled nothing for ``output.stall_timeout_s``. WARN: more than
+        ``output.drop_warn_fraction`` of the last ``output.diagnostics_window`` inputs were
+        dropped (any reason; messages lost in transport count as inputs), or the queue is full.
+        """
+        out = self.config.output
+        now = time.monotonic()
+        inputs = counts["frames_in"] + counts["odom_received"] + counts["drops"].get("transport_gap", 0)
+        drops = dict(counts["drops"])
+        drops["@windows"] = counts["windows"]
+        history = self._drop_history
+        history.append((inputs, drops))
+        # the newest sample at least diagnostics_window inputs back (or the oldest one)
+        base_inputs, base_drops = history[0]
+        for sample_inputs, sample_drops in reversed(history):
+            if inputs - sample_inputs >= out.diagnostics_window:
+                base_inputs, base_drops = sample_inputs, sample_drops
+                break
+        while len(history) > 2 and inputs - history[1][0] >= out.diagnostics_window:
+            history.popleft()
+        delta = {k: v - base_drops.get(k, 0) for k, v in drops.items()}
+        windows = delta.pop("@windows")
+        n_inputs = inputs - base_inputs
+        n_dropped = sum(v for v in delta.values() if v > 0)
+        if self._backend_device().startswith("unavailable"):
+            return DiagnosticStatus.ERROR, f"backend {self.config.backend.name!r} cannot run"
+        if windows > 0 and delta.get("backend_error", 0) >= windows:
+            return DiagnosticStatus.ERROR, (f"backend {self.config.backend.name!r} failed on each of the "
+                                            f"last {windows} windows (priors kept)")
+        idle_s = now - self._last_handled_s
+        if (self._last_input_s > self._last_handled_s and now - self._last_input_s < out.stall_timeout_s
+                and idle_s > out.stall_timeout_s):
+            return DiagnosticStatus.ERROR, (f"stalled: input arrives but nothing was processed for "
+                                            f"{idle_s:.1f} s (output.stall_timeout_s={out.stall_timeout_s})")
+        if n_inputs > 0 and n_dropped > out.drop_warn_fraction * n_inputs:
+            reasons = ", ".join(f"{k} {v}" for k, v in sorted(delta.items(), key=lambda kv: -kv[1]) if v > 0)
+            return DiagnosticStatus.WARN, (f"{100.0 * n_dropped / n_inputs:.0f}% of the last {n_inputs} "
+                                           f"inputs dropped ({reasons})")
+        if counts["queue_depth_clouds"] >= self.config.input.cloud_queue_size:
+            return DiagnosticStatus.WARN, "worker behind (queue full)"
+        return DiagnosticStatus.OK, "ok"
+
     def _publish_diagnostics(self) -> None:
         counts = self.counters()
         status = DiagnosticStatus()
         status.name = f"{self.get_name()}: pipeline"
         status.hardware_id = "dsmnet_ros"
-        busy = counts["queue_depth_clouds"] >= self.config.input.cloud_queue_size
-        status.level = DiagnosticStatus.WARN if busy else DiagnosticStatus.OK
-        status.message = "worker behind (queue full)" if busy else "ok"
+        level, message = self.health(counts)
+        status.level, status.message = level, message
         values = {k: v for k, v in counts.items() if k != "drops"}
         values.update({f"drops.{reason}": n for reason, n in counts["drops"].items()})
         values["backend"] = self.config.backend.name
@@ -432,24 +582,65 @@ class RefinerNode(Node):
         return response
 
     # ---- shutdown ----------------------------------------------------------------------------
+    def drain(self, timeout_s: float) -> tuple[int, int]:
+        """Stop taking input and let the worker process what is queued, for at most ``timeout_s``.
+
+        Returns (items processed, inputs still queued: dropped as ``drops.shutdown`` by
+        :meth:`stop_worker`). Logs both, and any input that arrived after the stop.
+        """
+        self._accepting = False
+        depth = self._queues.depth()
+        queued = depth["cloud"] + depth["odom"]
+        handled_before = self._handled
+        t0 = time.monotonic()
+        deadline = t0 + timeout_s
+        while time.monotonic() < deadline and self._worker.is_alive():
+            depth = self._queues.depth()
+            if depth["cloud"] + depth["odom"] + depth["command"] == 0 and not self._worker_busy:
+                break
+            time.sleep(0.01)
+        depth = self._queues.depth()
+        left = depth["cloud"] + depth["odom"]
+        processed = self._handled - handled_before
+        message = (f"shutdown: processed {processed} of {queued} queued inputs in "
+                   f"{time.monotonic() - t0:.2f} s (output.shutdown_drain_s={timeout_s:g})")
+        if left:
+            message += f"; dropped {left} still queued ({depth['cloud']} clouds, {depth['odom']} odometry)"
+        if self._ignored_at_shutdown:
+            message += f"; ignored {self._ignored_at_shutdown} that arrived after the stop"
+        (self.get_logger().warning if left else self.get_logger().info)(message)
+        return processed, left
+
     def stop_worker(self, timeout_s: float = 5.0) -> None:
-        """Stop and join the worker thread (before the executor and rclpy go down)."""
+        """Stop and join the worker thread (before the executor and rclpy go down); what is
+        still queued is counted as ``drops.shutdown``."""
+        self._accepting = False
         self._stop.set()
         self._queues.close()
         if self._worker.is_alive():
             self._worker.join(timeout=timeout_s)
+        depth = self._queues.depth()
+        left = depth["cloud"] + depth["odom"]
+        if left:
+            with self._counts_lock:
+                self._node_drops["shutdown"] += left
 
-    def finish(self) -> None:
-        """End of run: flush the pipeline; write the files when ``output.save_on_shutdown``."""
+    def finish(self) -> bool:
+        """End of run: flush the pipeline; write the files when ``output.save_on_shutdown``.
+
+        Returns False when the save failed (the node then exits non-zero)."""
         with self._core_lock:
             self.core.flush()
             self._snapshot = self._take_snapshot(None)
         if self.config.output.save_on_shutdown:
             try:
                 ply, tum = self.save()
-                self.get_logger().info(f"save_on_shutdown: wrote {ply} and {tum}")
+                self.get_logger().info(f"save_on_shutdown: wrote {ply} and {tum} "
+                                       f"({len(self._snapshot.stamps_ns)} poses)")
             except (OSError, DsmnetError) as err:
                 self.get_logger().error(f"save_on_shutdown failed: {err}")
+                return False
+        return True
 
 
 def _spin(executor: MultiThreadedExecutor, stop: threading.Event) -> None:
@@ -470,8 +661,28 @@ def main(argv: list[str] | None = None) -> int:
     flushes and saves (context still valid), stops and joins the executor, and only then shuts
     rclpy down.
     """
-    rclpy.init(args=argv if argv is not None else sys.argv,
-               signal_handler_options=SignalHandlerOptions.NO)
+    args = list(argv if argv is not None else sys.argv)
+    logger = rclpy.logging.get_logger(NODE_NAME)
+    problem = _params_file_problem(args)
+    if problem is not None:
+        print(f"{NODE_NAME}: error: {problem}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        extra = rclpy.utilities.remove_ros_args(args)[1:]
+    except Exception as err:  # noqa: BLE001 - rcl's argument parser: one line, not a traceback
+        first = next((line for line in str(err).splitlines() if line.strip()), type(err).__name__)
+        print(f"{NODE_NAME}: error: invalid ROS arguments: {first}", file=sys.stderr)
+        return EXIT_CONFIG
+    if extra:
+        print(f"{NODE_NAME}: error: unexpected argument(s) {' '.join(map(repr, extra))}; the node takes "
+              "only ROS arguments: refiner --ros-args -p NAME:=VALUE --params-file FILE", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as err:  # noqa: BLE001 - rcl's argument parser: one line, not a traceback
+        first = next((line for line in str(err).splitlines() if line.strip()), type(err).__name__)
+        print(f"{NODE_NAME}: error: cannot start: {first}", file=sys.stderr)
+        return EXIT_CONFIG
     # Installed before the node is built: loading a backend (torch, weights) takes seconds, and a
     # signal in that time must still end in the ordered shutdown below, not a traceback.
     stop = threading.Event()
@@ -479,26 +690,55 @@ def main(argv: list[str] | None = None) -> int:
     try:
         node = RefinerNode()
     except (DsmnetError, ParameterException) as err:
-        rclpy.logging.get_logger(NODE_NAME).error(f"invalid configuration: {err}")
+        kind = "cannot start" if isinstance(err, BackendUnavailableError) else "invalid configuration"
+        logger.error(f"{kind}: {' '.join(str(err).split())}")
         rclpy.try_shutdown()
-        return 2
+        return EXIT_CONFIG
     executor = MultiThreadedExecutor(num_threads=4)
     executor.add_node(node)
     spin_thread = threading.Thread(target=_spin, args=(executor, stop), name="executor", daemon=True)
     spin_thread.start()
+    saved = True
     try:
         while not stop.wait(0.2):
             pass
     finally:
+        node.drain(node.config.output.shutdown_drain_s)
         node.stop_worker()
-        node.finish()
+        saved = node.finish()
         executor.shutdown(timeout_sec=5.0)
         spin_thread.join(timeout=5.0)
         node.destroy_node()
         rclpy.try_shutdown()
+        for path in remove_temporaries():  # a ~/save_map cut short by the signal
+            logger.warning(f"removed the unfinished {path}")
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    return 0
+    return 0 if saved else EXIT_SAVE_FAILED
+
+
+def _params_file_problem(args: list[str]) -> str | None:
+    """One line about a ``--params-file`` that is missing or not a YAML mapping (rcl would
+    otherwise fail with a multi-line message), else None."""
+    import yaml
+
+    for i, arg in enumerate(args[:-1]):
+        if arg != "--params-file":
+            continue
+        path = Path(args[i + 1])
+        if not path.is_file():
+            return f"--params-file {str(path)!r} does not exist"
+        try:
+            data = yaml.safe_load(path.read_text())
+        except (OSError, UnicodeDecodeError) as err:
+            return f"--params-file {str(path)!r} cannot be read: {err}"
+        except yaml.YAMLError as err:
+            mark = getattr(err, "problem_mark", None)
+            where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+            return f"--params-file {str(path)!r} is not valid YAML{where}: {getattr(err, 'problem', err)}"
+        if not isinstance(data, dict):
+            return f"--params-file {str(path)!r}: the top level must be a mapping of node names"
+    return None
 
 
 if __name__ == "__main__":

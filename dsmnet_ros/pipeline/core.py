@@ -54,6 +54,7 @@ from dsmnet_ros.pipeline.backend import Backend, Window, make_backend
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
 from dsmnet_ros.pipeline.profiles import ProfileChoice, ProfileHook
 from dsmnet_ros.pipeline.map_fusion import VoxelMap
+from dsmnet_ros.pipeline.stream_time import StreamClock
 from dsmnet_ros.pipeline.sync import OdometryBuffer
 from dsmnet_ros.pipeline.window import SlidingWindow
 
@@ -62,7 +63,7 @@ MIN_POINTS = 10
 #: per-point times are grouped into this many bins for deskewing (one interpolated pose per bin)
 DESKEW_BINS = 32
 DROP_REASONS = ("malformed", "empty", "no_odom", "odom_gap", "out_of_order", "pending_overflow",
-                "backend_error", "queue_full")
+                "backend_error", "queue_full", "bad_stamp", "transport_gap")
 
 
 @dataclass
@@ -133,6 +134,9 @@ class RefinerCore:
         self.config = self._profiles.resolve((config or RefinerConfig()).validate())
         self.backend = backend or make_backend(self.config.backend.name, self.config.backend.options_for())
         self.counters = Counters()
+        # stamp rules per stream (pipeline.stream_time); the period estimates survive resets
+        jump_ns = int(self.config.sync.time_jump_back_s * 1e9)
+        self._stream_clocks = {"cloud": StreamClock(jump_ns), "odometry": StreamClock(jump_ns)}
         self._events: collections.deque[tuple[str, str]] = collections.deque(maxlen=1000)
         self._build_state()
 
@@ -292,15 +296,27 @@ class RefinerCore:
         self._event(reason, message)
 
     def _check_time(self, stamp_ns: int, newest_ns: int | None, what: str) -> bool:
-        """False when the message is out of order; resets on a jump back (then True)."""
-        if newest_ns is None or stamp_ns > newest_ns:
-            return True
-        behind_ns = newest_ns - stamp_ns
-        if behind_ns > int(self.config.sync.time_jump_back_s * 1e9):
-            self.reset(f"{what} time jumped back {behind_ns / 1e9:.3f} s")
-            return True
-        self._drop("out_of_order", f"{what} at {stamp_ns} ns is {behind_ns / 1e9:.3f} s behind the newest")
-        return False
+        """False when the message is dropped (stamp 0 or out of order); counts transport gaps;
+        resets on a loop (a jump back by more than a few periods or ``sync.time_jump_back_s``,
+        or to the stream's start), then True. See :mod:`dsmnet_ros.pipeline.stream_time`."""
+        clock = self._stream_clocks[what]
+        clock.jump_back_ns = int(self.config.sync.time_jump_back_s * 1e9)
+        verdict = clock.judge(stamp_ns, newest_ns, use_own_newest=False)
+        if verdict.kind == "bad_stamp":
+            self._drop("bad_stamp", f"{what} with stamp {stamp_ns} ns (unset or negative) dropped")
+            return False
+        if verdict.kind == "out_of_order":
+            self._drop("out_of_order", f"{what} at {stamp_ns} ns is {verdict.behind_ns / 1e9:.3f} s "
+                       "behind the newest")
+            return False
+        if verdict.kind == "loop":
+            self.reset(f"{what} time jumped back {verdict.behind_ns / 1e9:.3f} s: a loop")
+        elif verdict.missing:
+            self.counters.drops["transport_gap"] += verdict.missing
+            self._event("transport_gap", f"{what} stream: about {verdict.missing} message(s) lost in "
+                        f"transport before {stamp_ns} ns (a {(stamp_ns - newest_ns) / 1e9:.3f} s step, "
+                        f"period {verdict.period_ns / 1e6:.1f} ms)")
+        return True
 
     def _resolve_pending(self, *, final: bool) -> list[WindowOutput]:
         outputs: list[WindowOutput] = []

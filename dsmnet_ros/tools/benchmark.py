@@ -5,6 +5,7 @@ Examples::
     dsmnet benchmark                      # the default set (docs/RESULTS.md), <= 30 min here
     dsmnet benchmark --quick              # ~1 min smoke run (= --preset quick)
     dsmnet benchmark --objects chair lamp --sensors vlp16 --odometries gicp --methods none mls
+    dsmnet benchmark --quick --profile auto   # the settings 'auto' picks, instead of the hand-set ones
 
 The logic lives in :mod:`dsmnet_ros.eval.benchmark`; this module only parses arguments, prints
 the tables and writes the files (atomically).
@@ -42,6 +43,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="PNG bar chart (default: benchmark_fscore.png beside --results)")
     parser.add_argument("--json", type=Path, default=None,
                         help="raw rows as JSON (default: out/benchmark/benchmark_results.json)")
+    parser.add_argument("--profile", choices=bench.PROFILE_MODES, default="scale",
+                        help="settings: 'scale' (default) sets each table's profile file "
+                             "(config/profiles/object.yaml, vehicle.yaml) explicitly, the hand-set "
+                             "settings; 'auto', 'object' or 'vehicle' gives that profile to the core "
+                             "with nothing else set, as a user's run without flags ('auto')")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--quiet", action="store_true", help="print only the final tables")
 
@@ -64,6 +70,7 @@ def config_from_args(args: argparse.Namespace) -> bench.BenchmarkConfig:
         if not args.dsmnet_weights.is_file():
             raise FileNotFoundError(f"--dsmnet-weights {args.dsmnet_weights} does not exist")
         config.backend_overrides["dsmnet"] = {"weights": str(args.dsmnet_weights)}
+    config.profile = args.profile
     if args.no_vehicle:
         config.vehicle = False
     if args.vehicle_frames is not None:
