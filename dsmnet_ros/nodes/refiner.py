@@ -50,16 +50,17 @@ from std_srvs.srv import Trigger
 
 from dsmnet_ros.config import RefinerConfig
 from dsmnet_ros.errors import DsmnetError
-from dsmnet_ros.geometry.se3 import xyz_quat_from_T
 from dsmnet_ros.io.atomic import remove_temporaries
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
 from dsmnet_ros.nodes import messages
+from dsmnet_ros.nodes.tf import MapOdomBroadcaster, subscribe_static
 from dsmnet_ros.nodes.parameters import (check_parameter_overrides, config_from_parameters,
                                          declare_config_parameters)
 from dsmnet_ros.nodes.queues import InputQueues, QueueItem
 from dsmnet_ros.pipeline.backend import make_backend
 from dsmnet_ros.pipeline.core import Counters, RefinerCore, WindowOutput
+from dsmnet_ros.pipeline.frames import CloudFramePolicy, FrameDrop, Resolved
 from dsmnet_ros.pipeline.stream_time import StreamClock
 
 NODE_NAME = "refiner"
@@ -198,16 +199,25 @@ class RefinerNode(Node):
         self._diag_timer = None
         self._make_timers(timers)
 
-        self._tf_broadcaster = None
+        # Frames (docs/NODE.md "Frames"): the cloud-frame rule, shared with refine-bag, and TF:
+        # map->odom out on /tf at every odometry message, extrinsics in from /tf_static.
+        self._frames = CloudFramePolicy(self.config.frames, max_waiting=self.config.sync.max_pending_clouds)
+        self._ingest_lock = threading.Lock()  # clouds released by an odometry keep their order
+        self._tf_broadcaster: MapOdomBroadcaster | None = None
         if self.config.output.publish_tf:
             try:
-                from tf2_ros import TransformBroadcaster  # not on PyPI: optional
-
-                self._tf_broadcaster = TransformBroadcaster(self)
-            except ImportError:
-                self.get_logger().warning(
-                    "tf2_ros is not importable: map->odom is not broadcast on /tf "
-                    "(use ~/odometry, or install tf2_ros)")
+                self._tf_broadcaster = MapOdomBroadcaster(self)
+            except ImportError as err:
+                self.get_logger().warning(f"map->odom is not broadcast on /tf: {err} "
+                                          "(~/odometry still carries the correction)")
+        try:
+            self._tf_static_sub = subscribe_static(self, self._on_static_transform,
+                                                   lambda message: self._warn("tf_static", message),
+                                                   callback_group=MutuallyExclusiveCallbackGroup())
+        except ImportError as err:
+            self._tf_static_sub = None
+            self.get_logger().warning(f"/tf_static is not read: {err}; clouds in a frame other than "
+                                      "the odometry's need frames.cloud_extrinsic")
 
         self._stop = threading.Event()
         self._worker = threading.Thread(target=self._work, name="refiner-worker", daemon=True)
@@ -291,16 +301,41 @@ class RefinerNode(Node):
                 times = messages.read_point_times(msg)
             except (ValueError, TypeError) as err:  # a bad time field only costs the deskew
                 self._warn("deskew", f"cloud at {stamp_ns} ns: unusable per-point times ({err}); not deskewed")
-        frame = self.config.frames.cloud_frame
-        if frame == "auto":
-            # FAST-LIO-style stacks publish registered clouds in their odometry frame
-            odom_frames = {self.config.frames.odom_frame, self._odom_frame_seen} - {""}
-            frame = "odom" if msg.header.frame_id in odom_frames else "sensor"
-        dropped = self._queues.put(QueueItem("cloud", (stamp_ns, points, times, frame)))
-        if dropped is not None:
-            self._count_drop("queue_full")
-            self._warn("queue_full", f"worker is behind: dropped the oldest queued cloud "
-                       f"(input.cloud_queue_size={self.config.input.cloud_queue_size})")
+        self._frames.set_config(self.config.frames)
+        with self._ingest_lock:
+            self._enqueue_clouds(self._frames.submit(msg.header.frame_id, (stamp_ns, points, times)))
+
+    def _enqueue_clouds(self, resolved: list[Resolved]) -> None:
+        """Clouds whose frame is decided (:mod:`dsmnet_ros.pipeline.frames`): moved into the frame
+        the core reads, then queued; a cloud in an unresolvable frame is counted and warned about
+        (throttled per frame)."""
+        for payload, decision in resolved:
+            if isinstance(decision, FrameDrop):
+                self._count_drop(decision.reason)
+                self._warn(decision.kind, decision.message)
+                continue
+            stamp_ns, points, times = payload
+            dropped = self._queues.put(QueueItem("cloud", (stamp_ns, decision.apply(points), times,
+                                                           decision.frame)))
+            if dropped is not None:
+                self._count_drop("queue_full")
+                self._warn("queue_full", f"worker is behind: dropped the oldest queued cloud "
+                           f"(input.cloud_queue_size={self.config.input.cloud_queue_size})")
+        for note in self._frames.drain_notes():
+            self.get_logger().warning(note)
+
+    def _on_static_transform(self, parent: str, child: str, T_parent_child: np.ndarray) -> None:
+        known = dict((c, p) for p, c in self._frames.statics.edges())
+        if self._frames.statics.set(parent, child, T_parent_child) and known.get(child) != parent:
+            self.get_logger().info(f"extrinsic {parent} -> {child} from /tf_static")
+
+    def _broadcast_map_odom(self, odom_msg: Odometry, T_map_odom: np.ndarray) -> None:
+        """map -> odom on /tf, stamped with the odometry message (REP-105)."""
+        if self._tf_broadcaster is None:
+            return
+        frames = self.config.frames
+        self._tf_broadcaster.send(frames.map_frame, frames.odom_frame or odom_msg.header.frame_id or "odom",
+                                  odom_msg.header.stamp, T_map_odom)
 
     def _on_odom(self, msg: Odometry) -> None:
         self._odom_received += 1  # only this callback (its own mutually exclusive group) writes it
@@ -312,6 +347,8 @@ class RefinerNode(Node):
             self._warn("malformed", f"dropped a malformed Odometry on 'odom': {err}")
             return
         self._odom_frame_seen = msg.header.frame_id
+        with self._ingest_lock:  # clouds that waited for the first odometry go in before it
+            self._enqueue_clouds(self._frames.observe_odometry(msg.header.frame_id, msg.child_frame_id))
         if not self._accepting:
             self._ignored_at_shutdown += 1
             return
@@ -329,10 +366,12 @@ class RefinerNode(Node):
         out.header.frame_id = self.config.frames.map_frame
         out.header.stamp = msg.header.stamp
         out.child_frame_id = self.config.frames.sensor_frame or msg.child_frame_id
-        messages.fill_pose(out.pose.pose, self._T_map_odom @ T_odom_sensor)
+        T_map_odom = self._T_map_odom  # read once: ~/odometry and /tf carry the same correction
+        messages.fill_pose(out.pose.pose, T_map_odom @ T_odom_sensor)
         out.pose.covariance = msg.pose.covariance
         out.twist = msg.twist  # body-frame twist: unchanged by a map correction
         self.pub_odom.publish(out)
+        self._broadcast_map_odom(msg, T_map_odom)
 
     # ---- parameters --------------------------------------------------------------------------
     def _on_set_parameters(self, params: list) -> SetParametersResult:
@@ -417,18 +456,6 @@ class RefinerNode(Node):
                                                       output.stamp_ns, output.points_map))
         self.pub_path.publish(messages.path_message(PathMsg, frames.map_frame, output.stamp_ns,
                                                     stamps, poses))
-        if self._tf_broadcaster is not None:
-            from geometry_msgs.msg import TransformStamped
-
-            tf = TransformStamped()
-            tf.header.frame_id = frames.map_frame
-            messages.set_header_stamp(tf.header, output.stamp_ns)
-            tf.child_frame_id = frames.odom_frame or self._odom_frame_seen or "odom"
-            xyz, q = xyz_quat_from_T(output.T_map_odom)
-            tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = map(float, xyz)
-            (tf.transform.rotation.x, tf.transform.rotation.y, tf.transform.rotation.z,
-             tf.transform.rotation.w) = map(float, q)
-            self._tf_broadcaster.sendTransform(tf)
 
     def _take_snapshot(self, previous: _Snapshot | None) -> _Snapshot:
         """A fresh snapshot of the core (call with the core lock held, or before the worker runs)."""
