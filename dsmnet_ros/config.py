@@ -145,6 +145,73 @@ class OutputConfig:
                                    "processed for this long", lo=0.1, hi=3600.0)
 
 
+@dataclass
+class GraphConfig:
+    """The pose graph over all keyframes (gtsam iSAM2; :mod:`dsmnet_ros.pipeline.graph`)."""
+
+    odom_covariance: str = _leaf(
+        "auto", "odometry factor sigmas: 'auto' uses the Odometry messages' pose covariance when "
+        "it is set (its growth between keyframes), 'ignore' always uses the odom_sigma_* model",
+        choices=("auto", "ignore"))
+    odom_sigma_trans_m: float = _leaf(0.01, "odometry step translation sigma: floor per keyframe step",
+                                      lo=1e-6, hi=100.0)
+    odom_sigma_trans_per_m: float = _leaf(0.03, "... plus this fraction of the distance travelled",
+                                          lo=0.0, hi=10.0)
+    odom_sigma_rot_deg: float = _leaf(0.1, "odometry step rotation sigma: floor per keyframe step (deg)",
+                                      lo=1e-6, hi=180.0)
+    odom_sigma_rot_per_deg: float = _leaf(0.03, "... plus this fraction of the angle turned",
+                                          lo=0.0, hi=10.0)
+    odom_sigma_rot_deg_per_m: float = _leaf(0.1, "... plus this many degrees per metre travelled",
+                                            lo=0.0, hi=100.0)
+    prior_sigma_m: float = _leaf(1e-3, "prior on the first keyframe (it defines the map frame)",
+                                 lo=1e-9, hi=100.0)
+    prior_sigma_deg: float = _leaf(1e-2, "... its rotation sigma (deg)", lo=1e-9, hi=180.0)
+    registration_point_sigma_m: float = _leaf(
+        0.03, "per-correspondence noise of a registration factor's point-to-plane Hessian", lo=1e-5, hi=10.0)
+    registration_effective_points: float = _leaf(
+        50.0, "independent correspondences a registration is worth (its Hessian is scaled to "
+        "this many: beam rings and one-sided views make neighbouring points' errors correlated)",
+        lo=1.0, hi=1e6)
+    registration_sigma_min_m: float = _leaf(0.002, "no registration direction is trusted beyond this "
+                                            "translation sigma", lo=1e-6, hi=10.0)
+    registration_sigma_min_deg: float = _leaf(0.02, "... nor beyond this rotation sigma (deg)",
+                                              lo=1e-6, hi=90.0)
+    registration_max_distance_m: float = _leaf(
+        0.5, "correspondence distance of the registration Hessian and of the consistency gate",
+        lo=1e-4, hi=100.0)
+    registration_kernel: str = _leaf("cauchy", "robust kernel of registration and loop factors",
+                                     choices=("cauchy", "huber", "none"))
+    registration_kernel_k: float = _leaf(1.0, "kernel width of registration factors (whitened units)",
+                                         lo=0.01, hi=100.0)
+    gate: bool = _leaf(True, "quality gate: a keyframe's registration factor is dropped when its "
+                       "refined pose fits the other keyframes worse (point-to-plane) than its prior")
+    gate_margin: float = _leaf(1.0, "the gate accepts a refined pose whose residual is below "
+                               "margin x the prior's", lo=0.1, hi=10.0)
+    loop_closure: bool = _leaf(True, "search, verify and add loop-closure factors")
+    loop_radius_m: float = _leaf(5.0, "a keyframe within this distance of an old one is a loop candidate",
+                                 lo=0.0, hi=1000.0)
+    loop_min_gap_keyframes: int = _leaf(30, "... at least this many keyframes older", lo=1, hi=1_000_000)
+    loop_min_path_m: float = _leaf(10.0, "... and at least this much path travelled since", lo=0.0, hi=1e6)
+    loop_every_keyframes: int = _leaf(3, "search for a loop at most once per this many keyframes",
+                                      lo=1, hi=100000)
+    loop_submap_keyframes: int = _leaf(5, "the old keyframes (centred on the candidate) a loop "
+                                       "candidate is registered against", lo=1, hi=100)
+    loop_max_correspondence_m: float = _leaf(2.0, "GICP correspondence distance of loop registration",
+                                             lo=1e-4, hi=100.0)
+    loop_downsampling_m: float = _leaf(0.25, "GICP downsampling of loop registration", lo=0.0, hi=10.0)
+    loop_inlier_distance_m: float = _leaf(0.2, "a verified loop has its points within this distance "
+                                          "of the submap ...", lo=1e-5, hi=100.0)
+    loop_min_inlier_ratio: float = _leaf(0.6, "... for at least this fraction of them", lo=0.0, hi=1.0)
+    loop_kernel_k: float = _leaf(1.0, "kernel width of loop factors (whitened units)", lo=0.01, hi=100.0)
+    loop_reject_sigma: float = _leaf(6.0, "a loop factor the optimised poses miss by more than this "
+                                     "(whitened norm) is removed again", lo=0.1, hi=1e6)
+    relinearize_threshold: float = _leaf(0.01, "iSAM2 relinearisation threshold", lo=1e-6, hi=10.0)
+    extra_iterations: int = _leaf(1, "extra iSAM2 iterations per update", lo=0, hi=20)
+    refuse_translation_m: float = _leaf(0.02, "a keyframe whose optimised pose moved this far since it "
+                                        "was fused is re-fused into the map", lo=0.0, hi=100.0)
+    refuse_rotation_deg: float = _leaf(0.2, "... or turned this much (deg)", lo=0.0, hi=180.0)
+
+
 #: values of the top-level ``profile`` leaf (config/profiles/<name>.yaml, 'auto' chooses one)
 PROFILE_CHOICES = ("auto", "object", "vehicle")
 
@@ -184,6 +251,7 @@ class RefinerConfig:
     map: MapConfig = field(default_factory=MapConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
     #: a top-level leaf (ROS parameter ``profile``): named settings for one scale, the files
     #: config/profiles/<name>.yaml; applied by :mod:`dsmnet_ros.pipeline.profiles` (issue 16)
     profile: str = _leaf(
@@ -214,7 +282,7 @@ class RefinerConfig:
         return self
 
 
-_SECTIONS = ("frames", "input", "sync", "keyframes", "window", "map", "output")
+_SECTIONS = ("frames", "input", "sync", "keyframes", "window", "map", "output", "graph")
 _PROFILE_FIELD = next(f for f in dataclasses.fields(RefinerConfig) if f.name == "profile")
 
 

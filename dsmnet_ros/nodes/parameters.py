@@ -100,7 +100,7 @@ def config_from_parameters(node: Node, overrides: dict[str, Any] | None = None) 
     flat: dict[str, Any] = {}
     for name, param in node.get_parameters_by_prefix("").items():
         if name.split(".")[0] in ("frames", "input", "sync", "keyframes", "window", "map", "output",
-                                  "backend", "profile"):
+                                  "graph", "backend", "profile"):
             flat[name] = param.value
     flat.update(overrides or {})
     config = RefinerConfig()

@@ -51,9 +51,12 @@ import numpy as np
 from dsmnet_ros.config import RefinerConfig
 from dsmnet_ros.geometry.se3 import invert, orthonormalize, transform_points
 from dsmnet_ros.pipeline.backend import Backend, Window, make_backend
+from dsmnet_ros.pipeline.graph import GraphStats, PoseGraph
+from dsmnet_ros.pipeline.information import align, prepare_target
+from dsmnet_ros.pipeline.keyframe_map import KeyframeMap
+from dsmnet_ros.pipeline.loops import LoopDetector
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
 from dsmnet_ros.pipeline.profiles import ProfileChoice, ProfileHook
-from dsmnet_ros.pipeline.map_fusion import VoxelMap
 from dsmnet_ros.pipeline.stream_time import StreamClock
 from dsmnet_ros.pipeline.sync import OdometryBuffer
 from dsmnet_ros.pipeline.window import SlidingWindow
@@ -78,6 +81,12 @@ class Counters:
     clouds_with_nan: int = 0
     deskewed: int = 0
     drops: dict[str, int] = field(default_factory=lambda: {r: 0 for r in DROP_REASONS})
+    #: registration factors the quality gate refused (the keyframe kept its odometry constraint)
+    gate_rejected: int = 0
+    registration_factors: int = 0
+    loop_closures: int = 0
+    loops_rejected: int = 0
+    refused_keyframes: int = 0
 
     @property
     def dropped(self) -> int:
@@ -85,7 +94,9 @@ class Counters:
 
     def copy(self) -> Counters:
         return Counters(self.frames_in, self.odom_in, self.keyframes, self.windows, self.resets,
-                        self.clouds_with_nan, self.deskewed, dict(self.drops))
+                        self.clouds_with_nan, self.deskewed, dict(self.drops), self.gate_rejected,
+                        self.registration_factors, self.loop_closures, self.loops_rejected,
+                        self.refused_keyframes)
 
 
 @dataclass
@@ -148,11 +159,16 @@ class RefinerCore:
             history_ns=int(c.sync.odom_history_s * 1e9))
         self.selector = KeyframeSelector(c.keyframes)
         self.window = SlidingWindow(c.window)
-        self.map = VoxelMap(c.map.voxel_size_m, c.map.max_voxels)
+        self.map = KeyframeMap(c.map.voxel_size_m, c.map.max_voxels,
+                               refuse_translation_m=c.graph.refuse_translation_m,
+                               refuse_rotation_deg=c.graph.refuse_rotation_deg)
+        self.graph = PoseGraph(c.graph)
+        self.loops = LoopDetector(c.graph)
+        self._keyframes: list[Keyframe] = []
+        self._odom_covariance: np.ndarray | None = None
+        self._graph_stats_base = GraphStats()
         self._pending: collections.deque[_PendingCloud] = collections.deque()
         self._traj_stamps: list[int] = []
-        self._traj_poses: list[np.ndarray] = []
-        self._traj_index: dict[int, int] = {}
         self._T_map_odom = np.eye(4)
         self._newest_cloud_ns: int | None = None
         self._newest_odom_ns: int | None = None
@@ -173,7 +189,8 @@ class RefinerCore:
         new_options = config.backend.options_for()
         if config.backend.name != old.backend.name or new_options != old.backend.options_for():
             self.backend = make_backend(config.backend.name, new_options)
-        structural = (config.window != old.window or config.sync != old.sync or config.map != old.map)
+        structural = (config.window != old.window or config.sync != old.sync or config.map != old.map
+                      or config.graph != old.graph)
         self.config = config
         if structural:
             self.reset("config change")
@@ -182,8 +199,13 @@ class RefinerCore:
             self.window.config = config.window
 
     # ---- inputs ------------------------------------------------------------------------------
-    def add_odometry(self, stamp_ns: int, T_odom_sensor: np.ndarray) -> list[WindowOutput]:
-        """Add one odometry pose (4, 4) float64 at ``stamp_ns``; returns the windows it completed."""
+    def add_odometry(self, stamp_ns: int, T_odom_sensor: np.ndarray, *,
+                     covariance: np.ndarray | None = None) -> list[WindowOutput]:
+        """Add one odometry pose (4, 4) float64 at ``stamp_ns``; returns the windows it completed.
+
+        ``covariance``: the message's (6, 6) pose covariance in ROS order ``[x y z rx ry rz]``
+        (all zeros or None: unset); it sets the odometry factors' sigmas when
+        ``graph.odom_covariance`` is 'auto'."""
         self.counters.odom_in += 1
         stamp_ns = int(stamp_ns)
         T = np.asarray(T_odom_sensor, dtype=np.float64)
@@ -193,6 +215,9 @@ class RefinerCore:
         if not self._check_time(stamp_ns, self._newest_odom_ns, "odometry"):
             return []
         self._newest_odom_ns = stamp_ns
+        if covariance is not None:
+            cov = np.asarray(covariance, dtype=np.float64)
+            self._odom_covariance = cov.reshape(6, 6) if cov.size == 36 and np.all(np.isfinite(cov)) else None
         self.odometry.add(stamp_ns, T)
         return self._resolve_pending(final=False)
 
@@ -263,14 +288,25 @@ class RefinerCore:
         return self._T_map_odom @ np.asarray(T_odom_sensor, dtype=np.float64)
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
-        """Keyframe stamps (N,) int64 and refined ``T_map_sensor`` (N, 4, 4) since the last reset."""
+        """Keyframe stamps (N,) int64 and optimised ``T_map_sensor`` (N, 4, 4) of every keyframe
+        since the last reset (keyframes no window has refined yet: their graph prediction)."""
         stamps = np.array(self._traj_stamps, dtype=np.int64)
-        poses = np.array(self._traj_poses, dtype=np.float64).reshape(-1, 4, 4)
+        poses = self.graph.estimates().reshape(-1, 4, 4)
         return stamps, poses
 
     def map_points(self) -> np.ndarray:
-        """(M, 3) float32 voxel-fused global map in the map frame."""
+        """(M, 3) float32 global map in the map frame: every refined keyframe's cloud fused once
+        under its optimised pose (:class:`~dsmnet_ros.pipeline.keyframe_map.KeyframeMap`)."""
         return self.map.points()
+
+    def map_counts(self) -> np.ndarray:
+        """(M,) int64 points fused into each voxel of :meth:`map_points`."""
+        return self.map.counts()
+
+    @property
+    def graph_stats(self) -> GraphStats:
+        """Factor counts and loop closures of the pose graph since the last reset."""
+        return self.graph.stats
 
     @property
     def profile_choice(self) -> ProfileChoice | None:
@@ -387,12 +423,13 @@ class RefinerCore:
             self._drop("empty", f"cloud at {cloud.stamp_ns} ns has {len(points_sensor)} points in range")
             return None
         self.selector.accept(cloud.stamp_ns, T_odom_sensor)
+        index = self.graph.add_keyframe(T_odom_sensor, self._odom_covariance)
+        self.map.add_keyframe(points_sensor)
+        self.loops.add_keyframe(self.graph.T_odom(index - 1) if index else None, T_odom_sensor)
         keyframe = Keyframe(cloud.stamp_ns, points_sensor, T_odom_sensor.copy(),
-                            self._T_map_odom @ T_odom_sensor)
+                            self.graph.estimate(index), index=index)
         self.counters.keyframes += 1
-        self._traj_index[keyframe.stamp_ns] = len(self._traj_stamps)
         self._traj_stamps.append(keyframe.stamp_ns)
-        self._traj_poses.append(keyframe.T_map_sensor.copy())
         keyframes = self.window.push(keyframe)
         if keyframes is None:
             return None
@@ -409,22 +446,25 @@ class RefinerCore:
         self.odometry, self._pending, self._newest_cloud_ns, self._newest_odom_ns = kept
 
     def _run_window(self, keyframes: list[Keyframe]) -> WindowOutput:
+        """Refine one window with the backend, turn it into graph factors (gated), look for loop
+        closures, update iSAM2, and bring the map and ``T_map_odom`` in line with the graph."""
         t0 = time.perf_counter()
         n_fixed = 0
         while n_fixed < len(keyframes) and keyframes[n_fixed].refined:
             n_fixed += 1
+        priors = np.stack([self.graph.estimate(k.index) for k in keyframes])
         window = Window(
             stamps_ns=np.array([k.stamp_ns for k in keyframes], dtype=np.int64),
             points_sensor=[k.points_sensor for k in keyframes],
-            T_world_sensor=np.stack([k.T_map_sensor for k in keyframes]),
-            index=self._window_index, n_fixed=n_fixed)
+            T_world_sensor=priors.copy(), index=self._window_index, n_fixed=n_fixed)
         info: dict = {}
+        refined_ok = True
         try:
             result = self.backend.refine(window)
-            T_map_sensor = np.asarray(result.T_world_sensor, dtype=np.float64)
+            T_refined = np.asarray(result.T_world_sensor, dtype=np.float64)
             points_map = np.asarray(result.points_world, dtype=np.float32)
-            if T_map_sensor.shape != window.T_world_sensor.shape or not np.all(np.isfinite(T_map_sensor)):
-                raise ValueError(f"poses of shape {T_map_sensor.shape} or not finite")
+            if T_refined.shape != window.T_world_sensor.shape or not np.all(np.isfinite(T_refined)):
+                raise ValueError(f"poses of shape {T_refined.shape} or not finite")
             if points_map.ndim != 2 or points_map.shape[1] != 3:
                 raise ValueError(f"points_world of shape {points_map.shape}")
             points_map = points_map[np.all(np.isfinite(points_map), axis=1)]
@@ -432,21 +472,101 @@ class RefinerCore:
         except Exception as err:  # noqa: BLE001 - a failing backend must never stop the pipeline
             self._drop("backend_error", f"window {self._window_index}: backend "
                        f"{self.backend.name!r} failed ({type(err).__name__}: {err}); priors kept")
-            T_map_sensor = window.T_world_sensor.copy()
+            refined_ok = False
+            T_refined = priors.copy()
             points_map = np.concatenate([transform_points(T, p) for T, p in
-                                         zip(T_map_sensor, window.points_sensor)]).astype(np.float32)
-        T_map_sensor = np.stack([orthonormalize(T) for T in T_map_sensor])
+                                         zip(T_refined, window.points_sensor)]).astype(np.float32)
+        T_refined = np.stack([orthonormalize(T) for T in T_refined])
+        if refined_ok:
+            info["gate"] = self._add_registration_factors(keyframes, priors, T_refined, n_fixed)
+        for k in keyframes:
+            k.refined = True
+        self.graph.update()
+        self._close_loops(keyframes[n_fixed:])
+        estimates = self.graph.estimates()
+        before = self.map.refused
+        self.map.update(estimates, upto=keyframes[-1].index + 1)
+        self.counters.refused_keyframes += self.map.refused - before
+        stats = self.graph.stats
+        self.counters.registration_factors = self._graph_stats_base.registration_factors + stats.registration_factors
+        self.counters.loop_closures = self._graph_stats_base.loop_factors + stats.loop_factors
+        self.counters.loops_rejected = self._graph_stats_base.rejected_loops + stats.rejected_loops
+        T_map_sensor = estimates[[k.index for k in keyframes]]
         for k, T in zip(keyframes, T_map_sensor):
             k.T_map_sensor = T.copy()
-            k.refined = True
-            self._traj_poses[self._traj_index[k.stamp_ns]] = T.copy()
-        newest = keyframes[-1]
-        self._T_map_odom = orthonormalize(newest.T_map_sensor @ invert(newest.T_odom_sensor))
-        self.map.insert(points_map)
+        newest = len(estimates) - 1
+        self._T_map_odom = orthonormalize(estimates[newest] @ invert(self.graph.T_odom(newest)))
+        # the backend's window surface, carried rigidly onto the graph's pose of the window's anchor
+        T_fix = T_map_sensor[0] @ invert(T_refined[0])
+        points_map = transform_points(T_fix, points_map.astype(np.float64)).astype(np.float32)
         self.counters.windows += 1
+        info["graph_update_s"] = stats.last_update_s
         output = WindowOutput(
             index=self._window_index, stamps_ns=window.stamps_ns.copy(), T_map_sensor=T_map_sensor.copy(),
             points_map=points_map, T_map_odom=self._T_map_odom.copy(),
             process_s=time.perf_counter() - t0, backend_info=info)
         self._window_index += 1
         return output
+
+    def _add_registration_factors(self, keyframes: list[Keyframe], priors: np.ndarray,
+                                  T_refined: np.ndarray, n_fixed: int) -> dict:
+        """One between(x_{j-1}, x_j) factor per newly refined keyframe j of the window, with the
+        information of j's point-to-plane alignment to the window's earlier keyframes at its
+        refined pose. The quality gate drops the factor when j fits those keyframes worse at the
+        refined poses than at the priors (no ground truth needed)."""
+        g = self.config.graph
+        accepted = rejected = 0
+        if np.allclose(T_refined, priors, rtol=0.0, atol=1e-9):
+            return {"accepted": 0, "rejected": 0}  # the backend registered nothing (passthrough, mls)
+        for j in range(max(n_fixed, 1), len(keyframes)):
+            clouds = [keyframes[i].points_sensor for i in range(j)]
+            target_refined = prepare_target(_union(T_refined[:j], clouds))
+            if target_refined is None:
+                continue
+            after = align(keyframes[j].points_sensor, T_refined[j], target_refined,
+                          max_distance_m=g.registration_max_distance_m, point_sigma_m=g.registration_point_sigma_m,
+                          effective_points=g.registration_effective_points)
+            if g.gate:
+                same_target = np.allclose(T_refined[:j], priors[:j], rtol=0.0, atol=1e-9)
+                target_prior = target_refined if same_target else prepare_target(_union(priors[:j], clouds))
+                if target_prior is not None:
+                    before = align(keyframes[j].points_sensor, priors[j], target_prior,
+                                   max_distance_m=g.registration_max_distance_m, point_sigma_m=1.0,
+                                   effective_points=1.0)
+                    worse = (after.residual_m > g.gate_margin * before.residual_m + 1e-9
+                             or after.inlier_ratio + 0.05 < before.inlier_ratio)
+                    if worse:
+                        rejected += 1
+                        self.counters.gate_rejected += 1
+                        self._event("gate", f"keyframe {keyframes[j].index}: refined pose fits its window "
+                                    f"worse (residual {after.residual_m * 1e3:.1f} mm vs "
+                                    f"{before.residual_m * 1e3:.1f} mm at the prior); factor dropped")
+                        continue
+            if after.matched < 6:
+                continue
+            T_rel = invert(T_refined[j - 1]) @ T_refined[j]
+            self.graph.add_registration(keyframes[j - 1].index, keyframes[j].index, T_rel, after.information)
+            accepted += 1
+        return {"accepted": accepted, "rejected": rejected}
+
+    def _close_loops(self, new_keyframes: list[Keyframe]) -> None:
+        """Try a loop closure for each newly refined keyframe; update the graph when one holds."""
+        if not self.config.graph.loop_closure:
+            return
+        for k in new_keyframes:
+            loop = self.loops.try_close(k.index, self.graph.estimates(), self.map.cloud)
+            if loop is None:
+                continue
+            self.graph.add_loop(loop.old, loop.new, loop.T_old_new, loop.information)
+            self._event("loop", f"loop closure: keyframe {loop.new} -> {loop.old} "
+                        f"({loop.inlier_ratio:.0%} inliers, residual {loop.residual_m * 1e3:.1f} mm)")
+            self.graph.update()
+
+
+def _union(T_world_sensor: np.ndarray, clouds: list[np.ndarray], max_points: int = 8000) -> np.ndarray:
+    """The clouds under their poses, evenly thinned to at most ``max_points``: (M, 3) float64."""
+    parts = [transform_points(T, c.astype(np.float64)) for T, c in zip(T_world_sensor, clouds)]
+    union = np.concatenate(parts) if parts else np.zeros((0, 3))
+    if len(union) > max_points:
+        union = union[np.linspace(0, len(union) - 1, max_points).round().astype(np.int64)]
+    return union

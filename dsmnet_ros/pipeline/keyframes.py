@@ -27,6 +27,8 @@ class Keyframe:
     T_odom_sensor: np.ndarray
     T_map_sensor: np.ndarray
     refined: bool = False
+    #: the keyframe's variable in the pose graph (its position since the last reset)
+    index: int = -1
 
 
 class KeyframeSelector:

@@ -95,6 +95,26 @@ class VoxelMap:
             unique, sums, counts, touched = unique[keep], sums[keep], counts[keep], touched[keep]
         self._keys, self._sums, self._counts, self._touched = unique, sums, counts, touched
 
+    def remove(self, points_map: np.ndarray) -> None:
+        """Take back an earlier :meth:`insert` of the same points (a keyframe being re-fused).
+
+        Voxels whose count reaches zero disappear; points of evicted voxels are ignored.
+        """
+        points_map = np.asarray(points_map)
+        if len(points_map) == 0 or len(self._keys) == 0:
+            return
+        keys, idx = voxel_keys(points_map, self.voxel_size_m)
+        pos = np.searchsorted(self._keys, keys)
+        pos_c = np.minimum(pos, len(self._keys) - 1)
+        found = self._keys[pos_c] == keys
+        pos_c, idx = pos_c[found], idx[found]
+        np.subtract.at(self._sums, pos_c, points_map[idx].astype(np.float64))
+        np.subtract.at(self._counts, pos_c, 1)
+        alive = self._counts > 0
+        if not alive.all():
+            self._keys, self._sums = self._keys[alive], self._sums[alive]
+            self._counts, self._touched = self._counts[alive], self._touched[alive]
+
     def points(self) -> np.ndarray:
         """(M, 3) float32 voxel means, in key order."""
         if len(self._keys) == 0:

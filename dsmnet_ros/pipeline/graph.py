@@ -1,0 +1,276 @@
+"""The factor-graph back end: one gtsam iSAM2 pose graph over every keyframe.
+
+Variables: ``x_i = T_map_sensor`` of keyframe ``i`` (``gtsam.symbol('x', i)``), one per keyframe
+since the last reset. Factors (see docs/NODE.md, "The pose graph", for the picture):
+
+* a prior on the first keyframe (it defines the map frame: ``T_map_sensor_0 = T_odom_sensor_0``);
+* *odometry* ``between(x_{i-1}, x_i)``: the input stack's relative motion, with sigmas from the
+  Odometry message's covariance when it is set (``graph.odom_covariance``), otherwise configured
+  sigmas that grow with the distance and the angle travelled;
+* *registration* ``between(x_i, x_j)``: a backend's refined relative pose inside a window, with
+  the information matrix of its alignment (a registration Hessian, see
+  :func:`dsmnet_ros.pipeline.information.alignment_information`) and a robust kernel;
+* *loop closure* ``between(x_old, x_new)``: a verified registration of a revisiting keyframe
+  against the stored keyframes around an old one (:mod:`dsmnet_ros.pipeline.loops`), robust.
+
+Everything a caller adds is buffered in one small ``NonlinearFactorGraph`` and one ``Values`` of
+new variables, handed to ``isam.update()`` by :meth:`PoseGraph.update` and then cleared (the
+gtsam Pose3ISAM2 pattern). Tangent vectors follow gtsam's Pose3 order ``[rx, ry, rz, tx, ty, tz]``
+with right perturbations ``T @ exp(xi)``, so a 6x6 information matrix of a registration of frame
+``j`` (perturbed on the right, in its own frame) is the information of ``between(x_i, x_j)``.
+
+After each update the whitened error of every loop factor added in it is checked; a factor the
+solution disagrees with by more than ``graph.loop_reject_sigma`` is removed again
+(``rejected_loops``), so one wrong closure never bends the map (the robust kernel alone only
+bounds its pull).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dsmnet_ros.config import GraphConfig
+from dsmnet_ros.geometry.se3 import invert, orthonormalize, rotation_angle_deg
+
+
+def _gtsam():
+    import gtsam  # heavy import (34 MB wheel): only when a graph is built
+
+    return gtsam
+
+
+def key(index: int) -> int:
+    """The gtsam key of keyframe ``index``."""
+    return int(_gtsam().symbol("x", int(index)))
+
+
+def pose3(T: np.ndarray):
+    gtsam = _gtsam()
+    T = orthonormalize(np.asarray(T, dtype=np.float64))
+    return gtsam.Pose3(gtsam.Rot3(T[:3, :3]), T[:3, 3].copy())
+
+
+def matrix(pose) -> np.ndarray:
+    return np.asarray(pose.matrix(), dtype=np.float64)
+
+
+def odometry_sigmas(T_prev_curr: np.ndarray, config: GraphConfig) -> np.ndarray:
+    """(6,) sigmas ``[rot rad x3, trans m x3]`` of an odometry step from the configured model:
+    a floor plus a fraction of the distance and the angle travelled."""
+    step_m = float(np.linalg.norm(T_prev_curr[:3, 3]))
+    step_deg = rotation_angle_deg(T_prev_curr[:3, :3])
+    sigma_t = config.odom_sigma_trans_m + config.odom_sigma_trans_per_m * step_m
+    sigma_r = np.radians(config.odom_sigma_rot_deg + config.odom_sigma_rot_per_deg * step_deg
+                         + config.odom_sigma_rot_deg_per_m * step_m)
+    return np.array([sigma_r] * 3 + [sigma_t] * 3, dtype=np.float64)
+
+
+def sigmas_from_covariances(cov_prev: np.ndarray | None, cov_curr: np.ndarray | None) -> np.ndarray | None:
+    """(6,) gtsam-order sigmas of one step from two ROS pose covariances (6x6, ``[x y z rx ry rz]``).
+
+    Dead-reckoning stacks report a covariance that grows along the path; its growth between two
+    keyframes is the step's uncertainty. A stack that reports a constant covariance gives no
+    growth; its per-message covariance is then taken as the step's. ``None`` when neither is
+    usable (all zero, negative or non-finite), so the configured model applies.
+    """
+    if cov_curr is None:
+        return None
+    diag_curr = np.diag(np.asarray(cov_curr, dtype=np.float64).reshape(6, 6))
+    if not np.all(np.isfinite(diag_curr)) or not np.all(diag_curr > 0):
+        return None
+    variances = diag_curr
+    if cov_prev is not None:
+        diag_prev = np.diag(np.asarray(cov_prev, dtype=np.float64).reshape(6, 6))
+        growth = diag_curr - diag_prev
+        if np.all(np.isfinite(growth)) and np.all(growth > 0):
+            variances = growth
+    ros_sigmas = np.sqrt(variances)
+    return np.concatenate([ros_sigmas[3:], ros_sigmas[:3]])
+
+
+def clamp_information(information: np.ndarray, config: GraphConfig) -> np.ndarray:
+    """Symmetrise a 6x6 information matrix and bound its eigenvalues per block: no direction is
+    trusted more than ``registration_sigma_min_*``; the weakest may go down to ~0 (odometry wins)."""
+    info = 0.5 * (np.asarray(information, dtype=np.float64) + np.asarray(information, dtype=np.float64).T)
+    w, V = np.linalg.eigh(info)
+    # a 6x6 eigenbasis mixes rotation and translation: bound each eigenvalue by the block its
+    # eigenvector mostly lies in
+    rot_share = np.sum(V[:3] ** 2, axis=0)
+    max_rot = 1.0 / np.radians(config.registration_sigma_min_deg) ** 2
+    max_trans = 1.0 / config.registration_sigma_min_m ** 2
+    cap = np.where(rot_share > 0.5, max_rot, max_trans)
+    w = np.clip(w, 1e-9, cap)
+    return (V * w) @ V.T
+
+
+@dataclass
+class LoopFactor:
+    """One loop closure factor kept in the graph (for reporting)."""
+
+    old: int
+    new: int
+    T_old_new: np.ndarray
+    information: np.ndarray
+    factor_index: int = -1
+    whitened_error: float = float("nan")
+
+
+@dataclass
+class GraphStats:
+    keyframes: int = 0
+    odometry_factors: int = 0
+    registration_factors: int = 0
+    loop_factors: int = 0
+    rejected_loops: int = 0
+    updates: int = 0
+    last_update_s: float = 0.0
+    loops: list[LoopFactor] = field(default_factory=list)
+
+
+class PoseGraph:
+    """iSAM2 over all keyframes. Indices are dense, 0..N-1, in insertion order."""
+
+    def __init__(self, config: GraphConfig) -> None:
+        gtsam = _gtsam()
+        self.config = config
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(config.relinearize_threshold)
+        params.relinearizeSkip = 1
+        self._isam = gtsam.ISAM2(params)
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._estimates: list[np.ndarray] = []  # (4, 4) per keyframe: latest estimate/prediction
+        self._T_odom: list[np.ndarray] = []
+        self._cov: list[np.ndarray | None] = []
+        self._pending_loops: list[LoopFactor] = []
+        self._n_factors = 0  # factors handed to iSAM2 so far (indices for removal)
+        self.stats = GraphStats()
+        self._registration_kernel = self._kernel(config.registration_kernel, config.registration_kernel_k)
+        self._loop_kernel = self._kernel(config.registration_kernel, config.loop_kernel_k)
+
+    @staticmethod
+    def _kernel(name: str, k: float):
+        gtsam = _gtsam()
+        if name == "cauchy":
+            return gtsam.noiseModel.mEstimator.Cauchy.Create(k)
+        if name == "huber":
+            return gtsam.noiseModel.mEstimator.Huber.Create(k)
+        return None
+
+    def _robust(self, base, kernel):
+        if kernel is None:
+            return base
+        return _gtsam().noiseModel.Robust.Create(kernel, base)
+
+    def __len__(self) -> int:
+        return len(self._estimates)
+
+    # ---- building ----------------------------------------------------------------------------
+    def add_keyframe(self, T_odom_sensor: np.ndarray, covariance: np.ndarray | None = None) -> int:
+        """A new keyframe with its odometry pose; returns its index. Its initial estimate is the
+        previous keyframe's estimate moved by the odometry step (the prediction)."""
+        gtsam = _gtsam()
+        T_odom_sensor = np.asarray(T_odom_sensor, dtype=np.float64)
+        index = len(self._estimates)
+        if index == 0:
+            T_init = T_odom_sensor.copy()
+            sig = np.array([np.radians(self.config.prior_sigma_deg)] * 3 + [self.config.prior_sigma_m] * 3)
+            self._graph.add(gtsam.PriorFactorPose3(key(0), pose3(T_init), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+        else:
+            step = invert(self._T_odom[-1]) @ T_odom_sensor
+            T_init = self._estimates[-1] @ step
+            sig = None
+            if self.config.odom_covariance == "auto":
+                sig = sigmas_from_covariances(self._cov[-1], covariance)
+            if sig is None:
+                sig = odometry_sigmas(step, self.config)
+            self._graph.add(gtsam.BetweenFactorPose3(key(index - 1), key(index), pose3(step),
+                                                     gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            self.stats.odometry_factors += 1
+        self._values.insert(key(index), pose3(T_init))
+        self._estimates.append(orthonormalize(T_init))
+        self._T_odom.append(T_odom_sensor.copy())
+        self._cov.append(None if covariance is None else np.asarray(covariance, dtype=np.float64).reshape(6, 6))
+        self.stats.keyframes += 1
+        return index
+
+    def add_registration(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> None:
+        """A robust between(x_i, x_j) factor from a backend's refined relative pose."""
+        gtsam = _gtsam()
+        info = clamp_information(information, self.config)
+        noise = self._robust(gtsam.noiseModel.Gaussian.Information(info), self._registration_kernel)
+        self._graph.add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), noise))
+        self.stats.registration_factors += 1
+
+    def add_loop(self, old: int, new: int, T_old_new: np.ndarray, information: np.ndarray) -> None:
+        """A robust loop-closure factor; checked (and removed if inconsistent) after the update."""
+        gtsam = _gtsam()
+        info = clamp_information(information, self.config)
+        noise = self._robust(gtsam.noiseModel.Gaussian.Information(info), self._loop_kernel)
+        self._graph.add(gtsam.BetweenFactorPose3(key(old), key(new), pose3(T_old_new), noise))
+        self._pending_loops.append(LoopFactor(old, new, np.asarray(T_old_new, dtype=np.float64).copy(),
+                                              info, self._n_factors + self._graph.size() - 1))
+
+    # ---- solving -----------------------------------------------------------------------------
+    def update(self) -> None:
+        """Hand the buffered factors and values to iSAM2, then refresh every estimate."""
+        import time
+
+        gtsam = _gtsam()
+        t0 = time.perf_counter()
+        if self._graph.size() == 0 and self._values.size() == 0:
+            return
+        n_new = self._graph.size()
+        self._isam.update(self._graph, self._values)
+        for _ in range(self.config.extra_iterations):
+            self._isam.update()
+        self._n_factors += n_new
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        if self._pending_loops:
+            self._check_loops()
+        self._refresh()
+        self.stats.updates += 1
+        self.stats.last_update_s = time.perf_counter() - t0
+
+    def _check_loops(self) -> None:
+        gtsam = _gtsam()
+        estimate = self._isam.calculateEstimate()
+        remove = []
+        for loop in self._pending_loops:
+            T_old = matrix(estimate.atPose3(key(loop.old)))
+            T_new = matrix(estimate.atPose3(key(loop.new)))
+            err = np.asarray(gtsam.Pose3.Logmap(pose3(invert(loop.T_old_new) @ invert(T_old) @ T_new))).reshape(6)
+            whitened = float(np.sqrt(max(err @ loop.information @ err, 0.0)))
+            loop.whitened_error = whitened
+            if whitened > self.config.loop_reject_sigma:
+                remove.append(loop.factor_index)
+                self.stats.rejected_loops += 1
+            else:
+                self.stats.loop_factors += 1
+                self.stats.loops.append(loop)
+        self._pending_loops = []
+        if remove:
+            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), remove)
+            for _ in range(self.config.extra_iterations):
+                self._isam.update()
+
+    def _refresh(self) -> None:
+        estimate = self._isam.calculateEstimate()
+        for i in range(len(self._estimates)):
+            self._estimates[i] = orthonormalize(matrix(estimate.atPose3(key(i))))
+
+    # ---- reading -----------------------------------------------------------------------------
+    def estimate(self, index: int) -> np.ndarray:
+        """(4, 4) latest estimate of keyframe ``index`` (a prediction until an update)."""
+        return self._estimates[index].copy()
+
+    def estimates(self) -> np.ndarray:
+        """(N, 4, 4) latest estimates of every keyframe."""
+        if not self._estimates:
+            return np.zeros((0, 4, 4))
+        return np.stack(self._estimates)
+
+    def T_odom(self, index: int) -> np.ndarray:
+        return self._T_odom[index].copy()

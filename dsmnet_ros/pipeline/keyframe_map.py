@@ -1,0 +1,78 @@
+"""The global map, rebuilt from the stored keyframe clouds under the optimised poses.
+
+Each keyframe's cloud (sensor frame, at the map's voxel size) is kept with the pose it was
+fused with. After every graph update :meth:`KeyframeMap.update` fuses the keyframes that were
+never fused, and re-fuses (removes at the old pose, inserts at the new one) only those whose
+optimised pose moved by more than ``graph.refuse_translation_m`` / ``refuse_rotation_deg``.
+So each keyframe is in the map exactly once, and a loop closure straightens the whole map.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from dsmnet_ros.geometry.se3 import invert, rotation_angle_deg, transform_points
+from dsmnet_ros.pipeline.map_fusion import VoxelMap, voxel_downsample
+
+
+class KeyframeMap:
+    """Keyframe clouds + their fused poses + the voxel map they add up to."""
+
+    def __init__(self, voxel_size_m: float, max_voxels: int, *, refuse_translation_m: float,
+                 refuse_rotation_deg: float) -> None:
+        self.voxels = VoxelMap(voxel_size_m, max_voxels)
+        self.voxel_size_m = float(voxel_size_m)
+        self.refuse_translation_m = float(refuse_translation_m)
+        self.refuse_rotation_deg = float(refuse_rotation_deg)
+        self._clouds: list[np.ndarray] = []
+        self._fused: list[np.ndarray | None] = []
+        self.refused = 0  # keyframes re-fused after their pose moved (since the last clear)
+
+    def clear(self) -> None:
+        self.voxels.clear()
+        self._clouds.clear()
+        self._fused.clear()
+        self.refused = 0
+
+    def __len__(self) -> int:
+        return len(self.voxels)
+
+    @property
+    def keyframes(self) -> int:
+        return len(self._clouds)
+
+    def add_keyframe(self, points_sensor: np.ndarray) -> int:
+        """Store a keyframe's (N, 3) sensor-frame cloud (thinned to the map voxel); not fused yet."""
+        cloud = voxel_downsample(np.asarray(points_sensor, dtype=np.float32), self.voxel_size_m)
+        self._clouds.append(np.ascontiguousarray(cloud, dtype=np.float32))
+        self._fused.append(None)
+        return len(self._clouds) - 1
+
+    def cloud(self, index: int) -> np.ndarray:
+        return self._clouds[index]
+
+    def update(self, T_map_sensor: np.ndarray, upto: int | None = None) -> int:
+        """Bring the map in line with poses (N, 4, 4) of keyframes ``0..upto-1`` (default: all
+        stored); returns how many keyframes were fused or re-fused."""
+        n = len(self._clouds) if upto is None else min(int(upto), len(self._clouds))
+        changed = 0
+        for i in range(n):
+            T_new = T_map_sensor[i]
+            T_old = self._fused[i]
+            if T_old is not None:
+                delta = invert(T_old) @ T_new
+                moved = (np.linalg.norm(delta[:3, 3]) > self.refuse_translation_m
+                         or rotation_angle_deg(delta[:3, :3]) > self.refuse_rotation_deg)
+                if not moved:
+                    continue
+                self.voxels.remove(transform_points(T_old, self._clouds[i]))
+                self.refused += 1
+            self.voxels.insert(transform_points(T_new, self._clouds[i]))
+            self._fused[i] = np.array(T_new, dtype=np.float64)
+            changed += 1
+        return changed
+
+    def points(self) -> np.ndarray:
+        return self.voxels.points()
+
+    def counts(self) -> np.ndarray:
+        return self.voxels.counts()

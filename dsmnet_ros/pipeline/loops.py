@@ -1,0 +1,138 @@
+"""Loop closure: find a revisit, register it against the old keyframes, verify, hand it over.
+
+A keyframe ``q`` is a candidate against an older keyframe ``c`` when, under the current graph
+estimates, ``c`` lies within ``graph.loop_radius_m`` of ``q``, at least
+``graph.loop_min_gap_keyframes`` keyframes and ``graph.loop_min_path_m`` metres of path earlier
+(LIO-SAM's distance + time-gap rule). ``q``'s cloud is registered (small_gicp GICP) against the
+union of ``graph.loop_submap_keyframes`` stored keyframes centred on ``c``. A prior that is far
+off (drift) gets a coarse stage: the registration is started from several yaw and translation
+offsets around the estimate and the best-fitting result is kept. The result is verified (the
+fraction of ``q``'s points within ``graph.loop_inlier_distance_m`` of the submap, and a GICP that
+converged) before it becomes a robust factor ``between(x_c, x_q)``; the graph removes it again
+if the optimised poses disagree with it (:class:`~dsmnet_ros.pipeline.graph.PoseGraph`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dsmnet_ros.config import GraphConfig
+from dsmnet_ros.geometry.se3 import invert, make_T, transform_points
+from dsmnet_ros.pipeline.information import align, prepare_target
+
+#: coarse stage: yaw offsets (deg) tried around the prior when the prior alone does not verify
+COARSE_YAWS_DEG = (0.0, -10.0, 10.0, -25.0, 25.0)
+
+
+@dataclass
+class LoopCandidate:
+    """A verified loop: T_old_new is the relative pose of keyframe ``new`` in ``old``'s frame."""
+
+    old: int
+    new: int
+    T_old_new: np.ndarray
+    information: np.ndarray
+    inlier_ratio: float
+    residual_m: float
+
+
+class LoopDetector:
+    """Keeps path lengths and proposes verified loop closures for new keyframes."""
+
+    def __init__(self, config: GraphConfig) -> None:
+        self.config = config
+        self._path_m: list[float] = []
+        self._last_try = -10**9
+        self.attempts = 0
+        self.verified = 0
+
+    def reset(self) -> None:
+        self._path_m.clear()
+        self._last_try = -10**9
+        self.attempts = self.verified = 0
+
+    def add_keyframe(self, T_map_sensor_prev: np.ndarray | None, T_map_sensor: np.ndarray) -> None:
+        step = 0.0 if T_map_sensor_prev is None else float(np.linalg.norm(T_map_sensor[:3, 3] - T_map_sensor_prev[:3, 3]))
+        self._path_m.append((self._path_m[-1] if self._path_m else 0.0) + step)
+
+    def candidate(self, query: int, estimates: np.ndarray) -> int | None:
+        """The nearest old keyframe that qualifies as a loop candidate for ``query``, or None."""
+        c = self.config
+        if not c.loop_closure or query - self._last_try < c.loop_every_keyframes:
+            return None
+        last_old = query - c.loop_min_gap_keyframes
+        if last_old < 0:
+            return None
+        path = np.asarray(self._path_m[: last_old + 1])
+        old_ok = (self._path_m[query] - path) >= c.loop_min_path_m
+        if not old_ok.any():
+            return None
+        d = np.linalg.norm(estimates[: last_old + 1, :3, 3] - estimates[query, :3, 3], axis=1)
+        d = np.where(old_ok, d, np.inf)
+        best = int(np.argmin(d))
+        if not d[best] <= c.loop_radius_m:
+            return None
+        return best
+
+    def try_close(self, query: int, estimates: np.ndarray, clouds) -> LoopCandidate | None:
+        """Search, register and verify a loop for keyframe ``query``; ``clouds(i)`` gives keyframe
+        i's sensor-frame cloud. Returns a verified candidate or None."""
+        old = self.candidate(query, estimates)
+        if old is None:
+            return None
+        self._last_try = query
+        self.attempts += 1
+        c = self.config
+        half = c.loop_submap_keyframes // 2
+        members = range(max(0, old - half), min(old + half + 1, query - c.loop_min_gap_keyframes + 1))
+        submap = np.concatenate([transform_points(estimates[i], clouds(i).astype(np.float64)) for i in members])
+        source = clouds(query).astype(np.float64)
+        if len(submap) < 20 or len(source) < 20:
+            return None
+        result = self._register(submap, source, estimates[query])
+        if result is None:
+            return None
+        T_map_query, inlier_ratio, residual, information = result
+        self.verified += 1
+        T_old_new = invert(estimates[old]) @ T_map_query
+        return LoopCandidate(old, query, T_old_new, information, inlier_ratio, residual)
+
+    def _register(self, target_world: np.ndarray, source: np.ndarray, T_init: np.ndarray):
+        import small_gicp
+
+        c = self.config
+        target = prepare_target(target_world)
+        if target is None:
+            return None
+        best = None
+        centre = transform_points(T_init, source).mean(axis=0)
+        for yaw in COARSE_YAWS_DEG:
+            # rotate the prior about the scan's centre, so a yaw hypothesis does not also shift it
+            R = make_T(_rz(np.radians(yaw)))
+            shift = make_T(translation=centre) @ R @ make_T(translation=-centre)
+            init = shift @ T_init
+            res = small_gicp.align(target_world, source, init, registration_type="GICP",
+                                   downsampling_resolution=c.loop_downsampling_m,
+                                   max_correspondence_distance=c.loop_max_correspondence_m,
+                                   num_threads=1, max_iterations=30)
+            if not res.converged:
+                continue
+            T = np.array(res.T_target_source, dtype=np.float64)
+            if not np.all(np.isfinite(T)):
+                continue
+            a = align(source, T, target, max_distance_m=c.loop_inlier_distance_m,
+                      point_sigma_m=c.registration_point_sigma_m,
+                      effective_points=c.registration_effective_points)
+            if best is None or a.inlier_ratio > best[1]:
+                best = (T, a.inlier_ratio, a.residual_m, a.information)
+            if a.inlier_ratio >= c.loop_min_inlier_ratio and yaw == 0.0:
+                break  # the prior itself verifies: no coarse search needed
+        if best is None or best[1] < c.loop_min_inlier_ratio:
+            return None
+        return best
+
+
+def _rz(angle: float) -> np.ndarray:
+    ca, sa = np.cos(angle), np.sin(angle)
+    return np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
