@@ -172,7 +172,8 @@ def test_refine_bag_lists_candidates_when_ambiguous(tmp_path: Path, capsys: pyte
     bag_path = tmp_path / "two"
     write_drive_bag(bag_path, frames=4, extra_cloud_topic=True, storage="sqlite3")
     out = tmp_path / "o.mcap"
-    rc = cli.main(["refine-bag", str(bag_path), "--out", str(out), "-q"])
+    # issue 16: without --strict-topics refine-bag takes one and says why (test_refine_bag_topics)
+    rc = cli.main(["refine-bag", str(bag_path), "--out", str(out), "-q", "--strict-topics"])
     err = capsys.readouterr().err.strip()
     assert rc == 2
     assert "2 sensor_msgs/msg/PointCloud2 topics: /other_points (4 msgs), /velodyne_points (4 msgs)" in err

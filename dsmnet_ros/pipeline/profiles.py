@@ -14,7 +14,7 @@ auto       (the default) one of the two, chosen from the first cloud: :func:`cho
 Precedence, lowest first: the built-in defaults (:class:`~dsmnet_ros.config.RefinerConfig`,
 ``config/refiner.yaml``), the profile, the values the user set. A value counts as set by the
 user when it differs from the built-in default (:func:`user_set_keys`), or when its key is
-passed in ``keep`` (``dsmnet refine-bag --set``). Apply profiles to a config as the user gave
+passed in ``keep`` or marked with :func:`mark_user_set` (``dsmnet refine-bag --set``). Apply profiles to a config as the user gave
 it, never to one that a profile has already changed.
 
 :class:`ProfileHook` is what :class:`~dsmnet_ros.pipeline.core.RefinerCore` calls: it resolves
@@ -134,12 +134,25 @@ def backend_options(name: str) -> dict[str, dict[str, Any]]:
 
 
 # ---- applying one ------------------------------------------------------------------------------
+#: the attribute of a RefinerConfig that holds keys marked by :func:`mark_user_set`
+_USER_SET_ATTR = "_profile_user_set"
+
+
+def mark_user_set(config: RefinerConfig, keys: Iterable[str]) -> RefinerConfig:
+    """Record that the user set ``keys`` (dotted) on ``config``, even where a value equals the
+    built-in default, so that no profile replaces them (refine-bag's ``--set``). Kept by copies."""
+    setattr(config, _USER_SET_ATTR, set(getattr(config, _USER_SET_ATTR, set())) | set(keys))
+    return config
+
+
 def user_set_keys(config: RefinerConfig) -> set[str]:
-    """Dotted keys whose value differs from the built-in default (backend options included)."""
+    """Dotted keys whose value differs from the built-in default (backend options included),
+    plus those marked with :func:`mark_user_set`."""
     from dsmnet_ros.pipeline.backend import make_options
 
     defaults = {name: value for name, value, _ in iter_leaves(RefinerConfig())}
     out = {name for name, value, _ in iter_leaves(config) if value != defaults.get(name)}
+    out |= set(getattr(config, _USER_SET_ATTR, set()))
     for backend in config.backend.options:
         current, default = config.backend.options_for(backend), make_options(backend, None)
         for f in dataclasses.fields(current):

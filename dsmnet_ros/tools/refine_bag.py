@@ -17,8 +17,16 @@ Outputs (each complete or absent; nothing is left behind when the run fails or i
 * ``--map`` -- the map as binary PLY (x, y, z, count per voxel), as the node's ``~/save_map``;
 * ``--trajectory`` -- the refined keyframe poses ``T_map_sensor`` in TUM format.
 
-Topic detection: with one PointCloud2 and one Odometry topic in the bag they are taken; with
-several, the error lists the candidates for ``--points-topic`` / ``--odom-topic``.
+Topic detection (:func:`detect_topics`): topics under a ground-truth namespace (a ``gt`` or
+``ground_truth`` segment, as in the simulator's ``/gt/odom``) are never taken by default. When
+one candidate is left it is taken; when several are, the one with the most messages is taken
+(then the shortest name) and the summary says which and why. ``--strict-topics`` stops with the
+list of candidates whenever the bag has more than one, as refine-bag did before.
+
+Settings: ``--profile`` (default: the config's ``profile``, ``auto``) picks the settings for the
+scale (:mod:`dsmnet_ros.pipeline.profiles`); ``--config`` values that differ from the built-in
+defaults and every ``--set`` win over the profile. The summary names the profile in force and
+prints the core's warnings about settings that cannot work.
 """
 from __future__ import annotations
 
@@ -32,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from dsmnet_ros.config import RefinerConfig, apply_flat, load_config
+from dsmnet_ros.config import PROFILE_CHOICES, RefinerConfig, apply_flat, load_config
 from dsmnet_ros.errors import DsmnetError, InputFileError
 from dsmnet_ros.io.atomic import check_replaceable, discard
 from dsmnet_ros.io.bags import BagReader, BagWriter, open_bag
@@ -55,6 +63,9 @@ class RefineSummary:
 
     points_topic: str
     odom_topic: str
+    topic_notes: list[str] = field(default_factory=list)
+    profile: str = ""
+    warnings: list[str] = field(default_factory=list)
     clouds: int = 0
     odometry: int = 0
     keyframes: int = 0
@@ -69,14 +80,30 @@ class RefineSummary:
         return self.clouds / self.wall_s if self.wall_s > 0 else 0.0
 
 
-def detect_topics(bag: BagReader, points_topic: str | None = None,
-                  odom_topic: str | None = None) -> tuple[str, str]:
-    """The (cloud, odometry) topics to refine: the given ones (checked) or the only candidates."""
-    return (_pick_topic(bag, points_topic, CLOUD_TYPE, "--points-topic"),
-            _pick_topic(bag, odom_topic, ODOM_TYPE, "--odom-topic"))
+#: a topic with one of these namespace segments carries ground truth: never taken by default
+GROUND_TRUTH_SEGMENTS = frozenset({"gt", "ground_truth", "groundtruth"})
 
 
-def _pick_topic(bag: BagReader, chosen: str | None, msgtype: str, option: str) -> str:
+def is_ground_truth_topic(topic: str) -> bool:
+    """Whether ``topic`` lies under a ground-truth namespace (``/gt/odom``, ``/robot/ground_truth/odom``)."""
+    return any(segment.lower() in GROUND_TRUTH_SEGMENTS for segment in topic.strip("/").split("/")[:-1])
+
+
+def detect_topics(bag: BagReader, points_topic: str | None = None, odom_topic: str | None = None, *,
+                  strict: bool = False, notes: list[str] | None = None) -> tuple[str, str]:
+    """The (cloud, odometry) topics to refine: the given ones (checked) or the detected ones.
+
+    Detection skips ground-truth topics (:func:`is_ground_truth_topic`); of several remaining
+    candidates it takes the one with the most messages (then the shortest, then the first name)
+    and appends to ``notes`` which one it took and why. ``strict``: several candidates of a type
+    (ground truth included) are an error that lists them, as before issue 16.
+    """
+    return (_pick_topic(bag, points_topic, CLOUD_TYPE, "--points-topic", strict=strict, notes=notes),
+            _pick_topic(bag, odom_topic, ODOM_TYPE, "--odom-topic", strict=strict, notes=notes))
+
+
+def _pick_topic(bag: BagReader, chosen: str | None, msgtype: str, option: str, *, strict: bool = False,
+                notes: list[str] | None = None) -> str:
     topics = bag.topics
     if chosen is not None:
         if chosen not in topics:
@@ -89,11 +116,26 @@ def _pick_topic(bag: BagReader, chosen: str | None, msgtype: str, option: str) -
     if not candidates:
         raise RefineBagError(f"bag {str(bag.path)!r} has no {msgtype} topic "
                              f"(topics: {', '.join(f'{t} [{s.msgtype}]' for t, s in topics.items()) or 'none'})")
-    if len(candidates) > 1:
-        listing = ", ".join(f"{t} ({topics[t].count} msgs)" for t in candidates)
+    listing = ", ".join(f"{t} ({topics[t].count} msgs)" for t in candidates)
+    if len(candidates) > 1 and strict:
         raise RefineBagError(f"bag {str(bag.path)!r} has {len(candidates)} {msgtype} topics: {listing}; "
                              f"choose one with {option}")
-    return candidates[0]
+    usable = [t for t in candidates if not is_ground_truth_topic(t)]
+    if not usable:
+        raise RefineBagError(f"bag {str(bag.path)!r} has only ground-truth {msgtype} topics ({listing}); "
+                             f"pass {option} to refine one of them anyway")
+    skipped = [t for t in candidates if t not in usable]
+    why_skipped = f"; skipped ground truth {', '.join(skipped)}" if skipped else ""
+    if len(usable) == 1:
+        if skipped and notes is not None:
+            notes.append(f"{msgtype}: took {usable[0]}{why_skipped} (choose with {option})")
+        return usable[0]
+    taken = sorted(usable, key=lambda t: (-topics[t].count, len(t), t))[0]
+    if notes is not None:
+        notes.append(f"{msgtype}: took {taken} of {', '.join(f'{t} ({topics[t].count} msgs)' for t in usable)}: "
+                     f"the one with the most messages{why_skipped} (choose with {option}; "
+                     f"--strict-topics stops instead)")
+    return taken
 
 
 def cloud_input_frame(config: RefinerConfig, cloud_frame_id: str, odom_frame_seen: str) -> str:
@@ -163,11 +205,13 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                config: RefinerConfig | None = None, points_topic: str | None = None,
                odom_topic: str | None = None, map_path: str | os.PathLike[str] | None = None,
                trajectory_path: str | os.PathLike[str] | None = None, namespace: str = "/refiner",
-               copy_input: bool = False, overwrite: bool = False, progress: bool = False) -> RefineSummary:
+               copy_input: bool = False, overwrite: bool = False, progress: bool = False,
+               strict_topics: bool = False) -> RefineSummary:
     """Refine the bag at ``in_path`` and write OUT, the PLY map and the TUM trajectory.
 
     ``config``: the refiner configuration (default :class:`RefinerConfig`, i.e. what the node
-    uses without a params file). Returns the :class:`RefineSummary`. Raises
+    uses without a params file); its ``profile`` is applied by the core. ``strict_topics``: see
+    :func:`detect_topics`. Returns the :class:`RefineSummary`. Raises
     :class:`~dsmnet_ros.errors.DsmnetError` subclasses for every user error; on any failure
     no output remains.
     """
@@ -199,8 +243,10 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
     core = RefinerCore(config)
     written: list[Path] = []
     with open_bag(in_path) as bag:
-        points_topic, odom_topic = detect_topics(bag, points_topic, odom_topic)
-        summary = RefineSummary(points_topic, odom_topic)
+        topic_notes: list[str] = []
+        points_topic, odom_topic = detect_topics(bag, points_topic, odom_topic, strict=strict_topics,
+                                                 notes=topic_notes)
+        summary = RefineSummary(points_topic, odom_topic, topic_notes=topic_notes)
         topics = bag.topics
         total = topics[points_topic].count + topics[odom_topic].count
         read_topics = list(topics) if copy_input else [points_topic, odom_topic]
@@ -271,6 +317,9 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
     summary.windows = counters.windows
     summary.map_points = int(len(map_points))
     summary.drops = {k: v for k, v in counters.drops.items() if v}
+    choice = core.profile_choice
+    summary.profile = choice.describe() if choice else config.profile
+    summary.warnings = [message for kind, message in core.drain_events() if kind == "settings"]
     summary.wall_s = time.perf_counter() - started
     summary.outputs = outputs
     return summary
@@ -288,8 +337,11 @@ def _write_windows(out: _OutputTopics, core: Any, windows: Sequence[Any], record
 
 
 def config_from_args(args: argparse.Namespace) -> RefinerConfig:
-    """--config FILE, then --set key=value overrides, then --backend."""
+    """--config FILE, then --set key=value overrides, then --backend, then --profile (the core
+    applies the profile under the values set here: see :mod:`dsmnet_ros.pipeline.profiles`)."""
     import yaml
+
+    from dsmnet_ros.pipeline.profiles import mark_user_set
 
     config = load_config(args.config) if args.config else RefinerConfig()
     overrides: dict[str, Any] = {}
@@ -303,7 +355,10 @@ def config_from_args(args: argparse.Namespace) -> RefinerConfig:
             raise RefineBagError(f"--set {key}: value {text!r} is not valid YAML") from err
     if args.backend:
         overrides["backend.name"] = args.backend
+    if getattr(args, "profile", None):
+        overrides["profile"] = args.profile
     apply_flat(config, overrides)
+    mark_user_set(config, overrides)
     return config.validate()
 
 
@@ -315,7 +370,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trajectory", default=None,
                         help="refined keyframe trajectory, TUM (default: <out>_trajectory.tum)")
     parser.add_argument("--points-topic", default=None, help="PointCloud2 topic (auto-detected when unique)")
-    parser.add_argument("--odom-topic", default=None, help="nav_msgs/Odometry topic (auto-detected when unique)")
+    parser.add_argument("--odom-topic", default=None,
+                        help="nav_msgs/Odometry topic (default: detected; ground truth such as /gt/odom "
+                             "is never taken, of several the one with the most messages)")
+    parser.add_argument("--strict-topics", action="store_true",
+                        help="stop when the bag has several candidate topics of a type instead of choosing")
+    parser.add_argument("--profile", choices=PROFILE_CHOICES, default=None,
+                        help="settings for the scale: object, vehicle or auto (chosen from the first "
+                             "cloud); default: the config's profile (auto). --config values and --set win")
     parser.add_argument("--config", default=None,
                         help="refiner YAML (plain or ros__parameters form, e.g. config/refiner.yaml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -333,10 +395,15 @@ def run(args: argparse.Namespace) -> int:
         summary = refine_bag(args.bag, args.out, config=config, points_topic=args.points_topic,
                              odom_topic=args.odom_topic, map_path=args.map, trajectory_path=args.trajectory,
                              namespace=args.namespace, copy_input=args.copy_input, overwrite=args.overwrite,
-                             progress=not args.quiet)
+                             progress=not args.quiet, strict_topics=args.strict_topics)
     except OSError as err:
         raise InputFileError(f"cannot write outputs: {err}") from err
     drops = ", ".join(f"{k} {v}" for k, v in sorted(summary.drops.items())) or "none"
+    for note in summary.topic_notes:
+        print(f"refine-bag: topics: {note}")
+    print(f"refine-bag: profile {summary.profile}")
+    for warning in summary.warnings:
+        print(f"refine-bag: warning: {warning}")
     print(f"refine-bag: {summary.clouds} clouds ({summary.points_topic}) + {summary.odometry} odometry "
           f"({summary.odom_topic}) -> {summary.keyframes} keyframes, {summary.windows} windows, "
           f"map {summary.map_points} points in {summary.wall_s:.1f} s ({summary.frames_per_s:.1f} frames/s); "
