@@ -46,11 +46,13 @@ from dsmnet_ros.io.atomic import check_replaceable, discard
 from dsmnet_ros.io.bags import BagReader, BagWriter, open_bag
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
+from dsmnet_ros.pipeline.frames import CloudFramePolicy, FrameDrop, Resolved, StaticTransforms
 from dsmnet_ros.tools.progress import progress_bar
 
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 PATH_TYPE = "nav_msgs/msg/Path"
+TF_TYPE = "tf2_msgs/msg/TFMessage"
 
 
 class RefineBagError(DsmnetError):
@@ -72,6 +74,8 @@ class RefineSummary:
     windows: int = 0
     map_points: int = 0
     drops: dict[str, int] = field(default_factory=dict)
+    #: one-time frame notes (an extrinsic applied, a frame mismatch) and /tf_static problems
+    notes: list[str] = field(default_factory=list)
     wall_s: float = 0.0
     outputs: list[Path] = field(default_factory=list)
 
@@ -138,17 +142,45 @@ def _pick_topic(bag: BagReader, chosen: str | None, msgtype: str, option: str, *
     return taken
 
 
-def cloud_input_frame(config: RefinerConfig, cloud_frame_id: str, odom_frame_seen: str) -> str:
-    """'sensor' or 'odom': how the core must read a cloud, by the same rule as the node.
+def read_static_transforms(bag: BagReader, statics: StaticTransforms | None = None) -> tuple[StaticTransforms, list[str]]:
+    """Every transform on the bag's ``/tf_static`` topics (tf2_msgs/TFMessage), read before the
+    rest: static transforms hold for the whole bag, whenever they were recorded. Returns the
+    transforms and a note per malformed one (skipped)."""
+    from msgs_adapters import MsgsAdapterError, T_from_transform
 
-    ``frames.cloud_frame='auto'`` means odom when the cloud's frame_id equals the odometry frame
-    (``frames.odom_frame``, or the last odometry message's frame_id when that is empty).
-    """
-    frame = config.frames.cloud_frame
-    if frame != "auto":
-        return frame
-    odom_frame = config.frames.odom_frame or odom_frame_seen
-    return "odom" if cloud_frame_id and cloud_frame_id == odom_frame else "sensor"
+    statics = statics if statics is not None else StaticTransforms()
+    notes: list[str] = []
+    topics = [t for t in bag.topics_of_type(TF_TYPE) if t.rstrip("/").endswith("tf_static")]
+    for record in bag.messages(topics=topics) if topics else ():
+        for tf in record.message.transforms:
+            try:
+                statics.set(tf.header.frame_id, tf.child_frame_id, T_from_transform(tf.transform))
+            except (MsgsAdapterError, ValueError, TypeError, AttributeError) as err:
+                notes.append(f"skipped a malformed {record.topic} transform {tf.header.frame_id!r} -> "
+                             f"{tf.child_frame_id!r}: {err}")
+    return statics, notes
+
+
+def cloud_frame_policy(config: RefinerConfig, bag: BagReader) -> tuple[CloudFramePolicy, list[str]]:
+    """The node's cloud-frame rule (:mod:`dsmnet_ros.pipeline.frames`) with the bag's /tf_static."""
+    policy = CloudFramePolicy(config.frames, max_waiting=config.sync.max_pending_clouds)
+    _, notes = read_static_transforms(bag, policy.statics)
+    return policy, notes
+
+
+def _count(core: Any, reason: str, n: int = 1) -> None:
+    core.counters.drops[reason] = core.counters.drops.get(reason, 0) + n
+
+
+def _add_clouds(core: Any, resolved: list[Resolved]) -> list[Any]:
+    """Clouds whose frame is decided, into the core (as the node's worker does); frame drops counted."""
+    windows: list[Any] = []
+    for (stamp_ns, points, times), decision in resolved:
+        if isinstance(decision, FrameDrop):
+            _count(core, decision.reason)
+            continue
+        windows += core.add_cloud(stamp_ns, decision.apply(points), point_times_s=times, frame=decision.frame)
+    return windows
 
 
 def default_side_paths(out_path: Path) -> tuple[Path, Path]:
@@ -255,7 +287,7 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
             with BagWriter(out_path, overwrite=overwrite) as writer:
                 out = _OutputTopics(writer, namespace, config)
                 copied: set[str] = set()
-                odom_frame_seen = ""
+                frames, summary.notes = cloud_frame_policy(config, bag)
                 last_record_ns = bag.start_ns
                 for record in bag.messages(topics=read_topics):
                     last_record_ns = record.stamp_ns
@@ -277,9 +309,11 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                             core.counters.drops["malformed"] += 1
                             bar.update(1)
                             continue
-                        odom_frame_seen = msg.header.frame_id
+                        # clouds that waited for the first odometry go in before it (as in the node)
+                        windows = _add_clouds(core, frames.observe_odometry(msg.header.frame_id,
+                                                                            msg.child_frame_id))
                         out.odometry(record.stamp_ns, msg, core.correct(T_odom_sensor))
-                        windows = core.add_odometry(stamp_ns, T_odom_sensor)
+                        windows += core.add_odometry(stamp_ns, T_odom_sensor)
                     elif record.topic == points_topic:
                         summary.clouds += 1
                         msg = record.message
@@ -291,15 +325,19 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                             core.counters.drops["malformed"] += 1
                             bar.update(1)
                             continue
-                        frame = cloud_input_frame(config, msg.header.frame_id, odom_frame_seen)
-                        windows = core.add_cloud(stamp_ns, points, point_times_s=times, frame=frame)
+                        windows = _add_clouds(core, frames.submit(msg.header.frame_id, (stamp_ns, points, times)))
                     else:
                         continue
                     bar.update(1)
                     _write_windows(out, core, windows, record.stamp_ns)
+                if frames.waiting:  # clouds of a bag whose odometry never came
+                    _count(core, "no_odom", frames.waiting)
+                summary.notes += frames.drain_notes()
                 _write_windows(out, core, core.flush(), last_record_ns)
                 map_points = core.map_points()
                 stamps, poses = core.trajectory()
+                if not len(stamps):  # nothing refined: write nothing, and say why
+                    raise RefineBagError(_why_nothing(bag, points_topic, odom_topic, summary, core))
                 final_stamp = int(stamps[-1]) if len(stamps) else last_record_ns
                 out.cloud(last_record_ns, final_stamp, map_points, topic=out.map_topic)
                 # the side files are written inside the bag's 'with', so a failure removes all three
@@ -323,6 +361,33 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
     summary.wall_s = time.perf_counter() - started
     summary.outputs = outputs
     return summary
+
+
+def _why_nothing(bag: BagReader, points_topic: str, odom_topic: str, summary: RefineSummary, core: Any) -> str:
+    """One line on why no cloud became a keyframe (stamps that never overlap, every cloud dropped)."""
+    from msgs_adapters import MsgsAdapterError, stamp_ns_from_header
+
+    spans: dict[str, list[int]] = {points_topic: [], odom_topic: []}
+    for record in bag.messages(topics=[points_topic, odom_topic]):
+        try:
+            spans[record.topic].append(stamp_ns_from_header(record.message.header))
+        except (MsgsAdapterError, ValueError, TypeError, AttributeError):
+            continue
+
+    def span(topic: str) -> str:
+        values = spans[topic]
+        return f"{min(values) / 1e9:.3f}..{max(values) / 1e9:.3f} s" if values else "none"
+
+    clouds, odom = spans[points_topic], spans[odom_topic]
+    drops = ", ".join(f"{k} {v}" for k, v in sorted(core.counters.drops.items()) if v) or "none"
+    if clouds and odom and (max(clouds) < min(odom) or min(clouds) > max(odom)):
+        why = (f"the cloud stamps ({points_topic}: {span(points_topic)}) and the odometry stamps "
+               f"({odom_topic}: {span(odom_topic)}) never overlap")
+    elif not clouds or not odom:
+        why = f"{summary.clouds} clouds and {summary.odometry} odometry messages had usable stamps"
+    else:
+        why = (f"every cloud was dropped (clouds {span(points_topic)}, odometry {span(odom_topic)})")
+    return f"produced nothing: no cloud became a keyframe: {why}; drops: {drops}; no output written"
 
 
 def _write_windows(out: _OutputTopics, core: Any, windows: Sequence[Any], record_ns: int) -> None:
@@ -408,5 +473,7 @@ def run(args: argparse.Namespace) -> int:
           f"({summary.odom_topic}) -> {summary.keyframes} keyframes, {summary.windows} windows, "
           f"map {summary.map_points} points in {summary.wall_s:.1f} s ({summary.frames_per_s:.1f} frames/s); "
           f"dropped by policy: {drops}")
+    for note in summary.notes:
+        print(f"refine-bag: note: {note}")
     print("refine-bag: wrote " + ", ".join(str(p) for p in summary.outputs))
     return 0
