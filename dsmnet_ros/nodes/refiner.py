@@ -441,7 +441,7 @@ class RefinerNode(Node):
             self._snapshot = self._take_snapshot(self._snapshot)
             stamps, poses = self._snapshot.stamps_ns, self._snapshot.T_map_sensor
         for kind, message in events:
-            if kind == "reset":
+            if kind in ("reset", "profile"):  # profile: the auto choice, once (issue 16)
                 self.get_logger().info(message)
             else:
                 self._warn(kind, message)
@@ -565,6 +565,8 @@ class RefinerNode(Node):
         values = {k: v for k, v in counts.items() if k != "drops"}
         values.update({f"drops.{reason}": n for reason, n in counts["drops"].items()})
         values["backend"] = self.config.backend.name
+        choice = self.core.profile_choice  # issue 16: the profile in force and why
+        values["profile"] = choice.describe() if choice else f"{self.config.profile} (no cloud yet)"
         values["device"] = self._backend_device()
         status.values = [KeyValue(key=k, value=(f"{v:.6f}" if isinstance(v, float) else str(v)))
                          for k, v in values.items()]
