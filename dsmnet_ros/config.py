@@ -43,8 +43,8 @@ class FramesConfig:
     odom_frame: str = _leaf("odom", "frame of the input odometry (its header.frame_id when empty)")
     sensor_frame: str = _leaf("", "child frame of the output odometry; empty: the input's child_frame_id")
     cloud_frame: str = _leaf(
-        "auto", "frame of input clouds: 'sensor', 'odom', or 'auto' (odom when the cloud's "
-        "frame_id equals odom_frame or the odometry's frame_id, else sensor)",
+        "auto", "frame of input clouds: 'sensor', 'odom', or 'auto' (odom frame, odometry child "
+        "frame, or brought there by an extrinsic; else dropped as drops.frame; docs/NODE.md Frames)",
         choices=("auto", "sensor", "odom"))
     cloud_extrinsic: str = _leaf(
         "", "T_child_cloud by hand, 'x y z roll pitch yaw' (m, rad): brings clouds whose frame is "
@@ -130,7 +130,7 @@ class OutputConfig:
 
     output_dir: str = _leaf("dsmnet_output", "directory of ~/save_map and save_on_shutdown files")
     save_on_shutdown: bool = _leaf(False, "write map.ply and trajectory.tum when the node stops")
-    publish_tf: bool = _leaf(True, "broadcast map->odom when tf2_ros imports", read_only=True)
+    publish_tf: bool = _leaf(True, "broadcast map->odom on /tf at every odometry message", read_only=True)
     diagnostics_period_s: float = _leaf(1.0, "period of /diagnostics (0 disables)", lo=0.0, hi=3600.0,
                                         read_only=True)
     log_throttle_s: float = _leaf(5.0, "minimum seconds between two warnings of one kind", lo=0.0, hi=3600.0)

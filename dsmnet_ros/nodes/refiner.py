@@ -6,7 +6,8 @@ Inputs (remappable): ``points`` (sensor_msgs/PointCloud2, sensor or odom frame) 
 Outputs: ``~/cloud`` (refined window cloud, map frame), ``~/map`` (voxel-fused global map,
 transient-local, every ``map.publish_period_s``), ``~/odometry`` (every input odometry message
 with ``T_map_odom`` applied, at the input rate), ``~/path`` (refined keyframe poses),
-``/diagnostics``, and TF map->odom when ``tf2_ros`` imports (otherwise a one-time warning).
+``/diagnostics``, and ``map -> odom`` on ``/tf`` at every odometry message; sensor extrinsics come
+from ``/tf_static`` (:mod:`dsmnet_ros.nodes.tf`, the frame rule in :mod:`dsmnet_ros.pipeline.frames`).
 
 Services (std_srvs/Trigger): ``~/save_map`` (map.ply + trajectory.tum into ``output.output_dir``,
 atomically) and ``~/reset``. Parameters mirror :class:`dsmnet_ros.config.RefinerConfig` with
