@@ -181,7 +181,7 @@ class GraphConfig:
         lo=1e-4, hi=100.0)
     registration_kernel: str = _leaf("cauchy", "robust kernel of registration and loop factors",
                                      choices=("cauchy", "huber", "none"))
-    registration_kernel_k: float = _leaf(1.0, "kernel width of registration factors (whitened units)",
+    registration_kernel_k: float = _leaf(3.0, "kernel width of registration factors (whitened units)",
                                          lo=0.01, hi=100.0)
     gate: bool = _leaf(True, "quality gate: a keyframe's registration factor is dropped when its "
                        "refined pose fits the other keyframes worse (point-to-plane) than its prior")
@@ -202,9 +202,10 @@ class GraphConfig:
     loop_inlier_distance_m: float = _leaf(0.2, "a verified loop has its points within this distance "
                                           "of the submap ...", lo=1e-5, hi=100.0)
     loop_min_inlier_ratio: float = _leaf(0.6, "... for at least this fraction of them", lo=0.0, hi=1.0)
-    loop_kernel_k: float = _leaf(1.0, "kernel width of loop factors (whitened units)", lo=0.01, hi=100.0)
-    loop_reject_sigma: float = _leaf(6.0, "a loop factor the optimised poses miss by more than this "
-                                     "(whitened norm) is removed again", lo=0.1, hi=1e6)
+    loop_max_chi2: float = _leaf(30.0, "a loop is removed again when, once absorbed, it raises the "
+                                 "error of the other factors by more than this (gtsam error units, "
+                                 "half the chi-square)", lo=0.0, hi=1e9)
+    loop_iterations: int = _leaf(4, "iSAM2 iterations after adding a loop factor", lo=1, hi=50)
     relinearize_threshold: float = _leaf(0.01, "iSAM2 relinearisation threshold", lo=1e-6, hi=10.0)
     extra_iterations: int = _leaf(1, "extra iSAM2 iterations per update", lo=0, hi=20)
     refuse_translation_m: float = _leaf(0.02, "a keyframe whose optimised pose moved this far since it "

@@ -546,6 +546,9 @@ class RefinerCore:
                 continue
             T_rel = invert(T_refined[j - 1]) @ T_refined[j]
             self.graph.add_registration(keyframes[j - 1].index, keyframes[j].index, T_rel, after.information)
+            # start the new keyframe where its registration put it, relative to the window's
+            # keyframe before it as the graph has it
+            self.graph.set_initial(keyframes[j].index, self.graph.estimate(keyframes[j - 1].index) @ T_rel)
             accepted += 1
         return {"accepted": accepted, "rejected": rejected}
 

@@ -19,10 +19,10 @@ gtsam Pose3ISAM2 pattern). Tangent vectors follow gtsam's Pose3 order ``[rx, ry,
 with right perturbations ``T @ exp(xi)``, so a 6x6 information matrix of a registration of frame
 ``j`` (perturbed on the right, in its own frame) is the information of ``between(x_i, x_j)``.
 
-After each update the whitened error of every loop factor added in it is checked; a factor the
-solution disagrees with by more than ``graph.loop_reject_sigma`` is removed again
-(``rejected_loops``), so one wrong closure never bends the map (the robust kernel alone only
-bounds its pull).
+Loop factors are added one at a time after the other new factors, and each is tested: when the
+graph has absorbed it, the error of all the other factors must not rise by more than
+``graph.loop_max_chi2`` (a chi-square test of the loop against the odometry and registrations).
+A loop that fails is removed again (``rejected_loops``), so one wrong closure never bends the map.
 """
 from __future__ import annotations
 
@@ -114,6 +114,7 @@ class LoopFactor:
     information: np.ndarray
     factor_index: int = -1
     whitened_error: float = float("nan")
+    chi2_rise: float = float("nan")
 
 
 @dataclass
@@ -147,7 +148,6 @@ class PoseGraph:
         self._n_factors = 0  # factors handed to iSAM2 so far (indices for removal)
         self.stats = GraphStats()
         self._registration_kernel = self._kernel(config.registration_kernel, config.registration_kernel_k)
-        self._loop_kernel = self._kernel(config.registration_kernel, config.loop_kernel_k)
 
     @staticmethod
     def _kernel(name: str, k: float):
@@ -195,6 +195,21 @@ class PoseGraph:
         self.stats.keyframes += 1
         return index
 
+    def set_initial(self, index: int, T_map_sensor: np.ndarray) -> bool:
+        """Start keyframe ``index`` (not yet handed to iSAM2) from ``T_map_sensor`` instead of its
+        odometry prediction: the refined pose a registration factor is about to be added for.
+
+        Linearising a robust factor far from its measurement makes the kernel treat a correct
+        but large correction as an outlier; starting at the measurement leaves the decision to
+        the odometry and registration information. False when the keyframe is already in iSAM2.
+        """
+        k = key(index)
+        if not self._values.exists(k):
+            return False
+        self._values.update(k, pose3(T_map_sensor))
+        self._estimates[index] = orthonormalize(np.asarray(T_map_sensor, dtype=np.float64))
+        return True
+
     def add_registration(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> None:
         """A robust between(x_i, x_j) factor from a backend's refined relative pose."""
         gtsam = _gtsam()
@@ -204,13 +219,10 @@ class PoseGraph:
         self.stats.registration_factors += 1
 
     def add_loop(self, old: int, new: int, T_old_new: np.ndarray, information: np.ndarray) -> None:
-        """A robust loop-closure factor; checked (and removed if inconsistent) after the update."""
-        gtsam = _gtsam()
+        """A loop-closure factor, added at the next :meth:`update` after the other new factors,
+        and removed again there if it does not agree with the rest of the graph."""
         info = clamp_information(information, self.config)
-        noise = self._robust(gtsam.noiseModel.Gaussian.Information(info), self._loop_kernel)
-        self._graph.add(gtsam.BetweenFactorPose3(key(old), key(new), pose3(T_old_new), noise))
-        self._pending_loops.append(LoopFactor(old, new, np.asarray(T_old_new, dtype=np.float64).copy(),
-                                              info, self._n_factors + self._graph.size() - 1))
+        self._pending_loops.append(LoopFactor(old, new, np.asarray(T_old_new, dtype=np.float64).copy(), info))
 
     # ---- solving -----------------------------------------------------------------------------
     def update(self) -> None:
@@ -219,42 +231,59 @@ class PoseGraph:
 
         gtsam = _gtsam()
         t0 = time.perf_counter()
-        if self._graph.size() == 0 and self._values.size() == 0:
+        if self._graph.size() == 0 and self._values.size() == 0 and not self._pending_loops:
             return
-        n_new = self._graph.size()
-        self._isam.update(self._graph, self._values)
-        for _ in range(self.config.extra_iterations):
-            self._isam.update()
-        self._n_factors += n_new
-        self._graph = gtsam.NonlinearFactorGraph()
-        self._values = gtsam.Values()
+        if self._graph.size() or self._values.size():
+            n_new = self._graph.size()
+            self._isam.update(self._graph, self._values)
+            for _ in range(self.config.extra_iterations):
+                self._isam.update()
+            self._n_factors += n_new
+            self._graph = gtsam.NonlinearFactorGraph()
+            self._values = gtsam.Values()
         if self._pending_loops:
-            self._check_loops()
+            self._add_loops()
         self._refresh()
         self.stats.updates += 1
         self.stats.last_update_s = time.perf_counter() - t0
 
-    def _check_loops(self) -> None:
+    def _graph_error(self) -> float:
+        return float(self._isam.getFactorsUnsafe().error(self._isam.calculateEstimate()))
+
+    def _add_loops(self) -> None:
+        """Add the pending loop factors one by one. Each is Gaussian (a robust kernel would ignore
+        exactly the large corrections a real loop brings after drift), so each is checked
+        instead: the rise of the error of all the *other* factors once the graph has absorbed it
+        (a chi-square test, ``graph.loop_max_chi2``). A loop that bends the odometry and the
+        registrations beyond their uncertainty is removed again and counted."""
         gtsam = _gtsam()
-        estimate = self._isam.calculateEstimate()
-        remove = []
         for loop in self._pending_loops:
+            before = self._graph_error()
+            graph = gtsam.NonlinearFactorGraph()
+            graph.add(gtsam.BetweenFactorPose3(key(loop.old), key(loop.new), pose3(loop.T_old_new),
+                                               gtsam.noiseModel.Gaussian.Information(loop.information)))
+            self._isam.update(graph, gtsam.Values())
+            loop.factor_index = self._n_factors
+            self._n_factors += 1
+            for _ in range(self.config.loop_iterations):
+                self._isam.update()
+            estimate = self._isam.calculateEstimate()
             T_old = matrix(estimate.atPose3(key(loop.old)))
             T_new = matrix(estimate.atPose3(key(loop.new)))
             err = np.asarray(gtsam.Pose3.Logmap(pose3(invert(loop.T_old_new) @ invert(T_old) @ T_new))).reshape(6)
-            whitened = float(np.sqrt(max(err @ loop.information @ err, 0.0)))
-            loop.whitened_error = whitened
-            if whitened > self.config.loop_reject_sigma:
-                remove.append(loop.factor_index)
+            loop_error = 0.5 * float(max(err @ loop.information @ err, 0.0))
+            loop.whitened_error = float(np.sqrt(2.0 * loop_error))
+            rise = self._graph_error() - loop_error - before
+            loop.chi2_rise = rise
+            if rise > self.config.loop_max_chi2:
+                self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [loop.factor_index])
+                for _ in range(self.config.loop_iterations):
+                    self._isam.update()
                 self.stats.rejected_loops += 1
             else:
                 self.stats.loop_factors += 1
                 self.stats.loops.append(loop)
         self._pending_loops = []
-        if remove:
-            self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), remove)
-            for _ in range(self.config.extra_iterations):
-                self._isam.update()
 
     def _refresh(self) -> None:
         estimate = self._isam.calculateEstimate()

@@ -34,7 +34,7 @@ class TargetSurface(NamedTuple):
     Attributes:
         points: (M, 3) float64 world-frame points.
         normals: (M, 3) float64 unit normals (PCA of NORMAL_NEIGHBOURS neighbours).
-        planarity: (M,) float64 in [0, 1], 1 for a clean plane, 0 for an isotropic blob.
+        planarity: (M,) float64 in [0, 1], 1 for a clean plane, ~0 at an edge, a corner or a blob.
         tree: scipy cKDTree over ``points``.
     """
 
@@ -75,7 +75,9 @@ def prepare_target(points_world: np.ndarray) -> TargetSurface | None:
             cov[:, a, b] = cov[:, b, a] = (neigh[:, :, a] * neigh[:, :, b]).mean(axis=1) - mean[:, a] * mean[:, b]
     w, V = np.linalg.eigh(cov)  # ascending
     normals = V[:, :, 0]
-    planarity = np.clip((w[:, 1] - w[:, 0]) / np.maximum(w[:, 2], 1e-18), 0.0, 1.0)
+    # 1 for a clean plane; an edge or a corner (two planes in one neighbourhood: lambda0/lambda1
+    # about 0.25 for an L) has an unreliable normal and gets ~0
+    planarity = np.clip(1.0 - 3.0 * w[:, 0] / np.maximum(w[:, 1], 1e-18), 0.0, 1.0) ** 2
     return TargetSurface(pts, normals, planarity, tree)
 
 

@@ -1,0 +1,149 @@
+"""The pose graph on hand-built cases: loops straighten drift, wrong loops are removed, a
+corridor's free axis stays with the odometry; the keyframe map follows the optimised poses."""
+from __future__ import annotations
+
+import numpy as np
+
+from dsmnet_ros.config import GraphConfig
+from dsmnet_ros.geometry.se3 import exp_se3, invert, transform_points
+from dsmnet_ros.pipeline.graph import PoseGraph
+from dsmnet_ros.pipeline.information import align, prepare_target
+from dsmnet_ros.pipeline.keyframe_map import KeyframeMap
+
+
+def _square(n_side: int = 10, side_m: float = 10.0) -> np.ndarray:
+    """(4 n_side + 1, 4, 4) ground-truth poses around a square, ending where it started."""
+    poses, T = [np.eye(4)], np.eye(4)
+    step = exp_se3(np.array([0.0, 0.0, 0.0, side_m / n_side, 0.0, 0.0]))
+    turn = exp_se3(np.array([0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.0]))
+    for side in range(4):
+        for i in range(n_side):
+            T = T @ step
+            if i == n_side - 1:
+                T = T @ turn
+            poses.append(T.copy())
+    return np.array(poses)
+
+
+def _drifted(gt: np.ndarray, yaw_deg_per_step: float = 0.2, scale: float = 1.01) -> np.ndarray:
+    """Odometry with a constant yaw bias and scale error per step (a drifting stack)."""
+    out = [gt[0].copy()]
+    bias = exp_se3(np.array([0.0, 0.0, np.radians(yaw_deg_per_step), 0.0, 0.0, 0.0]))
+    for a, b in zip(gt[:-1], gt[1:]):
+        step = invert(a) @ b
+        step[:3, 3] *= scale
+        out.append(out[-1] @ step @ bias)
+    return np.array(out)
+
+
+def _graph_over(odom: np.ndarray, config: GraphConfig | None = None) -> PoseGraph:
+    graph = PoseGraph(config or GraphConfig())
+    for T in odom:
+        graph.add_keyframe(T)
+    graph.update()
+    return graph
+
+
+def _strong_info(sigma_m: float = 0.01, sigma_deg: float = 0.1) -> np.ndarray:
+    return np.diag([1 / np.radians(sigma_deg) ** 2] * 3 + [1 / sigma_m ** 2] * 3)
+
+
+def test_square_loop_with_known_drift_is_straightened():
+    gt = _square()
+    odom = _drifted(gt)
+    graph = _graph_over(odom)
+    end_err_before = np.linalg.norm(graph.estimate(len(gt) - 1)[:3, 3] - gt[-1][:3, 3])
+    assert end_err_before > 0.5, "the drifted square should not close by itself"
+    graph.add_loop(0, len(gt) - 1, invert(gt[0]) @ gt[-1], _strong_info())
+    graph.update()
+    est = graph.estimates()
+    end_err_after = np.linalg.norm(est[-1][:3, 3] - gt[-1][:3, 3])
+    ate_before = np.sqrt(np.mean(np.sum((odom[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1)))
+    ate_after = np.sqrt(np.mean(np.sum((est[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1)))
+    assert graph.stats.loop_factors == 1 and graph.stats.rejected_loops == 0
+    assert end_err_after < 0.05 * end_err_before, (end_err_before, end_err_after)
+    assert ate_after < 0.5 * ate_before, (ate_before, ate_after)
+
+
+def test_a_wrong_loop_closure_is_removed_and_does_not_bend_the_graph():
+    gt = _square()
+    odom = _drifted(gt, yaw_deg_per_step=0.05, scale=1.0)  # good odometry
+    graph = _graph_over(odom)
+    before = graph.estimates()
+    wrong = invert(gt[0]) @ gt[-1] @ exp_se3(np.array([0.0, 0.0, 0.3, 6.0, -4.0, 0.0]))  # 7 m, 17 deg off
+    graph.add_loop(0, len(gt) - 1, wrong, _strong_info())
+    graph.update()
+    after = graph.estimates()
+    assert graph.stats.rejected_loops == 1 and graph.stats.loop_factors == 0
+    moved = np.max(np.linalg.norm(after[:, :3, 3] - before[:, :3, 3], axis=1))
+    assert moved < 0.05, f"a rejected loop moved keyframes by {moved:.3f} m"
+
+
+def _corridor(length_m: float = 30.0, width_m: float = 2.5, height_m: float = 3.0, n: int = 20000,
+              seed: int = 0) -> np.ndarray:
+    """Points on a featureless corridor along x: floor, ceiling and two walls."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-length_m / 2, length_m / 2, n)
+    face = rng.integers(0, 4, n)
+    y = np.where(face == 0, -width_m / 2, np.where(face == 1, width_m / 2, rng.uniform(-width_m / 2, width_m / 2, n)))
+    z = np.where(face == 2, 0.0, np.where(face == 3, height_m, rng.uniform(0.0, height_m, n)))
+    return np.column_stack([x, y, z])
+
+
+def test_corridor_information_is_weak_along_its_axis():
+    world = _corridor()
+    target = prepare_target(world)
+    T = exp_se3(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 1.2]))
+    scan = transform_points(invert(T), world[np.abs(world[:, 0]) < 8.0])
+    a = align(scan, T, target, max_distance_m=0.3, point_sigma_m=0.03, effective_points=50.0)
+    info_x, info_y, info_z = np.diag(a.information)[3:]
+    assert a.inlier_ratio > 0.95 and a.residual_m < 0.01
+    assert info_x < 1e-2 * min(info_y, info_z), (info_x, info_y, info_z)
+
+
+def test_corridor_keeps_the_odometry_along_its_free_axis():
+    """A registration that slid 0.5 m along the corridor (and fixed a 10 cm lateral error) moves the
+    pose laterally but not along the axis: the axis has no information, so the odometry keeps it."""
+    world = _corridor()
+    target = prepare_target(world)
+    gt = [exp_se3(np.array([0.0, 0.0, 0.0, x, 0.0, 1.2])) for x in (0.0, 1.0)]
+    odom = [gt[0], gt[1] @ exp_se3(np.array([0.0, 0.0, 0.0, 0.0, 0.10, 0.0]))]  # 10 cm lateral error
+    registered = gt[1] @ exp_se3(np.array([0.0, 0.0, 0.0, 0.5, 0.0, 0.0]))  # slid 0.5 m along x
+    scan = transform_points(invert(gt[1]), world[np.abs(world[:, 0] - 1.0) < 8.0])
+    info = align(scan, registered, target, max_distance_m=0.3, point_sigma_m=0.03,
+                 effective_points=50.0).information
+    graph = PoseGraph(GraphConfig())
+    for T in odom:
+        graph.add_keyframe(T)
+    graph.add_registration(0, 1, invert(gt[0]) @ registered, info)
+    assert graph.set_initial(1, registered)  # as the core does: start where the registration says
+    graph.update()
+    T1 = graph.estimate(1)
+    assert abs(T1[0, 3] - odom[1][0, 3]) < 0.05, f"slid along the free axis to x={T1[0, 3]:.3f}"
+    assert abs(T1[1, 3] - gt[1][1, 3]) < 0.02, f"lateral error not removed: y={T1[1, 3]:.3f}"
+
+
+def test_keyframe_map_refuses_moved_keyframes_and_fuses_each_once():
+    rng = np.random.default_rng(3)
+    clouds = [rng.uniform(-1, 1, (500, 3)).astype(np.float32) for _ in range(4)]
+    kmap = KeyframeMap(0.05, 10**6, refuse_translation_m=0.01, refuse_rotation_deg=0.1)
+    for c in clouds:
+        kmap.add_keyframe(c)
+    poses = np.stack([exp_se3(np.array([0, 0, 0.1 * i, i * 0.5, 0, 0])) for i in range(4)])
+    assert kmap.update(poses) == 4
+    total = sum(len(kmap.cloud(i)) for i in range(4))
+    assert kmap.counts().sum() == total
+    moved = poses.copy()
+    moved[2] = moved[2] @ exp_se3(np.array([0, 0, 0, 0.3, 0.2, 0.0]))
+    moved[3] = moved[3] @ exp_se3(np.array([0, 0, 0, 0.001, 0.0, 0.0]))  # below the threshold
+    assert kmap.update(moved) == 1 and kmap.refused == 1
+    assert kmap.counts().sum() == total, "a re-fused keyframe must not be counted twice"
+    fresh = KeyframeMap(0.05, 10**6, refuse_translation_m=0.01, refuse_rotation_deg=0.1)
+    for c in clouds:
+        fresh.add_keyframe(c)
+    expected_poses = moved.copy()
+    expected_poses[3] = poses[3]  # the map keeps keyframe 3 where it was fused
+    fresh.update(expected_poses)
+    a, b = kmap.points(), fresh.points()
+    assert a.shape == b.shape
+    np.testing.assert_allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=1e-5)
