@@ -51,6 +51,16 @@ def _stop(proc, log_path) -> str:
     return log
 
 
+def _assert_same_cloud(points: np.ndarray, reference: np.ndarray, tol_m: float = 2e-3) -> None:
+    """Equal up to the float32 round trip of a frame change: a point or two may cross a voxel
+    boundary, so compare sizes within 1% and nearest neighbours both ways."""
+    from scipy.spatial import cKDTree
+
+    assert abs(len(points) - len(reference)) <= max(2, 0.01 * len(reference)), (len(points), len(reference))
+    assert np.percentile(cKDTree(reference).query(points)[0], 99) < tol_m
+    assert np.percentile(cKDTree(points).query(reference)[0], 99) < tol_m
+
+
 def _path(driver) -> tuple[np.ndarray, np.ndarray]:
     poses = ma.poses_from_path(driver.received["path"][-1])
     return np.array([s for s, _ in poses]), np.array([T for _, T in poses])
@@ -113,7 +123,7 @@ def test_map_odom_on_tf_and_velodyne_clouds_through_tf_static(tmp_path):
         windowed = ref_stamps <= offline_outputs[-1].stamp_ns
         assert np.array_equal(stamps, ref_stamps[windowed])
         assert np.abs(T_path[:, :3, 3] - ref_T[windowed, :3, 3]).max() < 1e-3
-        np.testing.assert_allclose(ma.read_xyz(got["cloud"][-1]), offline_outputs[-1].points_map, atol=2e-3)
+        _assert_same_cloud(ma.read_xyz(got["cloud"][-1]), offline_outputs[-1].points_map)
     finally:
         driver.close()
         log = _stop(proc, log_path)
@@ -160,7 +170,7 @@ def test_fast_lio_camera_init_clouds_before_the_first_odometry_are_read_in_the_o
         assert np.array_equal(stamps, ref_stamps[windowed])
         assert np.abs(T_path[:, :3, 3] - ref_T[windowed, :3, 3]).max() < 1e-3
         # the first window holds the early clouds: misread as sensor-frame they land metres away
-        np.testing.assert_allclose(ma.read_xyz(got["cloud"][0]), offline_outputs[0].points_map, atol=2e-3)
+        _assert_same_cloud(ma.read_xyz(got["cloud"][0]), offline_outputs[0].points_map)
         assert driver.node.count_publishers("/tf") == 0
     finally:
         driver.close()
