@@ -10,7 +10,7 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from dsmnet_ros.errors import OutputFileError
@@ -117,19 +117,21 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         raise OutputFileError(f"cannot create the folder of {str(final)!r}: {err.strerror or err}") from err
     if not os.access(final.parent, os.W_OK | os.X_OK):
         raise OutputFileError(f"cannot write {str(final)!r}: folder {str(final.parent)!r} is not writable")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    tmp.unlink()  # the writer creates it (some writers refuse an existing path)
-    _TEMPORARIES.add(tmp)
+    with deferred_signals():  # a signal here would leave the reserved name behind
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".partial", dir=final.parent)
+        os.close(fd)
+        tmp = Path(tmp_name)
+        tmp.unlink()  # the writer creates it (some writers refuse an existing path)
+        _TEMPORARIES.add(tmp)
     try:
         yield tmp
-        if final.is_dir() and not final.is_symlink():
-            if not is_rosbag2_dir(final):  # it changed while we wrote: still never a user folder
-                raise OutputFileError(f"{str(final)!r} is a directory that is not a rosbag2 bag: "
-                                      "refusing to replace it")
-            shutil.rmtree(final)
-        os.replace(tmp, final)
+        with deferred_signals():  # replace the old output and commit the new one as one step
+            if final.is_dir() and not final.is_symlink():
+                if not is_rosbag2_dir(final):  # it changed while we wrote: still never a user folder
+                    raise OutputFileError(f"{str(final)!r} is a directory that is not a rosbag2 bag: "
+                                          "refusing to replace it")
+                shutil.rmtree(final)
+            os.replace(tmp, final)
     finally:
         _TEMPORARIES.discard(tmp)
         if tmp.exists():
@@ -159,6 +161,35 @@ def discard(paths: list[Path]) -> None:
             Path(path).unlink()
         except OSError:
             pass
+
+
+_critical_depth = 0
+_deferred: list[Callable[[], None]] = []
+
+
+@contextlib.contextmanager
+def deferred_signals() -> Iterator[None]:
+    """A section a signal handler must not interrupt: handlers that call :func:`defer_signal`
+    have their action run when the outermost such section ends."""
+    global _critical_depth
+    _critical_depth += 1
+    try:
+        yield
+    finally:
+        _critical_depth -= 1
+        if _critical_depth == 0 and _deferred:
+            action = _deferred.pop(0)
+            _deferred.clear()
+            action()
+
+
+def defer_signal(action: Callable[[], None]) -> bool:
+    """For signal handlers: inside a :func:`deferred_signals` section, queue ``action`` (e.g.
+    raising an exception) for its end and return True; elsewhere return False."""
+    if _critical_depth:
+        _deferred.append(action)
+        return True
+    return False
 
 
 #: temporaries of the atomic writes in progress, so a signal handler can remove them

@@ -485,8 +485,9 @@ class BagWriter:
                 self._backend.open()
             else:
                 self._backend = self._open_rosbag2(tmp_path, stack)
-        except BaseException:
-            stack.close()
+        except BaseException as err:
+            # unwind with the error (not close()), so atomic_path discards the output, not commits it
+            stack.__exit__(type(err), err, err.__traceback__)
             raise
         self._stack = stack
         return self

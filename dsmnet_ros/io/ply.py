@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dsmnet_ros.errors import InputFileError
+from dsmnet_ros.errors import InputFileError, OutputFileError
 from dsmnet_ros.io.atomic import atomic_write_bytes
 
 _PLY_TYPES = {
@@ -23,17 +23,17 @@ def write_ply(path: str | os.PathLike[str], points: np.ndarray, **fields: np.nda
     """Write (N, 3) points and per-point scalar ``fields`` (each (N,)) as binary PLY, atomically."""
     points = np.asarray(points, dtype=np.float32)
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"write_ply: points must be (N, 3), got {points.shape}")
+        raise OutputFileError(f"write_ply: points must be (N, 3), got {points.shape}")
     columns = [("x", points[:, 0]), ("y", points[:, 1]), ("z", points[:, 2])]
     for name, values in fields.items():
         values = np.asarray(values)
         if values.shape != (len(points),):
-            raise ValueError(f"write_ply: field {name!r} has shape {values.shape}, expected ({len(points)},)")
+            raise OutputFileError(f"write_ply: field {name!r} has shape {values.shape}, expected ({len(points)},)")
         columns.append((name, values))
     dtype = np.dtype([(n, "<" + v.dtype.str[1:]) for n, v in columns])
     for _, v in columns:
         if v.dtype.str[1:] not in _PLY_TYPES:
-            raise ValueError(f"write_ply: unsupported field dtype {v.dtype}")
+            raise OutputFileError(f"write_ply: unsupported field dtype {v.dtype}")
     rows = np.empty(len(points), dtype=dtype)
     for n, v in columns:
         rows[n] = v
@@ -45,11 +45,21 @@ def write_ply(path: str | os.PathLike[str], points: np.ndarray, **fields: np.nda
 
 
 def read_ply(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
-    """Read the vertex element of a PLY (binary LE/BE or ASCII) -> {'points': (N,3) f4, field: (N,)}."""
+    """Read the vertex element of a PLY (binary LE/BE or ASCII) -> {'points': (N,3) f4, field: (N,)}.
+
+    Raises :class:`InputFileError` for a missing, unreadable or malformed file."""
     p = Path(path)
     if not p.is_file():
         raise InputFileError(f"PLY file {p} does not exist")
-    data = p.read_bytes()
+    try:
+        return _parse_ply(p, p.read_bytes())
+    except InputFileError:
+        raise
+    except (ValueError, IndexError, UnicodeDecodeError) as err:  # numbers or counts that do not parse
+        raise InputFileError(f"{p}: malformed PLY ({type(err).__name__}: {err})") from err
+
+
+def _parse_ply(p: Path, data: bytes) -> dict[str, np.ndarray]:
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise InputFileError(f"{p} is not a PLY file (no 'ply' magic or no end_header)")

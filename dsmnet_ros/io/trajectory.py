@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dsmnet_ros.errors import InputFileError
+from dsmnet_ros.errors import InputFileError, OutputFileError
 from dsmnet_ros.geometry.se3 import T_from_xyz_quat, xyz_quat_from_T
 from dsmnet_ros.io.atomic import atomic_write_text
 
@@ -15,7 +15,12 @@ def write_tum(path: str | os.PathLike[str], stamps_ns: np.ndarray, poses: np.nda
     """Write poses (N, 4, 4) ``T_world_body`` at integer-nanosecond stamps, atomically."""
     stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
     if len(stamps_ns) != len(poses):
-        raise ValueError(f"write_tum: {len(stamps_ns)} stamps for {len(poses)} poses")
+        raise OutputFileError(f"write_tum: {len(stamps_ns)} stamps for {len(poses)} poses")
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    bad = np.flatnonzero(~np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1))
+    if len(bad):
+        raise OutputFileError(f"write_tum {Path(path)}: pose {int(bad[0])} (stamp {int(stamps_ns[bad[0]])} ns) "
+                              "has non-finite values")
     lines = []
     for stamp, T in zip(stamps_ns, poses):
         xyz, q = xyz_quat_from_T(np.asarray(T, dtype=np.float64))

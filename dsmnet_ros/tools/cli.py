@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 from dsmnet_ros.errors import DsmnetError
@@ -26,8 +27,37 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-class CliError(Exception):
-    """A user error: printed as one line, exit status 2, no traceback."""
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse with its errors as one line (``dsmnet X: error: ...``), exit status 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class Signalled(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread so every ``with``/``finally`` unwinds and
+    removes partial outputs (atomic writes, BagWriter staging) before the process exits."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_signalled(signum: int, frame: object) -> None:
+    from dsmnet_ros.io.atomic import defer_signal
+
+    def stop() -> None:
+        raise Signalled(signum)
+
+    if not defer_signal(stop):  # not in the middle of committing an output: stop right here
+        stop()
+
+
+def _one_line(err: BaseException) -> str:
+    if isinstance(err, OSError) and err.strerror:
+        where = f": {err.filename}" if err.filename else ""
+        return f"{err.strerror}{where}"
+    return " ".join(str(err).split()) or type(err).__name__
 
 
 def _load(name: str):
@@ -41,7 +71,7 @@ def _load(name: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dsmnet", description="dsmnet_ros command-line tools")
+    parser = _OneLineParser(prog="dsmnet", description="dsmnet_ros command-line tools")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (_, help_text) in SUBCOMMANDS.items():
         sub.add_parser(name, help=help_text, add_help=False)
@@ -64,17 +94,31 @@ def main(argv: list[str] | None = None) -> int:
     if module is None:
         print(f"dsmnet: the '{name}' subcommand is not available in this build yet", file=sys.stderr)
         return 2
-    parser = argparse.ArgumentParser(prog=f"dsmnet {name}", description=SUBCOMMANDS[name][1])
+    from msgs_adapters import MsgsAdapterError
+
+    parser = _OneLineParser(prog=f"dsmnet {name}", description=SUBCOMMANDS[name][1])
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
+    previous = {}
+    for signum in (signal.SIGTERM, signal.SIGHUP):
+        try:
+            previous[signum] = signal.signal(signum, _raise_signalled)
+        except ValueError:  # not the main thread (called from a test's worker): leave them
+            pass
     try:
         return int(module.run(args) or 0)
-    except (CliError, DsmnetError, FileNotFoundError) as err:
-        print(f"dsmnet {name}: error: {err}", file=sys.stderr)
+    except (DsmnetError, MsgsAdapterError, OSError) as err:
+        print(f"dsmnet {name}: error: {_one_line(err)}", file=sys.stderr)
         return 2
+    except Signalled as err:
+        print(f"dsmnet {name}: stopped by {err}; partial outputs removed", file=sys.stderr)
+        return 128 + err.signum
     except KeyboardInterrupt:
-        print(f"dsmnet {name}: interrupted", file=sys.stderr)
+        print(f"dsmnet {name}: interrupted; partial outputs removed", file=sys.stderr)
         return 130
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 if __name__ == "__main__":

@@ -216,6 +216,14 @@ def write_scan_bag(out_path: Path, *, stamps_ns: np.ndarray, load_frame: Callabl
     return summary
 
 
+def check_finite_poses(poses: np.ndarray, source: Path) -> None:
+    """Raise ConvertError naming the first pose (1-based) of ``source`` with a NaN or inf entry."""
+    bad = np.flatnonzero(~np.all(np.isfinite(np.asarray(poses, dtype=np.float64).reshape(len(poses), -1)), axis=1))
+    if len(bad):
+        raise ConvertError(f"{source}: pose {int(bad[0]) + 1} of {len(poses)} has non-finite values "
+                           f"({len(bad)} such poses)")
+
+
 def stamps_from_rate(count: int, rate_hz: float, start_time_s: float) -> np.ndarray:
     if not rate_hz > 0:
         raise ConvertError(f"--rate must be > 0 Hz, got {rate_hz}")
@@ -292,6 +300,7 @@ def run(args: argparse.Namespace) -> int:
     poses: np.ndarray | None = None
     if poses_path is not None:
         stamps_ns, poses = read_poses(poses_path)
+        check_finite_poses(poses, poses_path)
         if len(poses) != len(files):
             raise ConvertError(f"{poses_path} has {len(poses)} poses for {len(files)} frames in {directory}")
     elif args.odometry in ("poses", "gt", "gt+drift") or args.frames_in == "world":

@@ -33,6 +33,7 @@ from dsmnet_ros.io.frames import Frame, read_kitti_bin, read_kitti_calib, read_k
 from dsmnet_ros.tools.convert_frames import (
     ConvertError,
     add_common_arguments,
+    check_finite_poses,
     gt_tum_path,
     odometry_poses,
     select_range,
@@ -101,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
     if source in ("gt", "gt+drift") and sequence.T_world_velo is None:
         raise ConvertError(f"--odometry {source} needs ground-truth poses; none found for {sequence.seq_dir} "
                            "(pass --poses)")
+    if sequence.T_world_velo is not None:
+        check_finite_poses(sequence.T_world_velo, sequence.poses_path)
     index = select_range(len(sequence.scans), args.first, args.last, args.stride)
     stamps_ns = sequence.times_rel_ns[index] + int(round(args.start_time * 1e9))
     gt_poses = sequence.T_world_velo[index] if sequence.T_world_velo is not None else None
