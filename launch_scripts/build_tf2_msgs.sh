@@ -3,9 +3,9 @@
 # with the ROS 2 Jazzy PyPI wheels (ament_cmake, rosidl generators) and this machine's cmake + C
 # compiler. The PyPI wheels ship no tf2_msgs, and without it the node can neither publish /tf nor
 # read /tf_static. Called by bootstrap.sh with the venv active; usable alone the same way.
-#   - skipped when a tf2_msgs is importable that this script did not build (a ROS workspace keeps
-#     its own);
-#   - idempotent: a stamp over the package sources and the generator wheels' versions.
+#   - skipped when a tf2_msgs from outside the venv is importable (a ROS workspace keeps its own);
+#   - idempotent: a stamp over the package sources and the generator wheels' versions
+#     (DSMNET_REBUILD_TF2_MSGS=1 forces a build).
 # Installed into the venv prefix (lib/, share/, lib/python3.X/site-packages/), which rclpy's
 # wheels already search, so no setup.bash is needed.
 set -euo pipefail
@@ -19,13 +19,15 @@ say() { printf '[build_tf2_msgs] %s\n' "$*"; }
 src_hash="$( (cd "$PKG_SRC" && cat package.xml CMakeLists.txt msg/*.msg; \
   python -m pip list --disable-pip-version-check 2>/dev/null | grep -i -e rosidl -e ament-cmake || true) \
   | sha256sum | cut -c1-16)"
-if [ "$(cat "$STAMP" 2>/dev/null || true)" = "$src_hash" ] && \
-   python -c 'import tf2_msgs.msg' >/dev/null 2>&1; then
-  say "tf2_msgs up to date"
+# where an importable tf2_msgs lives: outside this prefix it is a ROS install's, and stays
+tf2_path="$(python -c 'import tf2_msgs.msg, tf2_msgs; print(tf2_msgs.__path__[0])' 2>/dev/null || true)"
+if [ -n "$tf2_path" ] && [[ "$tf2_path" != "$PREFIX"/* ]]; then
+  say "a tf2_msgs is importable already ($tf2_path): not building ours"
   exit 0
 fi
-if [ ! -f "$STAMP" ] && python -c 'import tf2_msgs.msg' >/dev/null 2>&1; then
-  say "a tf2_msgs is importable already ($(python -c 'import tf2_msgs; print(tf2_msgs.__path__[0])')): not building ours"
+if [ -n "$tf2_path" ] && [ "$(cat "$STAMP" 2>/dev/null || true)" = "$src_hash" ] && \
+   [ -z "${DSMNET_REBUILD_TF2_MSGS:-}" ]; then
+  say "tf2_msgs up to date"
   exit 0
 fi
 for tool in cmake cc; do
