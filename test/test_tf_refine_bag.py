@@ -30,9 +30,10 @@ def _config() -> RefinerConfig:
 
 def _write(path: Path, capture, *, cloud_frame: str, clouds, odom_frame: str = "odom",
            child: str = "base_link", statics=(), static_after: int = 0, clouds_first: int = 0,
-           extra_clouds=()) -> None:
+           extra_clouds=(), static_at_start: bool = False) -> None:
     """Odometry and clouds at the capture's stamps (clouds 1 ms after their odometry, the first
-    ``clouds_first`` clouds before any odometry), /tf_static after ``static_after`` clouds."""
+    ``clouds_first`` clouds before any odometry), /tf_static after ``static_after`` clouds (or
+    0.2 s before everything with ``static_at_start``)."""
     from msgs_adapters import create_cloud_xyz32, header_from, odometry_from_T, transform_stamped_from_T
 
     types = TS.types
@@ -45,8 +46,9 @@ def _write(path: Path, capture, *, cloud_frame: str, clouds, odom_frame: str = "
         events.append((int(stamps[0]) - 100_000_000 + i if i < clouds_first else int(s) + 1_000_000, "cloud", i))
     for s, frame_id, points in extra_clouds:
         events.append((int(s) + 2_000_000, "extra", (s, frame_id, points)))
-    if statics:
-        events.append((int(stamps[static_after]) + 1_500_000, "static", None))
+    if statics:  # as a recorder gets it from a transient-local publisher: first, or late
+        events.append((int(stamps[0]) - 200_000_000 if static_at_start else int(stamps[static_after]) + 1_500_000,
+                       "static", None))
     with BagWriter(path, storage="mcap") as bag:
         bag.add_topic("/points", "sensor_msgs/msg/PointCloud2")
         bag.add_topic("/odom", "nav_msgs/msg/Odometry")

@@ -89,9 +89,10 @@ class MapOdomBroadcaster:
 
 
 def subscribe_static(node: Node, on_transform: Callable[[str, str, np.ndarray], None],
-                     on_error: Callable[[str], None], *, callback_group: Any = None) -> Any:
+                     on_error: Callable[[str], None], *, callback_group: Any = None) -> list[Any]:
     """Subscribe to /tf_static; call ``on_transform(parent, child, T_parent_child)`` for each
-    transform, ``on_error(message)`` for one that is malformed (it is skipped)."""
+    transform, ``on_error(message)`` for one that is malformed (it is skipped). Returns the
+    subscriptions."""
     TFMessage = tf_message_class()
 
     def callback(msg: Any) -> None:
@@ -104,5 +105,17 @@ def subscribe_static(node: Node, on_transform: Callable[[str, str, np.ndarray], 
                 continue
             on_transform(tf.header.frame_id, tf.child_frame_id, T)
 
-    return node.create_subscription(TFMessage, TF_STATIC_TOPIC, callback, TF_STATIC_QOS,
-                                    callback_group=callback_group)
+    from rclpy.event_handler import SubscriptionEventCallbacks
+
+    # Two readers: the transient-local one gets what static publishers sent before the node
+    # started; the volatile one also matches volatile writers (``dsmnet replay`` by default, a
+    # bag played without QoS overrides), which the first one cannot. A transform that arrives
+    # twice is set twice: harmless. The expected incompatibility of the first with volatile
+    # writers is not worth a warning.
+    quiet = SubscriptionEventCallbacks(incompatible_qos=lambda _status: None)
+    volatile = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+    return [node.create_subscription(TFMessage, TF_STATIC_TOPIC, callback, TF_STATIC_QOS,
+                                     callback_group=callback_group, event_callbacks=quiet),
+            node.create_subscription(TFMessage, TF_STATIC_TOPIC, callback, volatile,
+                                     callback_group=callback_group)]
