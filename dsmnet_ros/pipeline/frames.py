@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import collections
 import threading
-from collections.abc import Iterable
 from typing import Any, NamedTuple, Protocol
 
 import numpy as np
@@ -209,12 +208,6 @@ class CloudFramePolicy:
                 self._T_manual = parse_xyz_rpy(frames.cloud_extrinsic)
                 self._frames = frames
 
-    @property
-    def odometry_frames(self) -> tuple[str, str]:
-        """(frame_id, child_frame_id) of the newest odometry message ('' before the first)."""
-        with self._lock:
-            return self._odom_frame, self._child_frame
-
     def observe_odometry(self, frame_id: str, child_frame_id: str) -> list[Resolved]:
         """Record an odometry message's frames; returns the clouds that waited for the first one
         (hand them to the core before this odometry, in order)."""
@@ -266,13 +259,6 @@ class CloudFramePolicy:
         with self._lock:
             notes, self._notes = self._notes, []
             return notes
-
-    def reset(self) -> None:
-        """Forget the odometry frames and the waiting clouds (static transforms are kept)."""
-        with self._lock:
-            self._odom_frame = self._child_frame = ""
-            self._odometry_seen = False
-            self._waiting.clear()
 
     # ---- the rule -------------------------------------------------------------------------------
     def _odom_frames(self) -> set[str]:
@@ -342,12 +328,3 @@ class CloudFramePolicy:
             f"dropped a cloud in frame {frame_id!r}: it is neither the odometry frame "
             f"{' / '.join(sorted(odom_frames))!r} nor its child frame {child!r}, and {missing_child}; "
             "or give the extrinsic by hand with frames.cloud_extrinsic"))
-
-
-def statics_from_transforms(transforms: Iterable[tuple[str, str, np.ndarray]],
-                            into: StaticTransforms | None = None) -> StaticTransforms:
-    """A :class:`StaticTransforms` from (parent, child, T_parent_child) triples."""
-    statics = into if into is not None else StaticTransforms()
-    for parent, child, T in transforms:
-        statics.set(parent, child, T)
-    return statics
