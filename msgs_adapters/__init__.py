@@ -10,6 +10,7 @@ from __future__ import annotations
 from msgs_adapters.errors import (
     HeaderStampError,
     MessageClassError,
+    MixedFieldTypesError,
     MsgsAdapterError,
     PointCloudLayoutError,
     PoseMessageError,
@@ -19,6 +20,7 @@ from msgs_adapters.point_cloud2_read import (
     cloud_layout,
     finite_xyz_mask,
     read_points,
+    read_points_list,
     read_points_numpy,
     read_xyz,
     structured_to_plain,
@@ -76,7 +78,8 @@ from msgs_adapters.quaternion import quaternion_from_rotation, rotation_from_qua
 __all__ = [
     "FLOAT32", "FLOAT64", "INT8", "INT16", "INT32", "UINT8", "UINT16", "UINT32",
     "TIME_FIELD_NAMES", "TIME_UNITS", "VELODYNE_PACKED_DTYPE", "XYZIRT_DTYPE",
-    "FieldSpec", "HeaderStampError", "MessageClassError", "MsgsAdapterError", "PointCloudLayoutError",
+    "FieldSpec", "HeaderStampError", "MessageClassError", "MixedFieldTypesError", "MsgsAdapterError",
+    "PointCloudLayoutError",
     "PoseMessageError", "TimeEncoding",
     "T_from_odometry", "T_from_pose", "T_from_pose_stamped", "T_from_pose_with_covariance_stamped",
     "T_from_transform", "T_from_transform_stamped",
@@ -84,7 +87,7 @@ __all__ = [
     "detect_time_encoding", "dtype_from_fields", "fields_from_dtype", "find_time_field", "finite_xyz_mask",
     "header_from", "odometry_from_T", "path_from_poses", "point_field", "pose_from_T", "pose_stamped_from_T",
     "pose_with_covariance_stamped_from_T", "poses_from_path", "quaternion_from_rotation", "read_point_times",
-    "read_points", "read_points_numpy", "read_xyz", "rotation_from_quaternion", "set_header_stamp",
+    "read_points", "read_points_list", "read_points_numpy", "read_xyz", "rotation_from_quaternion", "set_header_stamp",
     "split_stamp_ns", "stamp_ns_from_header", "structured_to_plain", "time_from_ns", "transform_from_T",
     "transform_stamped_from_T", "twist_from_odometry", "xyz_view",
 ]

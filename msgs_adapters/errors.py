@@ -15,6 +15,14 @@ class PointCloudLayoutError(MsgsAdapterError):
     """A PointCloud2's layout (fields, steps, data length, dtype) is invalid or unsupported."""
 
 
+class MixedFieldTypesError(PointCloudLayoutError, AssertionError):
+    """``read_points_numpy`` without ``dtype=`` on fields of different datatypes.
+
+    Also an ``AssertionError``: sensor_msgs_py refuses the same input with an ``assert``, so code
+    ported from it that catches ``AssertionError`` keeps working (docs/MSGS_ADAPTERS.md).
+    """
+
+
 class PoseMessageError(MsgsAdapterError):
     """A pose, transform, covariance or 4x4 matrix is invalid (zero quaternion, NaN, bad shape)."""
 

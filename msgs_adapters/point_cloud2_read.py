@@ -1,7 +1,7 @@
 """Decoding sensor_msgs/PointCloud2 into numpy, zero-copy where the buffer allows.
 
 Names and signatures follow ``sensor_msgs_py.point_cloud2`` (``read_points``,
-``read_points_numpy``), with its two faults fixed: inputs are checked with typed errors instead
+``read_points_numpy``, ``read_points_list``), with its two faults fixed: inputs are checked with typed errors instead
 of ``assert``, and organized clouds reshape to ``(height, width)``. Works on rclpy messages and
 rosbags dataclasses alike (duck typing on ``fields``, ``point_step``, ``row_step``, ``data``...).
 
@@ -9,13 +9,14 @@ Point order is row-major: index ``v * width + u`` for row ``v`` and column ``u``
 """
 from __future__ import annotations
 
+import collections
 import functools
 from collections.abc import Iterable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from msgs_adapters.errors import PointCloudLayoutError
+from msgs_adapters.errors import MixedFieldTypesError, PointCloudLayoutError
 from msgs_adapters.point_fields import (
     DATATYPE_TO_DTYPE,
     FIELDS_METADATA_KEY,
@@ -228,12 +229,40 @@ def read_points_numpy(cloud: Any, field_names: Iterable[str] | None = None, skip
                       dtype: np.dtype | type | None = None) -> np.ndarray:
     """Points as a plain 2-D array ``(N, F)`` (or ``(height, width, F)`` when reshaped).
 
-    Unlike sensor_msgs_py, fields of different datatypes are allowed: they are promoted to
-    their common type (``np.result_type``), or cast to ``dtype`` when given. Arguments as in
-    :func:`read_points`.
+    As in sensor_msgs_py, the selected fields must share one datatype: otherwise
+    :class:`~msgs_adapters.errors.MixedFieldTypesError` (a ``PointCloudLayoutError`` and an
+    ``AssertionError``) is raised; use :func:`read_points` for a structured array. Our extension:
+    with ``dtype`` given, the fields are cast to it whatever their datatypes. Other arguments as
+    in :func:`read_points`.
     """
     points = read_points(cloud, field_names, skip_nans, uvs, reshape_organized_cloud)
+    if dtype is None:
+        types = {name: points.dtype.fields[name][0].newbyteorder("=") for name in points.dtype.names}
+        if len(set(types.values())) > 1:
+            listing = ", ".join(f"{name} ({t})" for name, t in types.items())
+            raise MixedFieldTypesError(
+                f"fields {listing} have different datatypes: read_points_numpy needs one datatype "
+                "(as sensor_msgs_py); pass dtype= to cast them, or use read_points() for a "
+                "structured array")
     return structured_to_plain(points, dtype)
+
+
+@functools.lru_cache(maxsize=64)
+def _point_type(names: tuple[str, ...]) -> type:
+    return collections.namedtuple("Point", names, rename=True)
+
+
+def read_points_list(cloud: Any, field_names: Iterable[str] | None = None, skip_nans: bool = False,
+                     uvs: Sequence[tuple[int, int]] | np.ndarray | None = None) -> list[tuple]:
+    """Points as a list of namedtuples ``Point(x=..., y=..., ...)``, as in sensor_msgs_py.
+
+    The tuple fields are the names of :func:`read_points`' dtype (a ``count > 1`` field gives
+    ``name_0 .. name_{count-1}``); values are Python scalars. Arguments as in :func:`read_points`.
+    Slow by nature (one object per point): prefer :func:`read_points` or :func:`read_xyz`.
+    """
+    points = read_points(cloud, field_names, skip_nans, uvs)
+    point_type = _point_type(tuple(points.dtype.names))
+    return [point_type._make(values) for values in points.tolist()]
 
 
 def _xyz_specs(layout: CloudLayout) -> list[FieldSpec]:
@@ -349,5 +378,5 @@ def read_xyz(cloud: Any, skip_nans: bool = True, dtype: np.dtype | type = np.flo
     return xyz
 
 
-__all__ = ["CloudLayout", "cloud_layout", "finite_xyz_mask", "read_points",
+__all__ = ["CloudLayout", "cloud_layout", "finite_xyz_mask", "read_points", "read_points_list",
            "read_points_numpy", "read_xyz", "structured_to_plain", "xyz_view"]

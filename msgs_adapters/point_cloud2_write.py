@@ -143,16 +143,21 @@ def create_cloud(header: Any, fields: Iterable[Any], points: Any, *, point_step:
 
 
 def create_cloud_xyz32(header: Any, points: Any, *, msg_cls: Any = None, typestore: Any = None) -> Any:
-    """A PointCloud2 with float32 x, y, z (point_step 12) from ``(N, 3)`` points (as in sensor_msgs_py)."""
+    """A PointCloud2 with float32 x, y, z (point_step 12), as in sensor_msgs_py.
+
+    ``points``: ``(N, 3)`` (or a sequence of 3-tuples) gives ``height=1, width=N``; an organized
+    ``(H, W, 3)`` array gives ``height=H, width=W``, row-major, which is where sensor_msgs_py
+    declares ``height=W, width=H`` (docs/MSGS_ADAPTERS.md).
+    """
     xyz = np.asarray(points, dtype=np.float32)
-    if xyz.ndim != 2 or xyz.shape[1] != 3:
+    if xyz.ndim not in (2, 3) or xyz.shape[-1] != 3:
         if xyz.size == 0:
             xyz = xyz.reshape(0, 3)
         else:
-            raise PointCloudLayoutError(f"points have shape {xyz.shape}; expected (N, 3)")
+            raise PointCloudLayoutError(f"points have shape {xyz.shape}; expected (N, 3) or (H, W, 3)")
     contiguous = np.ascontiguousarray(xyz)
     owned = not (isinstance(points, np.ndarray) and np.may_share_memory(contiguous, points))
-    structured = contiguous.view(dtype_from_fields(_XYZ32_SPECS, 12)).reshape(-1)
+    structured = contiguous.view(dtype_from_fields(_XYZ32_SPECS, 12)).reshape(contiguous.shape[:-1])
     resolver = ClassResolver(msg_cls if msg_cls is not None else header, typestore)
     return _cloud_from_array(resolver, header, _XYZ32_SPECS, structured, is_bigendian=False,
                              owned=owned, is_dense=None)

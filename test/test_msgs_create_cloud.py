@@ -80,12 +80,13 @@ def test_create_cloud_takes_the_header_flavour_and_converts_fields(flavour):
     assert all(type(f).__name__.endswith("PointField") and type(f).__module__ == type(cloud).__module__.replace(
         "_point_cloud2", "_point_field") for f in cloud.fields)
     assert cloud.point_step == 16 and cloud.row_step == 32
-    np.testing.assert_array_equal(ma.read_points_numpy(cloud), [[1, 2, 3, 7], [4, 5, 6, 8]])
+    # mixed float32/uint16 fields: read_points_numpy needs dtype= (it refuses, as sensor_msgs_py)
+    np.testing.assert_array_equal(ma.read_points_numpy(cloud, dtype=np.float64), [[1, 2, 3, 7], [4, 5, 6, 8]])
     plain = ma.create_cloud(header, fields, np.array([[1.0, 2.0, 3.0, 9.0]]))
     assert plain.point_step == 14 and ma.read_points(plain)["ring"][0] == 9
     organized = ma.create_cloud(header, fields, np.arange(24.0).reshape(2, 3, 4), is_dense=False)
     assert (organized.height, organized.width, organized.row_step, organized.is_dense) == (2, 3, 42, False)
-    np.testing.assert_array_equal(ma.read_points_numpy(organized, reshape_organized_cloud=True),
+    np.testing.assert_array_equal(ma.read_points_numpy(organized, reshape_organized_cloud=True, dtype=np.float64),
                                   np.arange(24.0).reshape(2, 3, 4))
 
 

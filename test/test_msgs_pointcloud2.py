@@ -160,11 +160,13 @@ def test_row_padding_big_endian_and_count_fields_match_reference():
         assert grid.shape == (3, 5) and grid["label"][2, 4] == -300 + 14
 
 
-def test_read_points_numpy_promotes_mixed_datatypes():
+def test_read_points_numpy_casts_mixed_datatypes_only_when_asked():
     layout = DRIVER_LAYOUTS["velodyne_packed"]
     points, _ = driver_points("velodyne_packed", layout, np.random.default_rng(4))
     cloud = make_cloud("rosbags", layout, pack_points(layout, points))
-    plain = ma.read_points_numpy(cloud, ["x", "ring"])
+    with pytest.raises(ma.MixedFieldTypesError):  # as sensor_msgs_py (test_msgs_sensor_msgs_py_compat)
+        ma.read_points_numpy(cloud, ["x", "ring"])
+    plain = ma.read_points_numpy(cloud, ["x", "ring"], dtype=np.float32)
     assert plain.dtype == np.float32 and plain.shape == (layout.width, 2)
     np.testing.assert_array_equal(plain[:, 1], [p["ring"][0] for p in points])
     as_double = ma.read_points_numpy(cloud, ["ring", "time"], dtype=np.float64)
