@@ -152,7 +152,10 @@ class RefinerNode(Node):
         self._T_map_odom = np.eye(4)  # swapped atomically by the worker, read by the odom callback
         # ~/odometry never goes back in time: out-of-order input is not republished (loops are)
         self._odom_out_clock = StreamClock(int(self.config.sync.time_jump_back_s * 1e9))
-        self._accepting = True  # False once shutdown began: late input is counted, not queued
+        # False once shutdown began: later input is counted, not queued. Odometry is taken a while
+        # longer (until the drain ends): the queued clouds need the poses still in flight.
+        self._accepting = True
+        self._accepting_odom = True
         self._ignored_at_shutdown = 0
         self._worker_busy = False
         self._handled = 0
@@ -350,7 +353,7 @@ class RefinerNode(Node):
         self._odom_frame_seen = msg.header.frame_id
         with self._ingest_lock:  # clouds that waited for the first odometry go in before it
             self._enqueue_clouds(self._frames.observe_odometry(msg.header.frame_id, msg.child_frame_id))
-        if not self._accepting:
+        if not self._accepting_odom:
             self._ignored_at_shutdown += 1
             return
         self._last_input_s = time.monotonic()
@@ -613,7 +616,8 @@ class RefinerNode(Node):
 
     # ---- shutdown ----------------------------------------------------------------------------
     def drain(self, timeout_s: float) -> tuple[int, int]:
-        """Stop taking input and let the worker process what is queued, for at most ``timeout_s``.
+        """Stop taking clouds and let the worker process what is queued, for at most ``timeout_s``
+        (odometry is still taken meanwhile: the queued clouds need the poses still in flight).
 
         Returns (items processed, inputs still queued: dropped as ``drops.shutdown`` by
         :meth:`stop_worker`). Logs both, and any input that arrived after the stop.
@@ -644,7 +648,7 @@ class RefinerNode(Node):
     def stop_worker(self, timeout_s: float = 5.0) -> None:
         """Stop and join the worker thread (before the executor and rclpy go down); what is
         still queued is counted as ``drops.shutdown``."""
-        self._accepting = False
+        self._accepting = self._accepting_odom = False
         self._stop.set()
         self._queues.close()
         if self._worker.is_alive():
@@ -665,8 +669,9 @@ class RefinerNode(Node):
         if self.config.output.save_on_shutdown:
             try:
                 ply, tum = self.save()
+                drops = ", ".join(f"{k} {v}" for k, v in sorted(self.counters()["drops"].items()) if v)
                 self.get_logger().info(f"save_on_shutdown: wrote {ply} and {tum} "
-                                       f"({len(self._snapshot.stamps_ns)} poses)")
+                                       f"({len(self._snapshot.stamps_ns)} poses; drops: {drops or 'none'})")
             except (OSError, DsmnetError) as err:
                 self.get_logger().error(f"save_on_shutdown failed: {err}")
                 return False
