@@ -39,16 +39,12 @@ class MapScore:
 
 def fused_map(points_sensor: list[np.ndarray], T_world_sensor: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """(M, 3) float32 union of the frames (each (N_k, 3), sensor frame) under the poses
-    (K, 4, 4), averaged per voxel of ``voxel_size_m`` like the refiner's VoxelMap (0: no fusion)."""
-    from dsmnet_ros.pipeline.map_fusion import VoxelMap
+    (K, 4, 4), averaged per voxel of ``voxel_size_m`` like the refiner's map, in key order (0: no fusion)."""
+    from dsmnet_ros.geometry.voxels import voxel_downsample
 
     union = np.concatenate([transform_points(T, np.asarray(p, dtype=np.float64))
                             for T, p in zip(T_world_sensor, points_sensor)]).astype(np.float32)
-    if voxel_size_m <= 0:
-        return union
-    voxel_map = VoxelMap(voxel_size_m, max(len(union), 1))
-    voxel_map.insert(union)
-    return np.asarray(voxel_map.points(), dtype=np.float32)
+    return voxel_downsample(union, voxel_size_m, reduce="centroid")
 
 
 def score_map(label: str, points_world: np.ndarray, gt_points: np.ndarray, stamps_ns: np.ndarray,

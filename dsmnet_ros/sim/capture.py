@@ -21,6 +21,7 @@ import numpy as np
 
 from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.geometry.se3 import invert, transform_points
+from dsmnet_ros.geometry.voxels import voxel_downsample
 from dsmnet_ros.odometry import ODOMETRY_METHODS, DriftModel, drift_poses, run_odometry
 from dsmnet_ros.odometry.drift import PoseNoiseModel, noisy_poses
 from dsmnet_ros.sim.objects import load_mesh, make_object
@@ -80,18 +81,6 @@ def _stamps(n: int, rate_hz: float) -> np.ndarray:
     return START_STAMP_NS + np.round(np.arange(n) * 1e9 / rate_hz).astype(np.int64)
 
 
-def voxel_unique(points: np.ndarray, voxel_m: float) -> np.ndarray:
-    """Keep the first point of each ``voxel_m`` cube: (N, 3) -> (M, 3), order preserved."""
-    if len(points) == 0 or voxel_m <= 0:
-        return points
-    keys = np.floor(points / voxel_m).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, first = np.unique(flat, return_index=True)
-    return points[np.sort(first)]
-
-
 def _reference_sensor(sensor: SensorModel, step_deg: float) -> SensorModel:
     """The noise-free reference scanner on a ``step_deg`` grid over ``sensor``'s elevation range."""
     lo, hi = min(sensor.elevations_deg), max(sensor.elevations_deg)
@@ -109,7 +98,7 @@ def _gt_surface(scene: RayScene, sensor: SensorModel, poses: np.ndarray, *, max_
     clouds = [transform_points(poses[k], xyz(scan(scene, reference, poses[k], rng, noise=False, dropout=False,
                                                   windowed=windowed)))
               for k in views]
-    return voxel_unique(np.concatenate(clouds), voxel_m).astype(np.float32), views
+    return voxel_downsample(np.concatenate(clouds), voxel_m, reduce="first").astype(np.float32), views
 
 
 def _odometry(source: str, frames: list[np.ndarray], stamps: np.ndarray, gt: np.ndarray, seed: int,

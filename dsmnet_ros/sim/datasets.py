@@ -83,15 +83,16 @@ def resample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray
     return np.concatenate([points, points[extra]])[rng.permutation(n)]
 
 
-def farthest_point_sample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(N, 3) -> (n, 3) by farthest point sampling (compiled fpsample); repeats when N < n."""
+def _fps_points(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) -> (n, 3) by farthest point sampling (:func:`dsmnet_ros.geometry.fps.farthest_point_sample`)
+    from a seeded start; repeats points when N < n."""
     if len(points) <= n:
         return resample(points, n, rng)
-    import fpsample
+    from dsmnet_ros.geometry.fps import farthest_point_sample  # torch: only the sampling sets need it
 
-    idx = fpsample.bucket_fps_kdline_sampling(np.ascontiguousarray(points, dtype=np.float32), n, h=7,
-                                              start_idx=int(rng.integers(len(points))))
-    return points[np.asarray(idx, dtype=np.int64)]
+    idx = farthest_point_sample(np.ascontiguousarray(points, dtype=np.float32), n,
+                                start_index=int(rng.integers(len(points))))
+    return points[idx]
 
 
 def overlap_ratio(source: np.ndarray, target: np.ndarray, tau: float) -> float:
@@ -308,7 +309,7 @@ def generate_sampling_set(out_dir: str | os.PathLike[str], *, n_sets: int, frame
                          for h in [inst.centre[2] + (0.35 if a % 60 else -0.2) * inst.height]]
         surface = np.concatenate([_scan_world(inst, reference, T, rng, noise=False) for T in ref_poses]) - inst.centre
         inputs[i] = resample(stacked, n_input, rng)
-        targets[i] = farthest_point_sample(surface, n_target, rng)
+        targets[i] = _fps_points(surface, n_target, rng)
         names.append(inst.name)
         obj_seeds.append(inst.seed)
         n_unique.append(len(stacked))
