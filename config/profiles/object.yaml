@@ -26,8 +26,10 @@ refiner:
       passthrough:
         voxel_size_m: 0.0
       gicp:
-        downsampling_m: 0.02
-        max_correspondence_m: 0.1
+        # among 1-3 cm downsampling and 5-10 cm correspondences, the best mean F@1% on TRAINING
+        # seeds (chair#1, quadruped#2; VLP-16, GICP priors): 0.266 vs 0.247 for passthrough
+        downsampling_m: 0.01
+        max_correspondence_m: 0.05
         max_correction_m: 0.1
         max_correction_deg: 5.0
         output_voxel_m: 0.0
