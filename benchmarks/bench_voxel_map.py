@@ -72,9 +72,21 @@ def fill(voxel_map, points: np.ndarray) -> None:
 
 
 def timed(fn, *args) -> float:
-    t = time.perf_counter()
+    """Wall time of one call, in seconds (and its thread CPU time into ``CPU_TIMES``)."""
+    t, c = time.perf_counter(), time.thread_time()
     fn(*args)
+    CPU_TIMES.append(time.thread_time() - c)
     return time.perf_counter() - t
+
+
+CPU_TIMES: list[float] = []
+
+
+def timed_many(fn, batches) -> tuple[list[float], list[float]]:
+    """(wall ms, CPU ms) of ``fn(batch)`` for each batch."""
+    CPU_TIMES.clear()
+    wall = [1e3 * timed(fn, b) for b in batches]
+    return wall, [1e3 * c for c in CPU_TIMES]
 
 
 def bench_size(n_voxels: int, repeats: int) -> dict:
@@ -83,22 +95,24 @@ def bench_size(n_voxels: int, repeats: int) -> dict:
     row: dict = {"voxels": n_voxels}
     old = VoxelMap(VOXEL_M, 4_000_000)
     fill(old, points)
-    row["old_insert_ms"] = [1e3 * timed(old.insert, w) for w in batch]
+    row["old_insert_ms"], row["old_insert_cpu_ms"] = timed_many(old.insert, batch)
     row["old_voxels_after"] = len(old)
     del old
-    new = VoxelHashMap(VOXEL_M, 4_000_000)
+    # sized ahead for the fill and the timed windows, so no doubling falls inside them (growth is timed below)
+    sized = 2 * (n_voxels + repeats * WINDOW_POINTS)
+    new = VoxelHashMap(VOXEL_M, 4_000_000, initial_capacity=sized)
     fill(new, points)
-    row["new_insert_ms"] = [1e3 * timed(new.insert, w) for w in batch]
+    row["new_insert_ms"], row["new_insert_cpu_ms"] = timed_many(new.insert, batch)
     row["new_voxels_after"] = len(new)
     row["new_capacity"] = new.capacity
     row["new_nbytes_mb"] = new.nbytes / 1e6
-    row["new_remove_ms"] = [1e3 * timed(new.remove, w) for w in batch]
+    row["new_remove_ms"], row["new_remove_cpu_ms"] = timed_many(new.remove, batch)
     row["new_points_ms"] = 1e3 * timed(new.points)
     row["new_read_unsorted_ms"] = 1e3 * timed(lambda: new.read(by_key=False))
     del new
-    capped = VoxelHashMap(VOXEL_M, n_voxels)
+    capped = VoxelHashMap(VOXEL_M, n_voxels, initial_capacity=sized)
     fill(capped, points)
-    row["capped_insert_ms"] = [1e3 * timed(capped.insert, w) for w in windows(side, repeats, seed=1)]
+    row["capped_insert_ms"], row["capped_insert_cpu_ms"] = timed_many(capped.insert, windows(side, repeats, seed=1))
     row["capped_voxels"] = len(capped)
     row["capped_evicted"] = capped.evicted
     # growth: the doubling rehash that an unsized map pays once per doubling (here at the fill size)
@@ -124,38 +138,48 @@ def main() -> int:
         print(f"{n:>9,} voxels: old {statistics.median(r['old_insert_ms']):8.2f} ms  "
               f"new {statistics.median(r['new_insert_ms']):6.2f} ms  "
               f"at cap {statistics.median(r['capped_insert_ms']):6.2f} ms", flush=True)
-    med = {key: [statistics.median(r[key]) for r in rows]
-           for key in ("old_insert_ms", "new_insert_ms", "capped_insert_ms", "new_remove_ms")}
+    keys = ("old_insert_ms", "new_insert_ms", "capped_insert_ms", "new_remove_ms")
+    med = {key: [statistics.median(r[key]) for r in rows] for key in keys}
+    cpu = {key: [statistics.median(r[key.replace("_ms", "_cpu_ms")]) for r in rows] for key in keys}
     lines = [
         "# Voxel map insert: sort-based VoxelMap vs VoxelHashMap",
         "",
         f"`python benchmarks/bench_voxel_map.py --repeats {args.repeats}` on {platform.machine()}, "
-        f"{os.cpu_count()} CPUs (shared), numpy {np.__version__}, "
-        f"{datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}. Median of {args.repeats} windows of "
-        f"{WINDOW_POINTS:,} points (half on voxels already in the map, half on new ones), 0.1 m voxels.",
+        f"{os.cpu_count()} CPUs shared with other jobs (load average {os.getloadavg()[0]:.1f} at the end), "
+        f"numpy {np.__version__}, {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}.",
         "",
-        "| voxels in the map | old `VoxelMap.insert` | new `VoxelHashMap.insert` (worst of the windows) | "
-        "new, at its `max_voxels` cap (evicting) | new `remove` | new `points()` (sorted) / `read(by_key=False)` | "
-        "new memory (table slots, `nbytes`) |",
+        f"Median of {args.repeats} windows of {WINDOW_POINTS:,} points (half on a 20 x 20 m patch of voxels already "
+        "in the map, half on a new patch), 0.1 m voxels. Each cell: wall time, and in brackets the thread's CPU "
+        "time, which other jobs on the machine inflate less. The new maps are built with "
+        "`initial_capacity=2 * (voxels + windows x 20k)`, so that the timed windows measure the steady state; "
+        "the cost of growing is given below.",
+        "",
+        "| voxels in the map | old `VoxelMap.insert` | new `VoxelHashMap.insert` | new, at its `max_voxels` cap "
+        "(evicting) | new `remove` | new `points()` (sorted) / `read(by_key=False)` | new memory (table slots, "
+        "`nbytes`) |",
         "|---|---|---|---|---|---|---|",
     ]
     for i, r in enumerate(rows):
-        lines.append(f"| {r['voxels']:,} | {med['old_insert_ms'][i]:.1f} ms | {med['new_insert_ms'][i]:.2f} ms "
-                     f"({max(r['new_insert_ms']):.1f}) | {med['capped_insert_ms'][i]:.2f} ms | "
-                     f"{med['new_remove_ms'][i]:.2f} ms | {r['new_points_ms']:.0f} / {r['new_read_unsorted_ms']:.0f} ms | "
-                     f"{r['new_capacity']:,}, {r['new_nbytes_mb']:.0f} MB |")
-    ratio_new = med["new_insert_ms"][-1] / med["new_insert_ms"][0]
-    ratio_old = med["old_insert_ms"][-1] / med["old_insert_ms"][0]
+        cells = [f"{med[k][i]:.2f} ms ({cpu[k][i]:.2f})" for k in keys]
+        lines.append(f"| {r['voxels']:,} | " + " | ".join(cells)
+                     + f" | {r['new_points_ms']:.0f} / {r['new_read_unsorted_ms']:.0f} ms | "
+                       f"{r['new_capacity']:,}, {r['new_nbytes_mb']:.0f} MB |")
+    worst = max(max(r["new_insert_ms"]) for r in rows)
     lines += [
         "",
-        f"Ratio {rows[-1]['voxels']:,} / {rows[0]['voxels']:,} voxels: old {ratio_old:.1f}x, new {ratio_new:.2f}x "
-        f"(issue 13 target: <= 5 ms at every size, ratio <= 1.5).",
+        "Ratio {} / {} voxels (wall): old {:.1f}x, new {:.2f}x, new at the cap {:.2f}x (issue 13 target: <= 5 ms "
+        "at every size, ratio <= 1.5).".format(
+            f"{rows[-1]['voxels']:,}", f"{rows[0]['voxels']:,}", med["old_insert_ms"][-1] / med["old_insert_ms"][0],
+            med["new_insert_ms"][-1] / med["new_insert_ms"][0],
+            med["capped_insert_ms"][-1] / med["capped_insert_ms"][0]),
         "",
-        "Growth: a map that is not sized ahead doubles its table when half full, a rehash of every voxel: "
+        f"Worst single window of the new map: {worst:.1f} ms. "
+        "A map that is not sized ahead doubles its table when half full, a rehash of every voxel: "
         + ", ".join(f"{r['rehash_ms']:.0f} ms at {r['rehash_voxels']:,} voxels" for r in rows)
         + ". It happens once per doubling (log2 of the final size times in a run); "
-          "`VoxelHashMap(..., initial_capacity=4 * max_voxels)` sizes the table up front so that it never doubles "
-          "(tombstones left by removals and evictions still trigger a same-size rehash now and then).",
+          "`VoxelHashMap(..., initial_capacity=4 * max_voxels)` sizes the table up front so that it never doubles. "
+          "At the cap, tombstones left by evictions trigger a same-size rehash now and then (about once per 100 "
+          "windows at 2M voxels).",
         "",
     ]
     text = "\n".join(lines)

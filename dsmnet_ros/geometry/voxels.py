@@ -16,14 +16,18 @@ and the stamp of the last insertion that touched it; :meth:`~VoxelHashMap.points
 means. The table is open addressing with linear probing over the int64 keys (Fibonacci
 hashing), written as vectorised numpy: a batch of keys probes one slot per round, all keys at
 once, until each has found its key or an empty slot (``_probe``). So an insert of N points costs
-O(N) (a sort of the N keys to reduce them first, then a few probing rounds), whatever the size of
-the map; the table doubles when half full. :meth:`~VoxelHashMap.remove` subtracts what an
-insert of the same points added and deletes voxels whose count reaches zero (tombstones, reused
-by later inserts). With ``max_voxels``, the least recently touched voxels are evicted after each
-insert, ties broken by key (the larger keys go first): exactly the rule of the sort-based map it
-replaces. Eviction finds the oldest voxels through a log of the slots each insert touched, so it
-also costs O(evicted + N) amortised. Reading out (``points``, ``counts``, ``keys``) is O(M log M)
-(a sort by key, for a deterministic order), meant for publishing and saving, not per window.
+O(N log N) in the window alone (a sort of its N keys to reduce them first, then a few probing
+rounds), whatever the size of the map; the table doubles when it would be more than half full (a rehash of the keys, O(M), once
+per doubling). :meth:`~VoxelHashMap.remove` subtracts what an insert of the same points added and
+deletes voxels whose count reaches zero (tombstones, reused by later inserts). With
+``max_voxels``, the least recently touched voxels are evicted after each insert, ties broken by
+key (the larger keys go first): exactly the rule of the sort-based ``pipeline.map_fusion.VoxelMap``
+it replaces, whose API it keeps (``insert``, ``remove``, ``points``, ``counts``, ``clear``,
+``len``, ``nbytes``, ``evicted``). Eviction finds the oldest voxels through a log of the rows
+each insert touched, so it costs O(evicted + N) amortised. Reading out (``points``, ``counts``,
+``keys``, ``read()``) sorts by key, O(M log M); ``read(by_key=False)`` is O(M) in the map's own
+deterministic order. Both are meant for publishing and saving, not for every window.
+Measured in docs/bench_voxel_map.md (``benchmarks/bench_voxel_map.py``).
 """
 from __future__ import annotations
 
@@ -283,12 +287,12 @@ class VoxelHashMap:
 
     # -------------------------------------------------------------- the rows
     def _new_rows(self, n: int) -> np.ndarray:
-        reused = self._free_rows[len(self._free_rows) - min(n, len(self._free_rows)):][::-1]
+        reused = self._free_rows[len(self._free_rows) - min(n, len(self._free_rows)):]
         self._free_rows = self._free_rows[: len(self._free_rows) - len(reused)]
         extra = n - len(reused)
         needed = self._rows_used + extra
         if needed > len(self._row_key):
-            size = 2 * len(self._row_key)
+            size = len(self._row_key) * 3 // 2
             if self.max_voxels is not None:  # rows beyond the cap plus one window would stay unused
                 size = min(size, self.max_voxels + (1 << 16))
             size = max(size, needed)
@@ -299,17 +303,19 @@ class VoxelHashMap:
             self._sums = np.concatenate([self._sums, np.zeros((size - grown, 3))])
         fresh = np.arange(self._rows_used, self._rows_used + extra, dtype=np.int64)
         self._rows_used += extra
-        return np.concatenate([reused, fresh]) if len(reused) else fresh
+        if len(reused):
+            self._sums[reused] = 0.0
+            self._counts[reused] = 0
+            return np.concatenate([reused, fresh])
+        return fresh
 
     def _delete(self, rows: np.ndarray) -> None:
         if len(rows) == 0:
             return
+        # a freed row keeps its old sum, count and stamp: _new_rows hands it out zeroed again
         self._keys[self._row_slot[rows]] = _TOMB
         self._row_key[rows] = _EMPTY
-        self._sums[rows] = 0.0
-        self._counts[rows] = 0
-        self._stamps[rows] = 0
-        self._free_rows = np.concatenate([self._free_rows, np.sort(rows)[::-1]])
+        self._free_rows = np.concatenate([self._free_rows, rows])
         self._live -= len(rows)
         self._tombs += len(rows)
 
@@ -392,7 +398,7 @@ class VoxelHashMap:
     def _log(self, rows: np.ndarray) -> None:
         end = self._log_len + len(rows)
         if end > len(self._log_rows):
-            size = max(end, 2 * len(self._log_rows))
+            size = max(end, len(self._log_rows) * 3 // 2)
             self._log_rows = np.resize(self._log_rows, size)
             self._log_stamps = np.resize(self._log_stamps, size)
         self._log_rows[self._log_len:end] = rows
@@ -427,7 +433,11 @@ class VoxelHashMap:
                 victims = block
                 self._log_head = end
             else:
-                victims = block[np.argsort(self._row_key[block])[len(block) - excess:]]
+                order = np.argpartition(self._row_key[block], len(block) - excess)
+                victims, survivors = block[order[len(block) - excess:]], block[order[:len(block) - excess]]
+                # keep only the block's survivors in the log, so the next eviction looks at no more
+                self._log_head = end - len(survivors)
+                self._log_rows[self._log_head:end] = survivors
             self._delete(victims)
             self.evicted += len(victims)
             excess -= len(victims)
