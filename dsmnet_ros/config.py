@@ -169,13 +169,21 @@ class GraphConfig:
     registration_point_sigma_m: float = _leaf(
         0.03, "per-correspondence noise of a registration factor's point-to-plane Hessian", lo=1e-5, hi=10.0)
     registration_effective_points: float = _leaf(
-        50.0, "independent correspondences a registration is worth (its Hessian is scaled to "
+        200.0, "independent correspondences a registration is worth (its Hessian is scaled to "
         "this many: beam rings and one-sided views make neighbouring points' errors correlated)",
         lo=1.0, hi=1e6)
     registration_sigma_min_m: float = _leaf(0.002, "no registration direction is trusted beyond this "
                                             "translation sigma", lo=1e-6, hi=10.0)
     registration_sigma_min_deg: float = _leaf(0.02, "... nor beyond this rotation sigma (deg)",
                                               lo=1e-6, hi=90.0)
+    registration_degenerate_sigma_m: float = _leaf(
+        0.02, "a registration direction pinned worse than this translation sigma is degenerate "
+        "(a corridor's axis): it gets no information, the odometry keeps it", lo=1e-5, hi=100.0)
+    registration_degenerate_sigma_deg: float = _leaf(
+        1.0, "... or worse than this rotation sigma (deg)", lo=1e-5, hi=180.0)
+    registration_degenerate_ratio: float = _leaf(
+        0.01, "... or whose information is below this fraction of the best direction's (a sigma "
+        "10x worse at 0.01)", lo=0.0, hi=1.0)
     registration_max_distance_m: float = _leaf(
         0.5, "correspondence distance of the registration Hessian and of the consistency gate",
         lo=1e-4, hi=100.0)
@@ -188,11 +196,11 @@ class GraphConfig:
     gate_margin: float = _leaf(1.0, "the gate accepts a refined pose whose residual is below "
                                "margin x the prior's", lo=0.1, hi=10.0)
     loop_closure: bool = _leaf(True, "search, verify and add loop-closure factors")
-    loop_radius_m: float = _leaf(5.0, "a keyframe within this distance of an old one is a loop candidate",
+    loop_radius_m: float = _leaf(10.0, "a keyframe within this distance of an old one is a loop candidate",
                                  lo=0.0, hi=1000.0)
-    loop_min_gap_keyframes: int = _leaf(30, "... at least this many keyframes older", lo=1, hi=1_000_000)
-    loop_min_path_m: float = _leaf(10.0, "... and at least this much path travelled since", lo=0.0, hi=1e6)
-    loop_every_keyframes: int = _leaf(3, "search for a loop at most once per this many keyframes",
+    loop_min_gap_keyframes: int = _leaf(6, "... at least this many keyframes older", lo=1, hi=1_000_000)
+    loop_min_path_m: float = _leaf(3.0, "... and at least this much path travelled since", lo=0.0, hi=1e6)
+    loop_every_keyframes: int = _leaf(2, "search for a loop at most once per this many keyframes",
                                       lo=1, hi=100000)
     loop_submap_keyframes: int = _leaf(5, "the old keyframes (centred on the candidate) a loop "
                                        "candidate is registered against", lo=1, hi=100)

@@ -51,3 +51,27 @@ refiner:
         prior_sigma_m: 0.02
         prior_sigma_deg: 1.0
         max_points_per_frame: 3000
+    graph:
+      # object scale: a VLP-16 sees an object at 2 m in ~500 points per frame, with 1-3 cm range
+      # noise; everything metric shrinks with the scene. Chosen on TRAINING seeds only.
+      odom_sigma_trans_m: 0.002
+      odom_sigma_trans_per_m: 0.03
+      odom_sigma_rot_deg: 0.05
+      odom_sigma_rot_per_deg: 0.03
+      odom_sigma_rot_deg_per_m: 0.5
+      registration_point_sigma_m: 0.02
+      registration_effective_points: 20.0
+      registration_sigma_min_m: 0.0005
+      registration_degenerate_sigma_m: 0.01
+      registration_max_distance_m: 0.05
+      loop_radius_m: 0.8
+      loop_min_gap_keyframes: 10
+      loop_min_path_m: 1.0
+      loop_every_keyframes: 2
+      loop_submap_keyframes: 5
+      loop_max_correspondence_m: 0.1
+      loop_downsampling_m: 0.01
+      loop_inlier_distance_m: 0.01
+      loop_min_inlier_ratio: 0.6
+      refuse_translation_m: 0.002
+      refuse_rotation_deg: 0.1

@@ -14,7 +14,7 @@ balm        ``balm``: our BALM-style plane bundle adjustment
 dsmnet      ``dsmnet``: the trained model (marked *pending* when it cannot be built)
 ==========  =====================================================================
 
-The reconstruction is the core's voxel-fused global map (``map_points()``), compared against the
+The reconstruction is the core's refined surface (``surface_points()``: each window's backend output), compared against the
 capture's dense ground-truth surface: F-score@1% (tau = 1% of the gt bounding-box diagonal),
 CD-L1 (mm) and CD-L2; the refined keyframe poses are compared with the ground-truth poses at the
 same stamps: mean E_R (deg) and E_t (mm). Time per window is the median of the core's
@@ -344,7 +344,7 @@ def run_method(capture: EvalCapture, method: str, options: dict[str, Any], setti
     stamps_ns, T_world_sensor = core.trajectory()
     choice = core.profile_choice
     return MethodRun(np.asarray(stamps_ns, dtype=np.int64), np.asarray(T_world_sensor, dtype=np.float64),
-                     np.asarray(core.map_points(), dtype=np.float32), times,
+                     np.asarray(core.surface_points(), dtype=np.float32), times,
                      backend_errors=int(core.counters.drops.get("backend_error", 0)),
                      profile=choice.name if choice else "")
 

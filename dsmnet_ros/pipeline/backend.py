@@ -76,6 +76,9 @@ class Backend(ABC):
 
     name: str = ""
     options_cls: type = type(None)
+    #: False for backends that leave the poses as they are (passthrough, mls): the pose graph
+    #: then adds no registration and no loop-closure factors, so the input poses come out
+    refines_poses: bool = True
 
     def __init__(self, options: Any = None) -> None:
         self.options = options if options is not None else self.options_cls()

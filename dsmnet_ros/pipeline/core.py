@@ -55,6 +55,7 @@ from dsmnet_ros.pipeline.graph import GraphStats, PoseGraph
 from dsmnet_ros.pipeline.information import align, prepare_target
 from dsmnet_ros.pipeline.keyframe_map import KeyframeMap
 from dsmnet_ros.pipeline.loops import LoopDetector
+from dsmnet_ros.pipeline.map_fusion import VoxelMap
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
 from dsmnet_ros.pipeline.profiles import ProfileChoice, ProfileHook
 from dsmnet_ros.pipeline.stream_time import StreamClock
@@ -66,7 +67,7 @@ MIN_POINTS = 10
 #: per-point times are grouped into this many bins for deskewing (one interpolated pose per bin)
 DESKEW_BINS = 32
 DROP_REASONS = ("malformed", "empty", "no_odom", "odom_gap", "out_of_order", "pending_overflow",
-                "backend_error", "queue_full", "bad_stamp", "transport_gap")
+                "backend_error", "queue_full", "bad_stamp", "transport_gap", "frame")
 
 
 @dataclass
@@ -164,6 +165,9 @@ class RefinerCore:
                                refuse_rotation_deg=c.graph.refuse_rotation_deg)
         self.graph = PoseGraph(c.graph)
         self.loops = LoopDetector(c.graph)
+        # the backends' window surfaces (PCS, MLS, or the window union), fused as they come: the
+        # surface output, beside the raw keyframe map
+        self.surface = VoxelMap(c.map.voxel_size_m, c.map.max_voxels)
         self._keyframes: list[Keyframe] = []
         self._odom_covariance: np.ndarray | None = None
         self._graph_stats_base = GraphStats()
@@ -298,6 +302,12 @@ class RefinerCore:
         """(M, 3) float32 global map in the map frame: every refined keyframe's cloud fused once
         under its optimised pose (:class:`~dsmnet_ros.pipeline.keyframe_map.KeyframeMap`)."""
         return self.map.points()
+
+    def surface_points(self) -> np.ndarray:
+        """(M, 3) float32 refined surface: every window's backend output (DSMNet's PCS samples,
+        MLS-projected points, or the window's union) voxel-fused in the map frame, placed by the
+        graph's pose of the window's first keyframe when the window ran."""
+        return self.surface.points()
 
     def map_counts(self) -> np.ndarray:
         """(M,) int64 points fused into each voxel of :meth:`map_points`."""
@@ -482,7 +492,8 @@ class RefinerCore:
         for k in keyframes:
             k.refined = True
         self.graph.update()
-        self._close_loops(keyframes[n_fixed:])
+        if refined_ok and self.backend.refines_poses:
+            self._close_loops(keyframes[n_fixed:])
         estimates = self.graph.estimates()
         before = self.map.refused
         self.map.update(estimates, upto=keyframes[-1].index + 1)
@@ -499,6 +510,7 @@ class RefinerCore:
         # the backend's window surface, carried rigidly onto the graph's pose of the window's anchor
         T_fix = T_map_sensor[0] @ invert(T_refined[0])
         points_map = transform_points(T_fix, points_map.astype(np.float64)).astype(np.float32)
+        self.surface.insert(points_map)
         self.counters.windows += 1
         info["graph_update_s"] = stats.last_update_s
         output = WindowOutput(

@@ -97,10 +97,23 @@ def clamp_information(information: np.ndarray, config: GraphConfig) -> np.ndarra
     # a 6x6 eigenbasis mixes rotation and translation: bound each eigenvalue by the block its
     # eigenvector mostly lies in
     rot_share = np.sum(V[:3] ** 2, axis=0)
+    is_rot = rot_share > 0.5
     max_rot = 1.0 / np.radians(config.registration_sigma_min_deg) ** 2
     max_trans = 1.0 / config.registration_sigma_min_m ** 2
-    cap = np.where(rot_share > 0.5, max_rot, max_trans)
+    cap = np.where(is_rot, max_rot, max_trans)
     w = np.clip(w, 1e-9, cap)
+    # degeneracy: a direction the scan pins worse than the degenerate sigma carries no
+    # information at all (its registration estimate is where the optimiser happened to stop,
+    # and such errors add up from keyframe to keyframe); the odometry alone decides it
+    min_rot = 1.0 / np.radians(config.registration_degenerate_sigma_deg) ** 2
+    min_trans = 1.0 / config.registration_degenerate_sigma_m ** 2
+    # ... and so is one far weaker than the best direction of its kind (a scale-free test: the
+    # eigenvalue ratio, as in LOAM-style degeneracy detection)
+    ratio = config.registration_degenerate_ratio
+    best_rot = w[is_rot].max() if is_rot.any() else 0.0
+    best_trans = w[~is_rot].max() if (~is_rot).any() else 0.0
+    floor = np.where(is_rot, np.maximum(min_rot, ratio * best_rot), np.maximum(min_trans, ratio * best_trans))
+    w = np.where(w < floor, 1e-9, w)
     return (V * w) @ V.T
 
 
@@ -286,9 +299,20 @@ class PoseGraph:
         self._pending_loops = []
 
     def _refresh(self) -> None:
-        estimate = self._isam.calculateEstimate()
-        for i in range(len(self._estimates)):
-            self._estimates[i] = orthonormalize(matrix(estimate.atPose3(key(i))))
+        """Every estimate from iSAM2 in one vectorised read (gtsam orders 'x' keys by index)."""
+        gtsam = _gtsam()
+        rows = np.asarray(gtsam.utilities.extractPose3(self._isam.calculateEstimate()), dtype=np.float64)
+        if len(rows) != len(self._estimates):  # not every keyframe handed over yet: read one by one
+            estimate = self._isam.calculateEstimate()
+            for i in range(len(self._estimates)):
+                if estimate.exists(key(i)):
+                    self._estimates[i] = orthonormalize(matrix(estimate.atPose3(key(i))))
+            return
+        T = np.zeros((len(rows), 4, 4))
+        T[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
+        T[:, :3, 3] = rows[:, 9:]
+        T[:, 3, 3] = 1.0
+        self._estimates = list(T)
 
     # ---- reading -----------------------------------------------------------------------------
     def estimate(self, index: int) -> np.ndarray:
@@ -299,7 +323,7 @@ class PoseGraph:
         """(N, 4, 4) latest estimates of every keyframe."""
         if not self._estimates:
             return np.zeros((0, 4, 4))
-        return np.stack(self._estimates)
+        return np.array(self._estimates)
 
     def T_odom(self, index: int) -> np.ndarray:
         return self._T_odom[index].copy()

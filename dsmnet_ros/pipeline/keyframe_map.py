@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dsmnet_ros.geometry.se3 import invert, rotation_angle_deg, transform_points
+from dsmnet_ros.geometry.se3 import transform_points
 from dsmnet_ros.pipeline.map_fusion import VoxelMap, voxel_downsample
 
 
@@ -54,22 +54,28 @@ class KeyframeMap:
         """Bring the map in line with poses (N, 4, 4) of keyframes ``0..upto-1`` (default: all
         stored); returns how many keyframes were fused or re-fused."""
         n = len(self._clouds) if upto is None else min(int(upto), len(self._clouds))
-        changed = 0
-        for i in range(n):
-            T_new = T_map_sensor[i]
-            T_old = self._fused[i]
-            if T_old is not None:
-                delta = invert(T_old) @ T_new
-                moved = (np.linalg.norm(delta[:3, 3]) > self.refuse_translation_m
-                         or rotation_angle_deg(delta[:3, :3]) > self.refuse_rotation_deg)
-                if not moved:
-                    continue
-                self.voxels.remove(transform_points(T_old, self._clouds[i]))
+        if n == 0:
+            return 0
+        T_new_all = np.asarray(T_map_sensor[:n], dtype=np.float64)
+        fused = np.array([f is not None for f in self._fused[:n]])
+        todo = np.nonzero(~fused)[0].tolist()
+        if fused.any():
+            idx = np.nonzero(fused)[0]
+            T_old = np.stack([self._fused[i] for i in idx])
+            # relative motion of every fused keyframe, vectorised: R_old^T R_new and the offset
+            R_rel = np.einsum("nji,njk->nik", T_old[:, :3, :3], T_new_all[idx, :3, :3])
+            moved_m = np.linalg.norm(T_new_all[idx, :3, 3] - T_old[:, :3, 3], axis=1)
+            cos = np.clip((np.trace(R_rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+            moved = (moved_m > self.refuse_translation_m) | (np.degrees(np.arccos(cos)) > self.refuse_rotation_deg)
+            todo += idx[moved].tolist()
+        for i in sorted(todo):
+            T_old_i = self._fused[i]
+            if T_old_i is not None:
+                self.voxels.remove(transform_points(T_old_i, self._clouds[i]))
                 self.refused += 1
-            self.voxels.insert(transform_points(T_new, self._clouds[i]))
-            self._fused[i] = np.array(T_new, dtype=np.float64)
-            changed += 1
-        return changed
+            self.voxels.insert(transform_points(T_new_all[i], self._clouds[i]))
+            self._fused[i] = T_new_all[i].copy()
+        return len(todo)
 
     def points(self) -> np.ndarray:
         return self.voxels.points()

@@ -161,6 +161,7 @@ class MlsBackend(Backend):
 
     name = "mls"
     options_cls = MlsOptions
+    refines_poses = False
 
     def __init__(self, options: MlsOptions | None = None) -> None:
         super().__init__(options)

@@ -40,6 +40,7 @@ class PassthroughBackend(Backend):
 
     name = "passthrough"
     options_cls = PassthroughOptions
+    refines_poses = False
 
     def refine(self, window: Window) -> WindowResult:
         T_world_sensor = np.array(window.T_world_sensor, dtype=np.float64)
