@@ -359,7 +359,8 @@ class RefinerNode(Node):
         self._last_input_s = time.monotonic()
         verdict = self._odom_out_clock.judge(stamp_ns)
         republish = verdict.kind in ("first", "ok", "loop")  # never back in time, except a loop
-        dropped = self._queues.put(QueueItem("odom", (stamp_ns, T_odom_sensor)))
+        covariance = np.asarray(msg.pose.covariance, dtype=np.float64)  # the graph's odometry sigmas
+        dropped = self._queues.put(QueueItem("odom", (stamp_ns, T_odom_sensor, covariance)))
         if dropped is not None:
             self._count_drop("queue_full")
             self._warn("queue_full", "worker is behind: dropped the oldest queued odometry "
@@ -436,7 +437,8 @@ class RefinerNode(Node):
                     self.core.reset("~/reset service")
                 outputs = []
             elif item.kind == "odom":
-                outputs = self.core.add_odometry(*item.payload)
+                stamp_ns, T_odom_sensor, covariance = item.payload
+                outputs = self.core.add_odometry(stamp_ns, T_odom_sensor, covariance=covariance)
             else:
                 stamp_ns, points, times, frame = item.payload
                 outputs = self.core.add_cloud(stamp_ns, points, point_times_s=times, frame=frame)
@@ -507,6 +509,9 @@ class RefinerNode(Node):
             "dropped": sum(drops.values()), "drops": drops,
             "queue_depth_clouds": depth["cloud"], "queue_depth_odom": depth["odom"],
             "pending_clouds": pending, "map_voxels": map_size,
+            "graph.registration_factors": c.registration_factors, "graph.gate_rejected": c.gate_rejected,
+            "graph.loop_closures": c.loop_closures, "graph.loops_rejected": c.loops_rejected,
+            "graph.refused_keyframes": c.refused_keyframes,
             "window_latency_p50_s": float(np.percentile(latencies, 50)) if len(latencies) else 0.0,
             "window_latency_p95_s": float(np.percentile(latencies, 95)) if len(latencies) else 0.0,
             "cloud_callback_p50_ms": float(np.percentile(callbacks_ms, 50)) if len(callbacks_ms) else 0.0,

@@ -74,6 +74,9 @@ class RefineSummary:
     windows: int = 0
     map_points: int = 0
     drops: dict[str, int] = field(default_factory=dict)
+    #: the pose graph: registration factors kept, refused by the quality gate, loop closures
+    #: kept and removed again, keyframes re-fused into the map after they moved
+    graph: dict[str, int] = field(default_factory=dict)
     #: one-time frame notes (an extrinsic applied, a frame mismatch) and /tf_static problems
     notes: list[str] = field(default_factory=list)
     wall_s: float = 0.0
@@ -313,7 +316,8 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                         windows = _add_clouds(core, frames.observe_odometry(msg.header.frame_id,
                                                                             msg.child_frame_id))
                         out.odometry(record.stamp_ns, msg, core.correct(T_odom_sensor))
-                        windows += core.add_odometry(stamp_ns, T_odom_sensor)
+                        windows += core.add_odometry(stamp_ns, T_odom_sensor,
+                                                     covariance=np.asarray(msg.pose.covariance, dtype=np.float64))
                     elif record.topic == points_topic:
                         summary.clouds += 1
                         msg = record.message
@@ -355,6 +359,9 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
     summary.windows = counters.windows
     summary.map_points = int(len(map_points))
     summary.drops = {k: v for k, v in counters.drops.items() if v}
+    summary.graph = {"registration_factors": counters.registration_factors,
+                     "gate_rejected": counters.gate_rejected, "loop_closures": counters.loop_closures,
+                     "loops_rejected": counters.loops_rejected, "refused_keyframes": counters.refused_keyframes}
     choice = core.profile_choice
     summary.profile = choice.describe() if choice else config.profile
     summary.warnings = [message for kind, message in core.drain_events() if kind == "settings"]
@@ -473,6 +480,11 @@ def run(args: argparse.Namespace) -> int:
           f"({summary.odom_topic}) -> {summary.keyframes} keyframes, {summary.windows} windows, "
           f"map {summary.map_points} points in {summary.wall_s:.1f} s ({summary.frames_per_s:.1f} frames/s); "
           f"dropped by policy: {drops}")
+    g = summary.graph
+    if g:
+        print(f"refine-bag: graph: {g['registration_factors']} registration factors "
+              f"({g['gate_rejected']} refused by the quality gate), {g['loop_closures']} loop closures "
+              f"({g['loops_rejected']} removed as inconsistent), {g['refused_keyframes']} keyframes re-fused")
     for note in summary.notes:
         print(f"refine-bag: note: {note}")
     print("refine-bag: wrote " + ", ".join(str(p) for p in summary.outputs))
