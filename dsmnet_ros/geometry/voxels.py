@@ -146,7 +146,7 @@ class VoxelHashMap:
         initial_capacity: table slots to start with (rounded up to a power of two); the table
             doubles whenever it would be more than half full.
 
-    Layout: the hash table holds, per slot, a key and the voxel's row in dense per-voxel arrays
+    Layout: the hash table holds, per slot, a key and beside it the voxel's row in dense per-voxel arrays
     (key, slot, float64 sum (3,), int64 count, int64 stamp). Rows are handed out in insertion
     order (freed rows are reused first), so the voxels of one window sit close together in
     memory and a later window over the same place touches few cache lines; a rehash moves only
@@ -187,8 +187,9 @@ class VoxelHashMap:
     def _allocate_table(self, capacity: int) -> None:
         self._capacity = capacity
         self._shift = np.uint64(64 - int(np.log2(capacity)))
-        self._keys = np.full(capacity, _EMPTY, dtype=np.int64)
-        self._rows = np.zeros(capacity, dtype=np.int64)
+        # key and row side by side: the row of a key just found is in the same cache line
+        self._table = np.full((capacity, 2), _EMPTY, dtype=np.int64)
+        self._keys, self._rows = self._table[:, 0], self._table[:, 1]
         self._tombs = 0
 
     def __len__(self) -> int:
@@ -206,7 +207,7 @@ class VoxelHashMap:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self._keys, self._rows, self._row_key, self._row_slot, self._sums,
+        return sum(a.nbytes for a in (self._table, self._row_key, self._row_slot, self._sums,
                                       self._counts, self._stamps, self._free_rows, self._log_rows,
                                       self._log_stamps))
 
