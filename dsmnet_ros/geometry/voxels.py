@@ -146,8 +146,8 @@ class VoxelHashMap:
         initial_capacity: table slots to start with (rounded up to a power of two); the table
             doubles whenever it would be more than half full.
 
-    Layout: the hash table holds, per slot, a key and beside it the voxel's row in dense per-voxel arrays
-    (key, slot, float64 sum (3,), int64 count, int64 stamp). Rows are handed out in insertion
+    Layout: the hash table holds, per slot, a key and beside it the voxel's row in dense
+    per-voxel arrays (key, slot, float64 sum (3,), int64 count, int64 stamp). Rows are handed out in insertion
     order (freed rows are reused first), so the voxels of one window sit close together in
     memory and a later window over the same place touches few cache lines; a rehash moves only
     the table, not the rows. Memory (``nbytes``): 16 bytes per slot (2 to 4 slots per voxel),
