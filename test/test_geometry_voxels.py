@@ -134,8 +134,12 @@ def test_eviction_keeps_the_most_recent_voxels_under_the_bound():
     assert np.isin(newest, fast.keys()).all() and np.count_nonzero(stamps == 30) == len(newest)
     assert not np.isin(np.unique(voxel_keys(windows[0], 0.1)[0]), fast.keys()).any()
     assert key_cells(fast.keys())[:, 0].min() * 0.1 > 30.0
-    # the eviction log stays bounded while the map is at its cap
+    # the eviction log stays bounded while the map is at its cap, however long it runs
     assert fast._log_len - fast._log_head <= 2 * len(fast) + 65536
+    fast._log_slack = 0
+    for k in range(30, 200):
+        fast.insert(rng.uniform([k * 2.0, 0, 0], [k * 2.0 + 6.0, 6.0, 0.5], (3000, 3)))
+    assert len(fast) == bound and len(fast._log_rows) <= 4 * (bound + 3000)
 
 
 def test_read_orders_are_deterministic_and_agree():

@@ -183,6 +183,7 @@ class VoxelHashMap:
         self._log_stamps = np.zeros(1024, dtype=np.int64)
         self._log_len = 0
         self._log_head = 0
+        self._sorted_block_end = -1  # end of the log block at the head once sorted by key (see _evict)
 
     def _allocate_table(self, capacity: int) -> None:
         self._capacity = capacity
@@ -397,11 +398,14 @@ class VoxelHashMap:
 
     # -------------------------------------------------------------- eviction
     def _log(self, rows: np.ndarray) -> None:
+        if self._log_len + len(rows) > len(self._log_rows):
+            # full: drop the consumed and stale entries first; grow only if that frees too little
+            self._compact_log()
+            if 4 * (self._log_len + len(rows)) > 3 * len(self._log_rows):
+                size = max(self._log_len + len(rows), len(self._log_rows) * 3 // 2)
+                self._log_rows = np.resize(self._log_rows, size)
+                self._log_stamps = np.resize(self._log_stamps, size)
         end = self._log_len + len(rows)
-        if end > len(self._log_rows):
-            size = max(end, len(self._log_rows) * 3 // 2)
-            self._log_rows = np.resize(self._log_rows, size)
-            self._log_stamps = np.resize(self._log_stamps, size)
         self._log_rows[self._log_len:end] = rows
         self._log_stamps[self._log_len:end] = self._stamp
         self._log_len = end
@@ -421,24 +425,36 @@ class VoxelHashMap:
         self._log_rows[:n] = rows[keep]
         self._log_stamps[:n] = stamps[keep]
         self._log_len, self._log_head = n, 0
+        self._sorted_block_end = -1
 
     def _evict(self, excess: int) -> None:
-        """Delete the ``excess`` least recently touched voxels (ties: larger keys first)."""
+        """Delete the ``excess`` least recently touched voxels (ties: larger keys first).
+
+        The log's oldest block (one insert's rows) is checked once: if it is no larger than what
+        must go, all of it goes; otherwise its live rows are sorted by key, largest first, and
+        written back in place, so this and later evictions take them from the front, checking
+        only as many as they delete.
+        """
         while excess > 0 and self._log_head < self._log_len:
-            stamp = int(self._log_stamps[self._log_head])
-            end = self._log_head + int(np.searchsorted(self._log_stamps[self._log_head:self._log_len], stamp,
-                                                       side="right"))
-            block = self._log_rows[self._log_head:end]
-            block = block[self._valid(block, stamp)]
-            if len(block) <= excess:
-                victims = block
-                self._log_head = end
-            else:
-                order = np.argpartition(self._row_key[block], len(block) - excess)
-                victims, survivors = block[order[len(block) - excess:]], block[order[:len(block) - excess]]
-                # keep only the block's survivors in the log, so the next eviction looks at no more
-                self._log_head = end - len(survivors)
-                self._log_rows[self._log_head:end] = survivors
+            head = self._log_head
+            stamp = int(self._log_stamps[head])
+            end = head + int(np.searchsorted(self._log_stamps[head:self._log_len], stamp, side="right"))
+            if self._sorted_block_end != end:
+                block = self._log_rows[head:end]
+                block = block[self._valid(block, stamp)]
+                if len(block) <= excess:
+                    self._delete(block)
+                    self.evicted += len(block)
+                    excess -= len(block)
+                    self._log_head = end
+                    continue
+                block = block[np.argsort(self._row_key[block])[::-1]]
+                head = end - len(block)
+                self._log_rows[head:end] = block
+                self._sorted_block_end = end
+            chunk = self._log_rows[head:min(end, head + excess)]
+            victims = chunk[self._valid(chunk, stamp)]
             self._delete(victims)
             self.evicted += len(victims)
             excess -= len(victims)
+            self._log_head = head + len(chunk)
