@@ -178,8 +178,8 @@ def main() -> int:
         + ", ".join(f"{r['rehash_ms']:.0f} ms at {r['rehash_voxels']:,} voxels" for r in rows)
         + ". It happens once per doubling (log2 of the final size times in a run); "
           "`VoxelHashMap(..., initial_capacity=4 * max_voxels)` sizes the table up front so that it never doubles. "
-          "At the cap, tombstones left by evictions trigger a same-size rehash now and then (about once per 100 "
-          "windows at 2M voxels).",
+          "At the cap, tombstones left by evictions trigger a same-size rehash now and then (one window in 150, "
+          "0.3 s, in a separate run of 150 windows at a 2M cap with the default capacity).",
         "",
     ]
     text = "\n".join(lines)
