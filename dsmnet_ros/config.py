@@ -182,8 +182,8 @@ class GraphConfig:
     registration_degenerate_sigma_deg: float = _leaf(
         1.0, "... or worse than this rotation sigma (deg)", lo=1e-5, hi=180.0)
     registration_degenerate_ratio: float = _leaf(
-        0.01, "... or whose information is below this fraction of the best direction's (a sigma "
-        "10x worse at 0.01)", lo=0.0, hi=1.0)
+        0.05, "... or whose information is below this fraction of the best direction's (0.05: "
+        "a sigma 4.5x worse)", lo=0.0, hi=1.0)
     registration_max_distance_m: float = _leaf(
         0.5, "correspondence distance of the registration Hessian and of the consistency gate",
         lo=1e-4, hi=100.0)

@@ -71,3 +71,35 @@ def make_capture(n_frames: int = 30, *, seed: int = 0, period_ns: int = 100_000_
 def ate_m(T_est: np.ndarray, T_gt: np.ndarray) -> float:
     """RMSE of translation differences (no alignment: the frames are shared)."""
     return float(np.sqrt(np.mean(np.sum((T_est[:, :3, 3] - T_gt[:, :3, 3]) ** 2, axis=1))))
+
+
+def make_loop_capture(n_frames: int = 90, *, seed: int = 0, period_ns: int = 100_000_000,
+                      radius_m: float = 2.5, speed_mps: float = 2.0, points_per_frame: int = 3000,
+                      noise_m: float = 0.005, drift_yaw_deg_per_m: float = 1.0,
+                      start_ns: int = 1_000_000_000) -> SyntheticCapture:
+    """A lap (and a bit) around a circle in the room, back past the start: a loop closure case.
+    The odometry's yaw drifts, so it ends away from where it started."""
+    rng = np.random.default_rng(seed + 7)
+    world = room_points(seed)
+    stamps = start_ns + period_ns * np.arange(n_frames, dtype=np.int64)
+    gt, odom, clouds = [], [], []
+    T_odom = None
+    for i in range(n_frames):
+        s = speed_mps * i * period_ns / 1e9
+        a = s / radius_m
+        T_gt = exp_se3(np.array([0.0, 0.0, a + np.pi / 2, 0.0, 0.0, 0.0]))
+        T_gt[:3, 3] = [radius_m * np.cos(a), radius_m * np.sin(a), 1.2]
+        if T_odom is None:
+            T_odom = T_gt.copy()
+        else:
+            step = invert(gt[-1]) @ T_gt
+            step_m = float(np.linalg.norm(step[:3, 3]))
+            T_odom = T_odom @ step @ exp_se3(np.array([0.0, 0.0, np.radians(drift_yaw_deg_per_m) * step_m,
+                                                       0.0, 0.0, 0.0]))
+        gt.append(T_gt)
+        odom.append(T_odom.copy())
+        local = transform_points(invert(T_gt), world)
+        visible = np.linalg.norm(local, axis=1) < 8.0
+        pick = rng.choice(np.nonzero(visible)[0], size=points_per_frame, replace=False)
+        clouds.append((local[pick] + rng.normal(0.0, noise_m, size=(points_per_frame, 3))).astype(np.float32))
+    return SyntheticCapture(stamps, clouds, np.array(gt), np.array(odom))
