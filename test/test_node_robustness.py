@@ -79,7 +79,7 @@ def test_malformed_input_is_dropped_counted_and_outputs_continue(tmp_path):
                     and int(diag.get("frames_processed", 0)) == n_core_clouds
                     and int(diag.get("odom_in", 0)) == n_core_odom and diag.get("queue_depth_clouds") == "0")
 
-        assert driver.wait(settled, 20.0), driver.diagnostics()
+        assert driver.wait(settled, 20.0), " ".join(f"{k}={v}" for k, v in driver.diagnostics().items())
         diag = driver.diagnostics()
         assert int(diag["drops.malformed"]) == n_injected["malformed"]
         assert int(diag["drops.empty"]) == n_injected["empty"]

@@ -58,6 +58,7 @@ from dsmnet_ros.pipeline.loops import LoopDetector
 from dsmnet_ros.pipeline.map_fusion import VoxelMap
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
 from dsmnet_ros.pipeline.profiles import ProfileChoice, ProfileHook
+from dsmnet_ros.pipeline import stream_time
 from dsmnet_ros.pipeline.stream_time import StreamClock
 from dsmnet_ros.pipeline.sync import OdometryBuffer
 from dsmnet_ros.pipeline.window import SlidingWindow
@@ -355,6 +356,16 @@ class RefinerCore:
             self._drop("out_of_order", f"{what} at {stamp_ns} ns is {verdict.behind_ns / 1e9:.3f} s "
                        "behind the newest")
             return False
+        if verdict.kind == "first":
+            # after a loop set off by the other stream, a late message of this stream from before
+            # the loop is stale: it must not start this stream's new segment (then reset again)
+            other_ns = self._newest_odom_ns if what == "cloud" else self._newest_cloud_ns
+            ahead_ns = stamp_ns - other_ns if other_ns is not None else 0
+            if self.counters.resets and ahead_ns > max(clock.jump_back_ns, stream_time.LOOP_PERIODS * verdict.period_ns):
+                clock.start_ns = clock.newest_ns = None
+                self._drop("out_of_order", f"{what} at {stamp_ns} ns is from before the loop "
+                           f"({ahead_ns / 1e9:.3f} s ahead of the other stream)")
+                return False
         if verdict.kind == "loop":
             self.reset(f"{what} time jumped back {verdict.behind_ns / 1e9:.3f} s: a loop")
         elif verdict.missing:

@@ -46,6 +46,7 @@ class StreamClock:
         self.start_ns: int | None = None
         self.newest_ns: int | None = None
         self._steps_ns: collections.deque[int] = collections.deque(maxlen=PERIOD_HISTORY)
+        self._taken_since_start = 0
 
     @property
     def period_ns(self) -> int:
@@ -68,6 +69,7 @@ class StreamClock:
             return StampVerdict("bad_stamp", period_ns=period)
         if newest is None or self.start_ns is None:
             self.start_ns = self.newest_ns = stamp_ns
+            self._taken_since_start = 1
             return StampVerdict("first", period_ns=period)
         if stamp_ns > newest:
             step = stamp_ns - newest
@@ -76,11 +78,15 @@ class StreamClock:
                 missing = max(int(round(step / period)) - 1, 0)
             self._steps_ns.append(step)
             self.newest_ns = stamp_ns
+            self._taken_since_start += 1
             return StampVerdict("ok", missing=missing, period_ns=period)
         behind = newest - stamp_ns
-        loop = (stamp_ns <= self.start_ns < newest or behind > self.jump_back_ns
-                or (period > 0 and behind > LOOP_PERIODS * period))
+        # back to (or before) the stream's first stamp is a loop once the stream has run a few
+        # messages (a short bag replayed); right after the start it is jitter or a repeat
+        to_start = stamp_ns <= self.start_ns and self._taken_since_start >= 3
+        loop = to_start or behind > self.jump_back_ns or (period > 0 and behind > LOOP_PERIODS * period)
         if loop:
             self.start_ns = self.newest_ns = stamp_ns
+            self._taken_since_start = 1
             return StampVerdict("loop", behind_ns=behind, period_ns=period)
         return StampVerdict("out_of_order", behind_ns=behind, period_ns=period)

@@ -1,0 +1,40 @@
+"""pipeline.stream_time: the per-stream stamp rules the core and the node share (issue 12)."""
+from __future__ import annotations
+
+from dsmnet_ros.pipeline.stream_time import StreamClock
+
+MS = 1_000_000
+
+
+def _feed(clock: StreamClock, stamps) -> list[str]:
+    return [clock.judge(s).kind for s in stamps]
+
+
+def test_stamp_zero_negative_and_order():
+    clock = StreamClock(jump_back_ns=1000 * MS)
+    assert _feed(clock, [0, -5, 1000 * MS, 1100 * MS, 1100 * MS, 1050 * MS]) == \
+        ["bad_stamp", "bad_stamp", "first", "ok", "out_of_order", "out_of_order"]
+
+
+def test_transport_gap_counts_the_missing_messages_once_the_period_is_known():
+    clock = StreamClock(jump_back_ns=1000 * MS)
+    stamps = [1000 * MS + 100 * MS * i for i in range(10)]
+    assert all(clock.judge(s).missing == 0 for s in stamps)
+    assert clock.period_ns == 100 * MS
+    verdict = clock.judge(stamps[-1] + 400 * MS)  # three messages never came
+    assert verdict.kind == "ok" and verdict.missing == 3
+    assert clock.judge(stamps[-1] + 520 * MS).missing == 0  # jitter is not a gap
+
+
+def test_short_loop_and_jump_back_by_periods_reset_jitter_does_not():
+    clock = StreamClock(jump_back_ns=1000 * MS)
+    loop = [1000 * MS + 100 * MS * i for i in range(8)]  # 0.7 s: shorter than jump_back
+    assert _feed(clock, loop) == ["first"] + ["ok"] * 7
+    assert clock.judge(loop[0]).kind == "loop"  # back to the start: a bag loop
+    assert _feed(clock, loop[1:]) == ["ok"] * 7
+    assert clock.judge(loop[-1] - 50 * MS).kind == "out_of_order"  # half a period: reordering
+    for i in range(8, 20):
+        clock.judge(1000 * MS + 100 * MS * i)
+    assert clock.judge(1000 * MS + 100 * MS * 19 - 600 * MS).kind == "loop"  # 6 periods back
+    fresh = StreamClock(jump_back_ns=1000 * MS)
+    assert _feed(fresh, [5000 * MS, 4990 * MS, 5000 * MS]) == ["first", "out_of_order", "out_of_order"]
