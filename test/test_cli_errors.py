@@ -192,23 +192,35 @@ def test_refine_bag_signal_leaves_no_partial_output(tmp_path, signum):
 # ---- the node's start-up errors ---------------------------------------------------------------
 
 @pytest.mark.parametrize("case", ["missing_params_file", "broken_params_file", "extra_argument",
-                                  "misspelled_parameter"])
+                                  "misspelled_parameter", "missing_weights", "corrupt_weights", "cuda_without_gpu"])
 def test_refiner_start_errors_are_one_line_exit_2(tmp_path, case):
     from ros_helpers import refiner_executable
 
+    if case == "cuda_without_gpu":
+        import torch
+
+        if torch.cuda.is_available():
+            pytest.skip("this machine has a GPU")
     broken = tmp_path / "broken.yaml"
     broken.write_text("refiner:\n  ros__parameters: [window\n")
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a torch file" * 100)
+    dsmnet = ["--ros-args", "-p", "backend.name:=dsmnet"]
     args = {"missing_params_file": ["--ros-args", "--params-file", str(tmp_path / "none.yaml")],
             "broken_params_file": ["--ros-args", "--params-file", str(broken)],
             "extra_argument": ["surplus"],
-            "misspelled_parameter": ["--ros-args", "-p", "window.sise:=3"]}[case]
+            "misspelled_parameter": ["--ros-args", "-p", "window.sise:=3"],
+            "missing_weights": [*dsmnet, "-p", f"backend.dsmnet.weights:={tmp_path / 'none.pt'}"],
+            "corrupt_weights": [*dsmnet, "-p", f"backend.dsmnet.weights:={corrupt}"],
+            "cuda_without_gpu": [*dsmnet, "-p", "backend.dsmnet.device:=cuda"]}[case]
     done = subprocess.run([str(refiner_executable()), *args], env=ros_env(), capture_output=True, timeout=120)
     err = done.stderr.decode()
     assert done.returncode == 2, err
     lines = [line for line in err.splitlines() if line.strip() and "tf2_ros" not in line]
     assert len(lines) == 1 and "Traceback" not in err, err
     expected = {"missing_params_file": "does not exist", "broken_params_file": "not valid YAML",
-                "extra_argument": "surplus", "misspelled_parameter": "did you mean 'window.size'"}[case]
+                "extra_argument": "surplus", "misspelled_parameter": "did you mean 'window.size'",
+                "missing_weights": "none.pt", "corrupt_weights": "corrupt.pt", "cuda_without_gpu": "cuda"}[case]
     assert expected in lines[0], err
 
 
