@@ -4,6 +4,7 @@ an unusable backend rejected live, and no half-written file when killed during ~
 from __future__ import annotations
 
 import signal
+import time
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -255,3 +256,52 @@ def test_sigterm_during_save_map_leaves_no_partial_file(tmp_path):
     assert rc == 0, log
     leftovers = [p.name for p in out_dir.iterdir() if "partial" in p.name] if out_dir.exists() else []
     assert leftovers == [], (leftovers, log)
+
+
+def test_backend_that_fails_every_window_is_an_error():
+    """In-process node (the DDS-free part of the same code): a backend that raises on every window
+    keeps the priors (drops.backend_error) and turns /diagnostics to ERROR naming the backend."""
+    import rclpy
+
+    from dsmnet_ros.nodes.refiner import RefinerNode
+
+    class Failing:
+        name = "failing"
+        device = "cpu"
+
+        def refine(self, window):
+            raise RuntimeError("no solution")
+
+        def reset(self):
+            pass
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    overrides = [Parameter("backend.name", value="passthrough"), Parameter("window.size", value=2),
+                 Parameter("window.stride", value=1), Parameter("keyframes.min_translation_m", value=0.05),
+                 Parameter("output.diagnostics_period_s", value=0.0), Parameter("map.publish_period_s", value=0.0)]
+    node = RefinerNode(context=context, namespace="failing", parameter_overrides=overrides)
+    try:
+        capture = make_capture(12, points_per_frame=500)
+        node._on_odom(odometry(capture.T_odom_sensor[0], capture.stamps_ns[0]))
+        node._on_points(cloud_xyz(capture.clouds_sensor[0], capture.stamps_ns[0]))
+        deadline = time.monotonic() + 20.0
+        while node.counters()["frames_processed"] < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert _byte(node.health(node.counters())[0]) == _byte(DiagnosticStatus.OK)
+        with node._core_lock:  # after the first cloud: profile 'auto' has built its backend by then
+            node.core.backend = Failing()
+        for i in range(1, 12):
+            node._on_odom(odometry(capture.T_odom_sensor[i], capture.stamps_ns[i]))
+            node._on_points(cloud_xyz(capture.clouds_sensor[i], capture.stamps_ns[i]))
+        deadline = time.monotonic() + 20.0
+        while node.counters()["frames_processed"] < 12 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        counts = node.counters()
+        assert counts["drops"]["backend_error"] >= 5, {k: v for k, v in counts.items() if not isinstance(v, float)}
+        level, message = node.health(counts)
+        assert _byte(level) == _byte(DiagnosticStatus.ERROR) and "'passthrough' failed" in message, message
+    finally:
+        node.stop_worker()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
