@@ -305,3 +305,26 @@ def test_backend_that_fails_every_window_is_an_error():
         node.stop_worker()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_best_effort_publisher_against_the_reliable_default_is_named_with_the_fix(tmp_path):
+    """The default input QoS is reliable; a best-effort driver gets a warning naming the fix."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    log_path = tmp_path / "refiner.log"
+    proc = start_refiner(log_path=log_path)
+    driver = Driver()
+    try:
+        assert driver.wait_connected()
+        best_effort = driver.node.create_publisher(PointCloud2, "/points",
+                                                   QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT))
+        assert driver.wait(lambda: "offers a QoS incompatible" in log_path.read_text(errors="replace"), 20.0), \
+            log_path.read_text(errors="replace")
+        assert best_effort.get_subscription_count() == 0
+    finally:
+        driver.close()
+        rc, _ = interrupt(proc, timeout_s=20.0)
+        proc.communicate()
+    log = log_path.read_text(errors="replace")
+    assert "-p input.reliability:=best_effort" in log and "(reliable)" in log, log
