@@ -163,6 +163,12 @@ class GraphConfig:
                                           lo=0.0, hi=10.0)
     odom_sigma_rot_deg_per_m: float = _leaf(0.1, "... plus this many degrees per metre travelled",
                                             lo=0.0, hi=100.0)
+    anchor_sigma_m: float = _leaf(0.05, "every keyframe is also softly anchored to its input pose: "
+                                  "translation sigma at the start", lo=1e-6, hi=1e6)
+    anchor_per_m: float = _leaf(0.01, "... growing by this fraction of the path travelled (0 disables "
+                                "the anchors)", lo=0.0, hi=10.0)
+    anchor_sigma_deg: float = _leaf(0.5, "... rotation sigma at the start (deg)", lo=1e-6, hi=180.0)
+    anchor_deg_per_m: float = _leaf(0.1, "... growing by this many degrees per metre", lo=0.0, hi=100.0)
     prior_sigma_m: float = _leaf(1e-3, "prior on the first keyframe (it defines the map frame)",
                                  lo=1e-9, hi=100.0)
     prior_sigma_deg: float = _leaf(1e-2, "... its rotation sigma (deg)", lo=1e-9, hi=180.0)

@@ -60,7 +60,9 @@ refiner:
       odom_sigma_rot_per_deg: 0.03
       odom_sigma_rot_deg_per_m: 0.5
       registration_point_sigma_m: 0.02
-      registration_effective_points: 20.0
+      # weak window registrations: at this scale a 16-beam GICP step is off by ~1 deg / 2-3 cm
+      # (measured on training seeds), no better than the odometry; loops over submaps carry more
+      registration_effective_points: 5.0
       registration_sigma_min_m: 0.0005
       registration_degenerate_sigma_m: 0.01
       registration_max_distance_m: 0.05
@@ -73,5 +75,9 @@ refiner:
       loop_downsampling_m: 0.01
       loop_inlier_distance_m: 0.01
       loop_min_inlier_ratio: 0.6
+      anchor_sigma_m: 0.01
+      anchor_per_m: 0.01
+      anchor_sigma_deg: 0.3
+      anchor_deg_per_m: 0.2
       refuse_translation_m: 0.002
       refuse_rotation_deg: 0.1

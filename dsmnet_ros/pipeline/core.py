@@ -150,6 +150,7 @@ class RefinerCore:
         # stamp rules per stream (pipeline.stream_time); the period estimates survive resets
         jump_ns = int(self.config.sync.time_jump_back_s * 1e9)
         self._stream_clocks = {"cloud": StreamClock(jump_ns), "odometry": StreamClock(jump_ns)}
+        self._newest_before_loop: dict[str, int | None] = {}
         self._events: collections.deque[tuple[str, str]] = collections.deque(maxlen=1000)
         self._build_state()
 
@@ -356,17 +357,24 @@ class RefinerCore:
             self._drop("out_of_order", f"{what} at {stamp_ns} ns is {verdict.behind_ns / 1e9:.3f} s "
                        "behind the newest")
             return False
-        if verdict.kind == "first":
+        if verdict.kind == "first" and self.counters.resets:
             # after a loop set off by the other stream, a late message of this stream from before
-            # the loop is stale: it must not start this stream's new segment (then reset again)
+            # the loop is stale: it must not start this stream's new segment (then reset again).
+            # Stale: far ahead of the other stream's new segment, or a few periods ahead of it and
+            # not newer than this stream was before the loop.
             other_ns = self._newest_odom_ns if what == "cloud" else self._newest_cloud_ns
             ahead_ns = stamp_ns - other_ns if other_ns is not None else 0
-            if self.counters.resets and ahead_ns > max(clock.jump_back_ns, stream_time.LOOP_PERIODS * verdict.period_ns):
+            before_ns = self._newest_before_loop.get(what)
+            stale = ahead_ns > clock.jump_back_ns or (
+                before_ns is not None and stamp_ns <= before_ns and verdict.period_ns > 0
+                and ahead_ns > stream_time.LOOP_PERIODS * verdict.period_ns)
+            if stale:
                 clock.start_ns = clock.newest_ns = None
                 self._drop("out_of_order", f"{what} at {stamp_ns} ns is from before the loop "
                            f"({ahead_ns / 1e9:.3f} s ahead of the other stream)")
                 return False
         if verdict.kind == "loop":
+            self._newest_before_loop = {"cloud": self._newest_cloud_ns, "odometry": self._newest_odom_ns}
             self.reset(f"{what} time jumped back {verdict.behind_ns / 1e9:.3f} s: a loop")
         elif verdict.missing:
             self.counters.drops["transport_gap"] += verdict.missing
@@ -568,7 +576,10 @@ class RefinerCore:
             if after.matched < 6:
                 continue
             T_rel = invert(T_refined[j - 1]) @ T_refined[j]
-            self.graph.add_registration(keyframes[j - 1].index, keyframes[j].index, T_rel, after.information)
+            if np.allclose(T_rel, invert(priors[j - 1]) @ priors[j], rtol=0.0, atol=1e-9):
+                continue  # the backend kept this keyframe's prior step (a rejected registration)
+            T_rel = self.graph.add_registration(keyframes[j - 1].index, keyframes[j].index, T_rel,
+                                                after.information)
             # start the new keyframe where its registration put it, relative to the window's
             # keyframe before it as the graph has it
             self.graph.set_initial(keyframes[j].index, self.graph.estimate(keyframes[j - 1].index) @ T_rel)

@@ -101,7 +101,7 @@ def clamp_information(information: np.ndarray, config: GraphConfig) -> np.ndarra
     max_rot = 1.0 / np.radians(config.registration_sigma_min_deg) ** 2
     max_trans = 1.0 / config.registration_sigma_min_m ** 2
     cap = np.where(is_rot, max_rot, max_trans)
-    w = np.clip(w, 1e-9, cap)
+    w = np.minimum(w, cap)
     # degeneracy: a direction the scan pins worse than the degenerate sigma carries no
     # information at all (its registration estimate is where the optimiser happened to stop,
     # and such errors add up from keyframe to keyframe); the odometry alone decides it
@@ -113,8 +113,28 @@ def clamp_information(information: np.ndarray, config: GraphConfig) -> np.ndarra
     best_rot = w[is_rot].max() if is_rot.any() else 0.0
     best_trans = w[~is_rot].max() if (~is_rot).any() else 0.0
     floor = np.where(is_rot, np.maximum(min_rot, ratio * best_rot), np.maximum(min_trans, ratio * best_trans))
-    w = np.where(w < floor, 1e-9, w)
+    # "no information" is 1e-8 of the strongest direction, not 0: gtsam factors the matrix
+    # (Cholesky), and a condition number beyond ~1e12 turns the noise model into rounding noise
+    tiny = 1e-8 * max(float(w.max()), 1e-12)
+    w = np.where(w < floor, tiny, np.maximum(w, tiny))
     return (V * w) @ V.T
+
+
+def project_measurement(T_measured: np.ndarray, T_predicted: np.ndarray, information: np.ndarray) -> np.ndarray:
+    """The measured relative pose with its unmeasured part replaced by the prediction.
+
+    A registration says nothing along its degenerate directions (their information was zeroed
+    by :func:`clamp_information`), yet its pose has *some* value there: where the optimiser
+    stopped, e.g. a corridor scan slid along the axis. Left in, that value leaks into the other
+    directions through the pose's rotation. So the measurement is ``T_pred @ exp(P xi)``, with
+    ``xi = log(T_pred^-1 T_meas)`` and ``P`` the projection onto the informed eigen-directions.
+    """
+    gtsam = _gtsam()
+    xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_predicted) @ T_measured)), dtype=np.float64).reshape(6)
+    w, V = np.linalg.eigh(0.5 * (information + information.T))
+    informed = V[:, w > 1e-6 * max(float(w.max()), 1e-12)]
+    xi = informed @ (informed.T @ xi)
+    return T_predicted @ matrix(gtsam.Pose3.Expmap(xi))
 
 
 @dataclass
@@ -159,6 +179,8 @@ class PoseGraph:
         self._cov: list[np.ndarray | None] = []
         self._pending_loops: list[LoopFactor] = []
         self._n_factors = 0  # factors handed to iSAM2 so far (indices for removal)
+        self._path_m = 0.0  # odometry path length so far
+        self._anchors: list[tuple[int, np.ndarray, np.ndarray]] = []  # (keyframe, input pose, sigmas)
         self.stats = GraphStats()
         self._registration_kernel = self._kernel(config.registration_kernel, config.registration_kernel_k)
 
@@ -201,6 +223,18 @@ class PoseGraph:
             self._graph.add(gtsam.BetweenFactorPose3(key(index - 1), key(index), pose3(step),
                                                      gtsam.noiseModel.Diagonal.Sigmas(sig)))
             self.stats.odometry_factors += 1
+            self._path_m += float(np.linalg.norm(step[:3, 3]))
+            c = self.config
+            if c.anchor_per_m > 0:
+                # the input's own pose, as a weak absolute prior whose sigma grows with the path:
+                # a drift-free input keeps registrations from walking away from it, a drifting
+                # one lets them correct it (a loose spring per keyframe, not a constraint)
+                sigma_t = c.anchor_sigma_m + c.anchor_per_m * self._path_m
+                sigma_r = np.radians(c.anchor_sigma_deg + c.anchor_deg_per_m * self._path_m)
+                anchor = np.array([sigma_r] * 3 + [sigma_t] * 3)
+                self._graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_odom_sensor),
+                                                       gtsam.noiseModel.Diagonal.Sigmas(anchor)))
+                self._anchors.append((index, T_odom_sensor.copy(), anchor))
         self._values.insert(key(index), pose3(T_init))
         self._estimates.append(orthonormalize(T_init))
         self._T_odom.append(T_odom_sensor.copy())
@@ -223,19 +257,26 @@ class PoseGraph:
         self._estimates[index] = orthonormalize(np.asarray(T_map_sensor, dtype=np.float64))
         return True
 
-    def add_registration(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> None:
-        """A robust between(x_i, x_j) factor from a backend's refined relative pose."""
+    def add_registration(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> np.ndarray:
+        """A robust between(x_i, x_j) factor from a backend's refined relative pose; returns the
+        measurement as added (its degenerate part replaced by the prediction)."""
         gtsam = _gtsam()
         info = clamp_information(information, self.config)
+        # the prediction of x_i^-1 x_j: the odometry's own relative motion (estimates of keyframes
+        # not yet handed to iSAM2 may have been moved to their registration by set_initial)
+        T_i_j = project_measurement(T_i_j, invert(self._T_odom[i]) @ self._T_odom[j], info)
         noise = self._robust(gtsam.noiseModel.Gaussian.Information(info), self._registration_kernel)
         self._graph.add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), noise))
         self.stats.registration_factors += 1
+        return T_i_j
 
     def add_loop(self, old: int, new: int, T_old_new: np.ndarray, information: np.ndarray) -> None:
         """A loop-closure factor, added at the next :meth:`update` after the other new factors,
         and removed again there if it does not agree with the rest of the graph."""
         info = clamp_information(information, self.config)
-        self._pending_loops.append(LoopFactor(old, new, np.asarray(T_old_new, dtype=np.float64).copy(), info))
+        T_old_new = project_measurement(np.asarray(T_old_new, dtype=np.float64),
+                                        invert(self._estimates[old]) @ self._estimates[new], info)
+        self._pending_loops.append(LoopFactor(old, new, T_old_new, info))
 
     # ---- solving -----------------------------------------------------------------------------
     def update(self) -> None:
@@ -261,7 +302,16 @@ class PoseGraph:
         self.stats.last_update_s = time.perf_counter() - t0
 
     def _graph_error(self) -> float:
-        return float(self._isam.getFactorsUnsafe().error(self._isam.calculateEstimate()))
+        """Error of every factor except the input anchors (a loop may pull the poses away from a
+        drifting input: that is what it is for; the test is whether it bends the odometry and
+        the registrations)."""
+        gtsam = _gtsam()
+        estimate = self._isam.calculateEstimate()
+        total = float(self._isam.getFactorsUnsafe().error(estimate))
+        for index, T_input, sigmas in self._anchors:
+            xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ matrix(estimate.atPose3(key(index)))))).reshape(6)
+            total -= 0.5 * float(np.sum((xi / sigmas) ** 2))
+        return total
 
     def _add_loops(self) -> None:
         """Add the pending loop factors one by one. Each is Gaussian (a robust kernel would ignore
