@@ -48,6 +48,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(config/profiles/object.yaml, vehicle.yaml) explicitly, the hand-set "
                              "settings; 'auto', 'object' or 'vehicle' gives that profile to the core "
                              "with nothing else set, as a user's run without flags ('auto')")
+    parser.add_argument("--suite", choices=("train", "eval"), default=None,
+                        help="run the pose-graph scenario suite instead (dsmnet_ros.eval.suite): "
+                             "objects, a corridor, a street loop and a street x gt+noise, gt+drift "
+                             "and real odometry; 'train' builds it from training seeds (for tuning), "
+                             "'eval' from evaluation seeds (the table in --results)")
+    parser.add_argument("--suite-backends", nargs="+", default=["passthrough", "gicp"],
+                        help="backends of the suite (default: passthrough gicp)")
+    parser.add_argument("--suite-cases", nargs="+", default=None,
+                        help="scene:odometry cases of the suite (default: all 12)")
+    parser.add_argument("--suite-seeds", nargs="+", type=int, default=None,
+                        help="seeds of the suite (default: the split's first)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--quiet", action="store_true", help="print only the final tables")
 
@@ -87,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(max(1, args.threads))
     except ImportError:
         pass
+    if args.suite is not None:
+        return run_suite(args)
     config = config_from_args(args)
     log = None if args.quiet else (lambda msg: print(msg, flush=True))
     results = bench.run_benchmark(config, log=log)
@@ -109,4 +122,37 @@ def run(args: argparse.Namespace) -> int:
         print()
         print(bench.vehicle_table_markdown(results))
     print(f"\nwrote {results_path}, {chart}, {raw} ({results.wall_s / 60:.1f} min)")
+    return 0
+
+
+def run_suite(args: argparse.Namespace) -> int:
+    """``--suite``: every case x backend, the table into --results' ``suite_<split>`` section."""
+    import time
+
+    from dsmnet_ros.eval import suite
+
+    cases = suite.DEFAULT_CASES
+    if args.suite_cases:
+        try:
+            cases = tuple(tuple(c.split(":", 1)) for c in args.suite_cases)  # type: ignore[misc]
+        except ValueError as err:
+            raise ValueError(f"--suite-cases: expected scene:odometry, got {args.suite_cases}") from err
+        for scene, odometry in cases:
+            if scene not in suite.SCENES or odometry not in suite.SUITE_ODOMETRIES:
+                raise ValueError(f"--suite-cases: {scene}:{odometry} is unknown (scenes {', '.join(suite.SCENES)}; "
+                                 f"odometries {', '.join(suite.SUITE_ODOMETRIES)})")
+    log = None if args.quiet else (lambda msg: print(msg, flush=True))
+    t0 = time.perf_counter()
+    rows = suite.run_suite(split=args.suite, backends=args.suite_backends, cases=cases,
+                           seeds=args.suite_seeds, log=log)
+    wall = time.perf_counter() - t0
+    command = ("dsmnet benchmark " + " ".join(shlex.quote(a) for a in sys.argv[2:])).strip()
+    body = suite.suite_markdown(rows, command) + f"\nMachine: {bench.machine_description()}; {wall / 60:.1f} min.\n"
+    update_section(args.results, f"suite_{args.suite}", body)
+    raw = args.json or Path("out") / "benchmark" / f"suite_{args.suite}.json"
+    atomic_write_text(raw, json.dumps({"command": command, "wall_s": wall, "rows": suite.rows_as_dicts(rows)},
+                                      indent=1, default=float) + "\n")
+    print()
+    print(body)
+    print(f"wrote {args.results} (section suite_{args.suite}) and {raw} ({wall / 60:.1f} min)")
     return 0
