@@ -38,3 +38,36 @@ def test_short_loop_and_jump_back_by_periods_reset_jitter_does_not():
     assert clock.judge(1000 * MS + 100 * MS * 19 - 600 * MS).kind == "loop"  # 6 periods back
     fresh = StreamClock(jump_back_ns=1000 * MS)
     assert _feed(fresh, [5000 * MS, 4990 * MS, 5000 * MS]) == ["first", "out_of_order", "out_of_order"]
+
+
+def test_core_loop_with_the_other_stream_lagging_resets_once():
+    """The odometry loops first while clouds of the old pass are still queued (a slow cloud
+    callback): those stale clouds are dropped, the new pass goes on, one reset only."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from pipeline_scene import make_capture
+
+    from dsmnet_ros.config import RefinerConfig
+    from dsmnet_ros.pipeline.core import RefinerCore
+
+    capture = make_capture(30, points_per_frame=600)
+    s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
+    config = RefinerConfig()
+    config.backend.name = "passthrough"
+    core = RefinerCore(config)
+    for i in range(20):
+        core.add_odometry(s[i], T[i])
+        core.add_cloud(s[i], clouds[i])
+    for i in range(20, 30):
+        core.add_odometry(s[i], T[i])
+    for i in range(12):  # the loop, on odometry first
+        core.add_odometry(s[i], T[i])
+    for i in range(20, 30):  # the old pass's clouds, late
+        core.add_cloud(s[i], clouds[i])
+    for i in range(12):
+        core.add_cloud(s[i], clouds[i])
+    assert core.counters.resets == 1, core.drain_events()
+    assert core.counters.drops["out_of_order"] == 10
+    assert core.trajectory()[0][0] == s[0]
