@@ -360,14 +360,16 @@ class RefinerCore:
         if verdict.kind == "first" and self.counters.resets:
             # after a loop set off by the other stream, a late message of this stream from before
             # the loop is stale: it must not start this stream's new segment (then reset again).
-            # Stale: far ahead of the other stream's new segment, or a few periods ahead of it and
-            # not newer than this stream was before the loop.
+            # Stale: far ahead of the other stream's new pass, or a few periods ahead of it and
+            # within the other stream's old pass (not newer than it was before the loop).
+            other = "odometry" if what == "cloud" else "cloud"
             other_ns = self._newest_odom_ns if what == "cloud" else self._newest_cloud_ns
             ahead_ns = stamp_ns - other_ns if other_ns is not None else 0
-            before_ns = self._newest_before_loop.get(what)
+            few_periods_ns = stream_time.LOOP_PERIODS * verdict.period_ns
+            other_before_ns = self._newest_before_loop.get(other)
             stale = ahead_ns > clock.jump_back_ns or (
-                before_ns is not None and stamp_ns <= before_ns and verdict.period_ns > 0
-                and ahead_ns > stream_time.LOOP_PERIODS * verdict.period_ns)
+                other_before_ns is not None and verdict.period_ns > 0 and ahead_ns > few_periods_ns
+                and stamp_ns <= other_before_ns + few_periods_ns)
             if stale:
                 clock.start_ns = clock.newest_ns = None
                 self._drop("out_of_order", f"{what} at {stamp_ns} ns is from before the loop "
