@@ -41,3 +41,31 @@ refiner:
         prior_sigma_m: 0.05
         prior_sigma_deg: 2.0
         max_points_per_frame: 6000
+    graph:
+      # street scale: the built-in defaults (dsmnet_ros.config.GraphConfig), listed so that this
+      # file sets the same keys as object.yaml. Chosen on TRAINING seeds only.
+      odom_sigma_trans_m: 0.01
+      odom_sigma_trans_per_m: 0.03
+      odom_sigma_rot_deg: 0.1
+      odom_sigma_rot_per_deg: 0.03
+      odom_sigma_rot_deg_per_m: 0.1
+      registration_point_sigma_m: 0.03
+      registration_effective_points: 200.0
+      registration_sigma_min_m: 0.002
+      registration_degenerate_sigma_m: 0.02
+      registration_max_distance_m: 0.5
+      loop_radius_m: 10.0
+      loop_min_gap_keyframes: 6
+      loop_min_path_m: 3.0
+      loop_every_keyframes: 2
+      loop_submap_keyframes: 5
+      loop_max_correspondence_m: 2.0
+      loop_downsampling_m: 0.25
+      loop_inlier_distance_m: 0.2
+      loop_min_inlier_ratio: 0.6
+      anchor_sigma_m: 0.05
+      anchor_per_m: 0.01
+      anchor_sigma_deg: 0.5
+      anchor_deg_per_m: 0.1
+      refuse_translation_m: 0.02
+      refuse_rotation_deg: 0.2
