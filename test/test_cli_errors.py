@@ -247,3 +247,8 @@ def test_ply_and_tum_writers_raise_typed_errors(tmp_path):
     with pytest.raises(InputFileError, match="malformed PLY"):
         read_ply(tmp_path / "b.ply")
     assert not list(tmp_path.glob("*.partial")) and not list(tmp_path.glob(".*partial"))
+
+
+def test_unknown_subcommand_is_one_line(capsys):
+    assert cli.main(["refine-bags", "x"]) == 2
+    _one_line_error(capsys, "unknown command 'refine-bags'", "refine-bag")

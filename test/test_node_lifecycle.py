@@ -7,6 +7,7 @@ import signal
 import time
 
 import numpy as np
+import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
 from node_harness import Driver, cloud_xyz, odometry
 from pipeline_scene import make_capture
@@ -229,7 +230,8 @@ def test_stalled_worker_is_an_error_in_diagnostics(tmp_path):
         proc.communicate()
 
 
-def test_sigterm_during_save_map_leaves_no_partial_file(tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP])
+def test_signal_during_save_map_leaves_no_partial_file(tmp_path, signum):
     capture = make_capture(30, points_per_frame=4000)
     out_dir = tmp_path / "out"
     log_path = tmp_path / "refiner.log"
@@ -245,7 +247,7 @@ def test_sigterm_during_save_map_leaves_no_partial_file(tmp_path):
         assert driver.save_client.wait_for_service(timeout_sec=10.0)
         driver.save_client.call_async(__import__("std_srvs.srv", fromlist=["Trigger"]).Trigger.Request())
         driver.spin(0.0)
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signum)
         rc = proc.wait(timeout=30.0)
     finally:
         driver.close()
@@ -253,7 +255,7 @@ def test_sigterm_during_save_map_leaves_no_partial_file(tmp_path):
             proc.kill()
         proc.communicate()
     log = log_path.read_text(errors="replace")
-    assert rc == 0, log
+    assert rc == 0 and "shutdown: processed" in log, log
     leftovers = [p.name for p in out_dir.iterdir() if "partial" in p.name] if out_dir.exists() else []
     assert leftovers == [], (leftovers, log)
 

@@ -726,7 +726,9 @@ def main(argv: list[str] | None = None) -> int:
     # Installed before the node is built: loading a backend (torch, weights) takes seconds, and a
     # signal in that time must still end in the ordered shutdown below, not a traceback.
     stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # SIGHUP too (a closed terminal): the same ordered shutdown, no half-written ~/save_map file
+    previous = {sig: signal.signal(sig, lambda *_: stop.set())
+                for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
     try:
         node = RefinerNode()
     except (DsmnetError, ParameterException) as err:

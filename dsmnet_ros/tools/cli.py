@@ -83,7 +83,6 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
         parser = build_parser()
         if argv and argv[0] not in ("-h", "--help"):
-            parser.print_usage(sys.stderr)
             print(f"dsmnet: error: unknown command {argv[0]!r} (choose from {', '.join(SUBCOMMANDS)})",
                   file=sys.stderr)
             return 2
