@@ -223,6 +223,12 @@ def test_refine_bag_refuses_to_overwrite(tmp_path: Path, capsys: pytest.CaptureF
     assert cli.main(["refine-bag", str(bag_path), "--out", str(out), "--backend", "passthrough", "-q"]) == 2
     assert "r_map.ply" in capsys.readouterr().err
     assert (tmp_path / "r_map.ply").read_text() == "keep me" and not out.exists()
+    # --overwrite replaces only what refine-bag writes: a text file named r_map.ply is not a PLY
+    assert cli.main(["refine-bag", str(bag_path), "--out", str(out), "--backend", "passthrough", "-q",
+                     "--overwrite"]) == 2
+    assert "r_map.ply" in capsys.readouterr().err and (tmp_path / "r_map.ply").read_text() == "keep me"
+    (tmp_path / "r_map.ply").unlink()
+    assert cli.main(["refine-bag", str(bag_path), "--out", str(out), "--backend", "passthrough", "-q"]) == 0
     assert cli.main(["refine-bag", str(bag_path), "--out", str(out), "--backend", "passthrough", "-q",
                      "--overwrite"]) == 0
     assert read_ply(tmp_path / "r_map.ply")["points"].shape[0] > 0
