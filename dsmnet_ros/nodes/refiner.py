@@ -111,16 +111,26 @@ class _Throttle:
 class _Snapshot:
     """What timers and services read, so they never wait for a window being refined.
 
-    The worker replaces it (one attribute assignment) after every item it handles; the map and
-    trajectory arrays are rebuilt only when a keyframe, a window or a reset changed them.
+    The worker replaces it (one attribute assignment) after every item it handles; the
+    trajectory arrays are rebuilt only when a keyframe, a window or a reset changed them. The map
+    is not in it: reading out the whole map costs O(voxels), so that is done at most once per
+    ``map.publish_period_s`` and only when the map changed (:class:`_MapReadout`).
     """
 
     counters: Counters
     pending_clouds: int
-    map_points: np.ndarray  # (M, 3) float32, map frame
-    map_counts: np.ndarray  # (M,) uint32 points fused per voxel
+    map_voxels: int
     stamps_ns: np.ndarray  # (N,) int64 keyframe stamps
     T_map_sensor: np.ndarray  # (N, 4, 4) float64
+
+
+@dataclass(frozen=True)
+class _MapReadout:
+    """The map as last read out (for ~/map and ~/save_map), and which state of the map it is."""
+
+    version: tuple[int, int, int]  # (core resets, id of the map object, map version)
+    points: np.ndarray  # (M, 3) float32, map frame, voxel-key order
+    counts: np.ndarray  # (M,) uint32 points fused per voxel
 
 
 class RefinerNode(Node):
@@ -141,6 +151,9 @@ class RefinerNode(Node):
                 "choose another backend, e.g. -p backend.name:=gicp)")
         self._core_lock = threading.Lock()
         self._snapshot = self._take_snapshot(None)
+        self._map_readout: _MapReadout | None = None
+        self._map_message: tuple[tuple[int, int, int], Any] | None = None  # (version, PointCloud2)
+        self._map_wanted = False  # the map timer found the worker busy: the worker reads it out
         self._pending_config: RefinerConfig | None = None
         self._throttle = _Throttle(self.config.output.log_throttle_s)
         self._counts_lock = threading.Lock()
@@ -424,6 +437,16 @@ class RefinerNode(Node):
                 self._handled += 1
                 self._last_handled_s = time.monotonic()
                 self._worker_busy = False
+            if self._map_wanted:
+                # the map timer fired while this worker held the core: read the map out for it now
+                # (at most once per publish period, and only when the map changed)
+                self._map_wanted = False
+                try:
+                    with self._core_lock:
+                        self._read_map()
+                    self._send_map()
+                except Exception as err:  # noqa: BLE001 - the worker must survive anything
+                    self.get_logger().error(f"map publication: {type(err).__name__}: {err}")
 
     def _handle(self, item: QueueItem) -> None:
         with self._core_lock:
@@ -468,29 +491,61 @@ class RefinerNode(Node):
         c = self.core.counters.copy()
         unchanged = previous is not None and (c.keyframes, c.windows, c.resets) == (
             previous.counters.keyframes, previous.counters.windows, previous.counters.resets)
+        map_voxels = len(self.core.map)  # O(1): the map itself is read out only to publish or save
         if unchanged:
-            return _Snapshot(c, self.core.pending_clouds, previous.map_points, previous.map_counts,
-                             previous.stamps_ns, previous.T_map_sensor)
+            return _Snapshot(c, self.core.pending_clouds, map_voxels, previous.stamps_ns, previous.T_map_sensor)
         stamps, poses = self.core.trajectory()
-        map_changed = previous is None or (c.windows, c.resets) != (previous.counters.windows,
-                                                                    previous.counters.resets)
-        if map_changed:
-            points, counts = self.core.map_points(), self.core.map.counts().astype(np.uint32)
-        else:
-            points, counts = previous.map_points, previous.map_counts
-        return _Snapshot(c, self.core.pending_clouds, points, counts, stamps, poses)
+        return _Snapshot(c, self.core.pending_clouds, map_voxels, stamps, poses)
+
+    def _map_version(self) -> tuple[int, int, int]:
+        return (self.core.counters.resets, id(self.core.map), self.core.map.version)
+
+    def _read_map(self) -> _MapReadout:
+        """The map read out, again only if it changed since the last read (call with the core
+        lock held): O(voxels log voxels) when it did, O(1) when not."""
+        version = self._map_version()
+        readout = self._map_readout
+        if readout is None or readout.version != version:
+            voxels = self.core.map.voxels.read()
+            readout = _MapReadout(version, voxels.points, voxels.counts.astype(np.uint32))
+            self._map_readout = readout
+        return readout
 
     # ---- timers ------------------------------------------------------------------------------
     def _publish_map(self) -> None:
-        points = self._snapshot.map_points
-        self.pub_map.publish(messages.cloud_message(PointCloud2, Header, self.config.frames.map_frame,
-                                                    self._stamp_ns or self.get_clock().now().nanoseconds,
-                                                    points))
+        """~/map on its period: the cached read-out, refreshed only when the map changed. The
+        timer never waits for a window: when the worker holds the core, it reads the map out
+        right after its current item and publishes it."""
+        if self._core_lock.acquire(blocking=False):
+            try:
+                self._read_map()
+            finally:
+                self._core_lock.release()
+        elif self._map_readout is None or self._map_readout.version != self._map_version():
+            self._map_wanted = True
+            return
+        self._send_map()
+
+    def _send_map(self) -> None:
+        """Publish the cached read-out; its message is built once per read-out (new stamp only)."""
+        readout = self._map_readout
+        if readout is None:
+            return
+        stamp_ns = self._stamp_ns or self.get_clock().now().nanoseconds
+        cached = self._map_message
+        if cached is None or cached[0] != readout.version:
+            msg = messages.cloud_message(PointCloud2, Header, self.config.frames.map_frame, stamp_ns,
+                                         readout.points)
+            self._map_message = (readout.version, msg)
+        else:
+            msg = cached[1]
+            messages.set_header_stamp(msg.header, int(stamp_ns))
+        self.pub_map.publish(msg)
 
     def counters(self) -> dict[str, Any]:
         """Merged core + node counters (what /diagnostics reports)."""
         snapshot = self._snapshot
-        c, pending, map_size = snapshot.counters, snapshot.pending_clouds, len(snapshot.map_points)
+        c, pending, map_size = snapshot.counters, snapshot.pending_clouds, snapshot.map_voxels
         drops = dict(c.drops)
         with self._counts_lock:
             node_drops = dict(self._node_drops)
@@ -595,8 +650,9 @@ class RefinerNode(Node):
     def save(self, directory: str | None = None) -> tuple[Path, Path]:
         """Write map.ply and trajectory.tum (atomically) into ``directory`` / output.output_dir."""
         out_dir = Path(directory or self.config.output.output_dir).expanduser()
-        snapshot = self._snapshot
-        ply = write_ply(out_dir / "map.ply", snapshot.map_points, count=snapshot.map_counts)
+        with self._core_lock:  # a save waits for at most the window in progress
+            snapshot, readout = self._snapshot, self._read_map()
+        ply = write_ply(out_dir / "map.ply", readout.points, count=readout.counts)
         tum = write_tum(out_dir / "trajectory.tum", snapshot.stamps_ns, snapshot.T_map_sensor)
         return ply, tum
 

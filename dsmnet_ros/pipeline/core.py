@@ -24,7 +24,7 @@ Data flow: a cloud waits (bounded) until odometry reaches its stamp, takes the i
 into the sensor frame if it came in the odom frame, and becomes a keyframe when the selector
 says so. Every ``stride`` keyframes a window of the last K goes to the backend
 (:func:`~dsmnet_ros.pipeline.backend.make_backend`); its refined poses replace the keyframes'
-``T_map_sensor``, its cloud is fused into the :class:`~dsmnet_ros.pipeline.map_fusion.VoxelMap`,
+``T_map_sensor``, its cloud is fused into the :class:`~dsmnet_ros.geometry.voxels.VoxelHashMap`,
 and the newest keyframe's correction becomes ``T_map_odom``. New keyframes start from
 ``T_map_odom @ T_odom_sensor``.
 
@@ -53,9 +53,8 @@ from dsmnet_ros.geometry.se3 import invert, orthonormalize, transform_points
 from dsmnet_ros.pipeline.backend import Backend, Window, make_backend
 from dsmnet_ros.pipeline.graph import GraphStats, PoseGraph
 from dsmnet_ros.pipeline.information import align, prepare_target
-from dsmnet_ros.pipeline.keyframe_map import KeyframeMap
+from dsmnet_ros.pipeline.keyframe_map import KeyframeMap, make_voxel_map
 from dsmnet_ros.pipeline.loops import LoopDetector
-from dsmnet_ros.pipeline.map_fusion import VoxelMap
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
 from dsmnet_ros.pipeline.profiles import ProfileChoice, ProfileHook
 from dsmnet_ros.pipeline import stream_time
@@ -169,7 +168,7 @@ class RefinerCore:
         self.loops = LoopDetector(c.graph)
         # the backends' window surfaces (PCS, MLS, or the window union), fused as they come: the
         # surface output, beside the raw keyframe map
-        self.surface = VoxelMap(c.map.voxel_size_m, c.map.max_voxels)
+        self.surface = make_voxel_map(c.map.voxel_size_m, c.map.max_voxels)
         self._keyframes: list[Keyframe] = []
         self._odom_covariance: np.ndarray | None = None
         self._graph_stats_base = GraphStats()

@@ -5,13 +5,29 @@ fused with. After every graph update :meth:`KeyframeMap.update` fuses the keyfra
 never fused, and re-fuses (removes at the old pose, inserts at the new one) only those whose
 optimised pose moved by more than ``graph.refuse_translation_m`` / ``refuse_rotation_deg``.
 So each keyframe is in the map exactly once, and a loop closure straightens the whole map.
+
+The voxels live in a :class:`~dsmnet_ros.geometry.voxels.VoxelHashMap`, so fusing or re-fusing a
+keyframe costs O(its points), whatever the size of the map (``benchmarks/bench_keyframe_map.py``,
+docs/bench_keyframe_map.md). :attr:`KeyframeMap.version` changes whenever the voxels do, so
+readers (the node's map publication) read the map out again only when it changed.
 """
 from __future__ import annotations
 
 import numpy as np
 
 from dsmnet_ros.geometry.se3 import transform_points
-from dsmnet_ros.pipeline.map_fusion import VoxelMap, voxel_downsample
+from dsmnet_ros.geometry.voxels import VoxelHashMap
+from dsmnet_ros.pipeline.map_fusion import voxel_downsample
+
+#: hash-table slots to start with, at most: 16 MB of table and 28 MB of rows; a larger map
+#: doubles the table (a rehash, O(voxels), once per doubling)
+MAX_INITIAL_SLOTS = 1 << 20
+
+
+def make_voxel_map(voxel_size_m: float, max_voxels: int) -> VoxelHashMap:
+    """A voxel map sized ahead for ``max_voxels`` (two slots per voxel), up to
+    :data:`MAX_INITIAL_SLOTS`, so that a bounded map rarely or never rehashes."""
+    return VoxelHashMap(voxel_size_m, max_voxels, initial_capacity=min(2 * int(max_voxels), MAX_INITIAL_SLOTS))
 
 
 class KeyframeMap:
@@ -19,19 +35,21 @@ class KeyframeMap:
 
     def __init__(self, voxel_size_m: float, max_voxels: int, *, refuse_translation_m: float,
                  refuse_rotation_deg: float) -> None:
-        self.voxels = VoxelMap(voxel_size_m, max_voxels)
+        self.voxels = make_voxel_map(voxel_size_m, max_voxels)
         self.voxel_size_m = float(voxel_size_m)
         self.refuse_translation_m = float(refuse_translation_m)
         self.refuse_rotation_deg = float(refuse_rotation_deg)
         self._clouds: list[np.ndarray] = []
         self._fused: list[np.ndarray | None] = []
         self.refused = 0  # keyframes re-fused after their pose moved (since the last clear)
+        self.version = 0  # changes with every change of the voxels
 
     def clear(self) -> None:
         self.voxels.clear()
         self._clouds.clear()
         self._fused.clear()
         self.refused = 0
+        self.version += 1
 
     def __len__(self) -> int:
         return len(self.voxels)
@@ -75,6 +93,8 @@ class KeyframeMap:
                 self.refused += 1
             self.voxels.insert(transform_points(T_new_all[i], self._clouds[i]))
             self._fused[i] = T_new_all[i].copy()
+        if todo:
+            self.version += 1
         return len(todo)
 
     def points(self) -> np.ndarray:
