@@ -169,6 +169,12 @@ class GraphConfig:
                                 "the anchors)", lo=0.0, hi=10.0)
     anchor_sigma_deg: float = _leaf(0.5, "... rotation sigma at the start (deg)", lo=1e-6, hi=180.0)
     anchor_deg_per_m: float = _leaf(0.1, "... growing by this many degrees per metre", lo=0.0, hi=100.0)
+    anchor_white_correlation: float = _leaf(
+        -0.25, "the input counts as drift-free (white per-pose noise) when its step errors against "
+        "the registrations have a lag-1 autocorrelation at most this (white noise: -0.5); its "
+        "anchors then stop growing with the path", lo=-1.0, hi=1.0)
+    anchor_white_min_samples: int = _leaf(12, "... judged on at least this many consecutive steps",
+                                          lo=2, hi=100000)
     prior_sigma_m: float = _leaf(1e-3, "prior on the first keyframe (it defines the map frame)",
                                  lo=1e-9, hi=100.0)
     prior_sigma_deg: float = _leaf(1e-2, "... its rotation sigma (deg)", lo=1e-9, hi=180.0)
@@ -216,6 +222,8 @@ class GraphConfig:
     loop_inlier_distance_m: float = _leaf(0.2, "a verified loop has its points within this distance "
                                           "of the submap ...", lo=1e-5, hi=100.0)
     loop_min_inlier_ratio: float = _leaf(0.6, "... for at least this fraction of them", lo=0.0, hi=1.0)
+    loop_effective_points: float = _leaf(200.0, "independent correspondences a verified loop "
+                                         "registration (against a submap) is worth", lo=1.0, hi=1e6)
     loop_max_chi2: float = _leaf(30.0, "a loop is removed again when, once absorbed, it raises the "
                                  "error of the other factors by more than this (gtsam error units, "
                                  "half the chi-square)", lo=0.0, hi=1e9)

@@ -75,6 +75,7 @@ refiner:
       loop_downsampling_m: 0.01
       loop_inlier_distance_m: 0.01
       loop_min_inlier_ratio: 0.6
+      loop_effective_points: 50.0
       anchor_sigma_m: 0.01
       anchor_per_m: 0.01
       anchor_sigma_deg: 0.3

@@ -69,3 +69,4 @@ refiner:
       anchor_deg_per_m: 0.1
       refuse_translation_m: 0.02
       refuse_rotation_deg: 0.2
+      loop_effective_points: 200.0

@@ -181,6 +181,10 @@ class PoseGraph:
         self._n_factors = 0  # factors handed to iSAM2 so far (indices for removal)
         self._path_m = 0.0  # odometry path length so far
         self._anchors: list[tuple[int, np.ndarray, np.ndarray]] = []  # (keyframe, input pose, sigmas)
+        self._discrepancies: list[np.ndarray] = []  # odometry-vs-registration step errors (6,)
+        self._discrepancy_next: list[bool] = []  # whether the next entry is the following step
+        self._last_discrepancy_index = -10
+        self.jitter_correlation = float("nan")
         self.stats = GraphStats()
         self._registration_kernel = self._kernel(config.registration_kernel, config.registration_kernel_k)
 
@@ -229,9 +233,7 @@ class PoseGraph:
                 # the input's own pose, as a weak absolute prior whose sigma grows with the path:
                 # a drift-free input keeps registrations from walking away from it, a drifting
                 # one lets them correct it (a loose spring per keyframe, not a constraint)
-                sigma_t = c.anchor_sigma_m + c.anchor_per_m * self._path_m
-                sigma_r = np.radians(c.anchor_sigma_deg + c.anchor_deg_per_m * self._path_m)
-                anchor = np.array([sigma_r] * 3 + [sigma_t] * 3)
+                anchor = self._anchor_sigmas()
                 self._graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_odom_sensor),
                                                        gtsam.noiseModel.Diagonal.Sigmas(anchor)))
                 self._anchors.append((index, T_odom_sensor.copy(), anchor))
@@ -241,6 +243,55 @@ class PoseGraph:
         self._cov.append(None if covariance is None else np.asarray(covariance, dtype=np.float64).reshape(6, 6))
         self.stats.keyframes += 1
         return index
+
+    def _anchor_sigmas(self) -> np.ndarray:
+        """(6,) sigmas of the next input anchor.
+
+        By default they grow with the path (a drifting input). When the input looks drift-free
+        (:attr:`input_jitter`: its step errors against the registrations alternate in sign, as
+        white per-pose noise does, lag-1 autocorrelation <= ``anchor_white_correlation``), the
+        anchor is the input's own noise level and stops growing: the input is then right on
+        average, and a chain of registrations must not walk away from it.
+        """
+        c = self.config
+        sigma_t = c.anchor_sigma_m + c.anchor_per_m * self._path_m
+        sigma_r = np.radians(c.anchor_sigma_deg + c.anchor_deg_per_m * self._path_m)
+        jitter = self.input_jitter
+        if jitter is not None:
+            jitter_t, jitter_r = jitter
+            sigma_t = min(sigma_t, max(c.anchor_sigma_m, 2.0 * jitter_t))
+            sigma_r = min(sigma_r, max(np.radians(c.anchor_sigma_deg), 2.0 * jitter_r))
+        return np.array([sigma_r] * 3 + [sigma_t] * 3)
+
+    @property
+    def input_jitter(self) -> tuple[float, float] | None:
+        """(translation m, rotation rad) per-pose noise of a drift-free input, or None.
+
+        From the discrepancies ``d_k`` between the odometry's and the registrations' relative
+        motion of consecutive keyframes: for an input with white per-pose noise ``n_k``,
+        ``d_k = n_{k+1} - n_k`` has lag-1 autocorrelation -0.5 and ``std(n) = std(d) / sqrt(2)``;
+        a drifting input gives uncorrelated or positively correlated ``d_k``.
+        """
+        c = self.config
+        d = self._discrepancies
+        if len(d) < c.anchor_white_min_samples:
+            return None
+        recent = np.array(d[-4 * c.anchor_white_min_samples:])
+        consecutive = np.array(self._discrepancy_next[-4 * c.anchor_white_min_samples:])
+        a, b = recent[consecutive], np.roll(recent, -1, axis=0)[consecutive]
+        if len(a) < c.anchor_white_min_samples // 2:
+            return None
+        centred_a, centred_b = a - a.mean(axis=0), b - b.mean(axis=0)
+        trans = slice(3, 6)
+        num = float(np.sum(centred_a[:, trans] * centred_b[:, trans]))
+        den = float(np.sqrt(np.sum(centred_a[:, trans] ** 2) * np.sum(centred_b[:, trans] ** 2)))
+        rho = num / den if den > 0 else 0.0
+        self.jitter_correlation = rho
+        if rho > c.anchor_white_correlation:
+            return None
+        jitter_t = float(np.sqrt(np.mean(np.sum(recent[:, trans] ** 2, axis=1)) / 3.0 / 2.0))
+        jitter_r = float(np.sqrt(np.mean(np.sum(recent[:, :3] ** 2, axis=1)) / 3.0 / 2.0))
+        return jitter_t, jitter_r
 
     def set_initial(self, index: int, T_map_sensor: np.ndarray) -> bool:
         """Start keyframe ``index`` (not yet handed to iSAM2) from ``T_map_sensor`` instead of its
@@ -264,7 +315,15 @@ class PoseGraph:
         info = clamp_information(information, self.config)
         # the prediction of x_i^-1 x_j: the odometry's own relative motion (estimates of keyframes
         # not yet handed to iSAM2 may have been moved to their registration by set_initial)
-        T_i_j = project_measurement(T_i_j, invert(self._T_odom[i]) @ self._T_odom[j], info)
+        T_odom_i_j = invert(self._T_odom[i]) @ self._T_odom[j]
+        T_i_j = project_measurement(T_i_j, T_odom_i_j, info)
+        if j == i + 1:  # the input's step error against this registration (input_jitter)
+            d = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_odom_i_j) @ T_i_j)), dtype=np.float64).reshape(6)
+            if self._discrepancies:
+                self._discrepancy_next[-1] = self._last_discrepancy_index == i
+            self._discrepancies.append(d)
+            self._discrepancy_next.append(False)
+            self._last_discrepancy_index = j
         noise = self._robust(gtsam.noiseModel.Gaussian.Information(info), self._registration_kernel)
         self._graph.add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), noise))
         self.stats.registration_factors += 1

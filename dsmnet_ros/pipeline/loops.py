@@ -123,7 +123,7 @@ class LoopDetector:
                 continue
             a = align(source, T, target, max_distance_m=c.loop_inlier_distance_m,
                       point_sigma_m=c.registration_point_sigma_m,
-                      effective_points=c.registration_effective_points)
+                      effective_points=c.loop_effective_points)
             if best is None or a.inlier_ratio > best[1]:
                 best = (T, a.inlier_ratio, a.residual_m, a.information)
             if a.inlier_ratio >= c.loop_min_inlier_ratio and yaw == 0.0:
