@@ -28,20 +28,61 @@ from dsmnet_ros.geometry.se3 import transform_points
 NORMAL_NEIGHBOURS = 8
 
 
-class TargetSurface(NamedTuple):
+class TargetSurface:
     """A target cloud prepared for point-to-plane queries.
 
     Attributes:
         points: (M, 3) float64 world-frame points.
+        tree: scipy cKDTree over ``points``.
         normals: (M, 3) float64 unit normals (PCA of NORMAL_NEIGHBOURS neighbours).
         planarity: (M,) float64 in [0, 1], 1 for a clean plane, ~0 at an edge, a corner or a blob.
-        tree: scipy cKDTree over ``points``.
+
+    Normals are computed lazily, only for the target points a query matched
+    (:meth:`surface_at`), and kept: an alignment of a 2,500-point source against a 100k-point
+    loop submap needs at most 2,500 of them. Each normal depends only on its point's neighbours in
+    the whole target, so the values are those of computing all of them up front
+    (``normals``/``planarity`` still give all M).
     """
 
-    points: np.ndarray
-    normals: np.ndarray
-    planarity: np.ndarray
-    tree: cKDTree
+    def __init__(self, points: np.ndarray, tree: cKDTree) -> None:
+        self.points = points
+        self.tree = tree
+        self._normals = np.zeros((len(points), 3))
+        self._planarity = np.zeros(len(points))
+        self._done = np.zeros(len(points), dtype=bool)
+
+    def surface_at(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normals (n, 3) and planarity (n,) of target points ``idx`` (n,)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        todo = np.unique(idx[~self._done[idx]])
+        if len(todo):
+            self._normals[todo], self._planarity[todo] = _pca_normals(self.points, self.tree, todo)
+            self._done[todo] = True
+        return self._normals[idx], self._planarity[idx]
+
+    @property
+    def normals(self) -> np.ndarray:
+        return self.surface_at(np.arange(len(self.points)))[0]
+
+    @property
+    def planarity(self) -> np.ndarray:
+        return self.surface_at(np.arange(len(self.points)))[1]
+
+
+def _pca_normals(pts: np.ndarray, tree: cKDTree, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """PCA normals (n, 3) and planarity (n,) of points ``rows`` over their neighbours in ``pts``."""
+    _, nn = tree.query(pts[rows], k=NORMAL_NEIGHBOURS)
+    neigh = pts[nn]  # (n, k, 3)
+    mean = neigh.mean(axis=1)
+    cov = np.empty((len(rows), 3, 3))
+    for a in range(3):  # six products instead of a batched einsum: several times faster here
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = (neigh[:, :, a] * neigh[:, :, b]).mean(axis=1) - mean[:, a] * mean[:, b]
+    w, V = np.linalg.eigh(cov)  # ascending
+    # 1 for a clean plane; an edge or a corner (two planes in one neighbourhood: lambda0/lambda1
+    # about 0.25 for an L) has an unreliable normal and gets ~0
+    planarity = np.clip(1.0 - 3.0 * w[:, 0] / np.maximum(w[:, 1], 1e-18), 0.0, 1.0) ** 2
+    return V[:, :, 0], planarity
 
 
 class Alignment(NamedTuple):
@@ -65,20 +106,7 @@ def prepare_target(points_world: np.ndarray) -> TargetSurface | None:
     pts = np.asarray(points_world, dtype=np.float64)
     if len(pts) < NORMAL_NEIGHBOURS + 1:
         return None
-    tree = cKDTree(pts)
-    _, nn = tree.query(pts, k=NORMAL_NEIGHBOURS)
-    neigh = pts[nn]  # (M, k, 3)
-    mean = neigh.mean(axis=1)
-    cov = np.empty((len(pts), 3, 3))
-    for a in range(3):  # six products instead of a batched einsum: several times faster here
-        for b in range(a, 3):
-            cov[:, a, b] = cov[:, b, a] = (neigh[:, :, a] * neigh[:, :, b]).mean(axis=1) - mean[:, a] * mean[:, b]
-    w, V = np.linalg.eigh(cov)  # ascending
-    normals = V[:, :, 0]
-    # 1 for a clean plane; an edge or a corner (two planes in one neighbourhood: lambda0/lambda1
-    # about 0.25 for an L) has an unreliable normal and gets ~0
-    planarity = np.clip(1.0 - 3.0 * w[:, 0] / np.maximum(w[:, 1], 1e-18), 0.0, 1.0) ** 2
-    return TargetSurface(pts, normals, planarity, tree)
+    return TargetSurface(pts, cKDTree(pts))
 
 
 def align(points_sensor: np.ndarray, T_world_sensor: np.ndarray, target: TargetSurface, *,
@@ -105,8 +133,7 @@ def align(points_sensor: np.ndarray, T_world_sensor: np.ndarray, target: TargetS
     if n_ok < 6:
         return Alignment(np.zeros((6, 6)), float("inf"), n_ok / len(src), n_ok)
     p, q = src[ok], target.points[idx[ok]]
-    n = target.normals[idx[ok]]
-    weight = target.planarity[idx[ok]]
+    n, weight = target.surface_at(idx[ok])
     plane_d = np.abs(np.einsum("ij,ij->i", n, world[ok] - q))
     keep = max(1, int(round(trim * n_ok)))
     residual = float(np.mean(np.sort(plane_d)[:keep]))

@@ -1,0 +1,211 @@
+"""Per-stage cost of the refiner core's graph path at street scale (a script, not a test).
+
+Feeds the street drive of ``benchmarks/street_drive.py`` (simulated VLP-16, about 25k points per
+cloud, KISS-ICP odometry; at 7 m/s every cloud is a keyframe with the vehicle profile, K = 5,
+stride 2) through :class:`~dsmnet_ros.pipeline.core.RefinerCore` offline, one backend after the
+other, and times each stage of every window, exclusive of the stages nested in it:
+
+- ``intake``: a keyframe's preprocessing, graph and map bookkeeping (``_process`` less the window);
+- ``backend``: ``backend.refine``;
+- ``gate``: the registration factors' point-to-plane information and the quality gate;
+- ``isam2``: ``PoseGraph.update`` (also the ones after loop closures);
+- ``loops``: loop search, registration and verification (``_close_loops`` less its updates);
+- ``map``: the keyframe map's fusion / re-fusion (``KeyframeMap.update``);
+- ``surface``: the window surface's fusion;
+- ``snapshot``: what the node reads per item (``core.trajectory()`` and the counters);
+- ``other``: the rest of ``_run_window``.
+
+Window latency at 10 Hz is then computed as a single worker would see it (clouds arrive every
+100 ms; each waits for the previous items): p50 / p95. The timers only wrap methods: results are
+those of an untimed run. Also writes KISS-ICP's per-frame cost on the same frames, and the ratio.
+
+    . launch_scripts/env.sh && python benchmarks/bench_window_stages.py --backends gicp dsmnet
+    python benchmarks/bench_window_stages.py --frames 100 --repeats 1 --out /tmp/stages   # quicker
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+sys.path.insert(0, str(REPO))
+
+from street_drive import load_drive  # noqa: E402
+
+STAGES = ("intake", "backend", "gate", "isam2", "loops", "map", "surface", "snapshot", "other")
+
+
+class StageTimer:
+    """Exclusive wall time per stage: a stage's time excludes the stages that run inside it."""
+
+    def __init__(self) -> None:
+        self.stack: list[list] = []  # [name, start, nested]
+        self.totals: dict[str, float] = {}
+
+    def reset(self) -> dict[str, float]:
+        out, self.totals = self.totals, {}
+        return out
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        frame = [name, time.perf_counter(), 0.0]
+        self.stack.append(frame)
+        try:
+            yield
+        finally:
+            self.stack.pop()
+            elapsed = time.perf_counter() - frame[1]
+            self.totals[name] = self.totals.get(name, 0.0) + elapsed - frame[2]
+            if self.stack:
+                self.stack[-1][2] += elapsed
+
+    def wrap(self, owner: type, method: str, name: str, *, skip_inside: str | None = None) -> None:
+        original = getattr(owner, method)
+
+        @functools.wraps(original)
+        def timed(*args, **kwargs):
+            if skip_inside is not None and self.stack and self.stack[-1][0] == skip_inside:
+                return original(*args, **kwargs)
+            with self.stage(name):
+                return original(*args, **kwargs)
+
+        setattr(owner, method, timed)
+
+
+def run_backend(backend: str, drive, frames: int, timer: StageTimer, extra: dict[str, str]) -> dict:
+    from dsmnet_ros.config import RefinerConfig
+    from dsmnet_ros.pipeline.core import RefinerCore
+
+
+    config = RefinerConfig()
+    config.profile = "vehicle"
+    config.backend.name = backend
+    for key, value in extra.items():
+        section, leaf = key.rsplit(".", 1)
+        obj = config
+        for part in section.split("."):
+            obj = getattr(obj, part)
+        setattr(obj, leaf, type(getattr(obj, leaf))(value))
+    core = RefinerCore(config)
+    D = drive.lap_motion()
+    items = []  # per cloud: (service s, produced a window, stage seconds)
+    for k in range(frames):
+        stamp, cloud, T = drive.frame(k, D)
+        timer.reset()
+        t0 = time.perf_counter()
+        outputs = core.add_odometry(stamp, T)
+        outputs += core.add_cloud(stamp, cloud)
+        with timer.stage("snapshot"):
+            core.counters.copy()
+            core.trajectory()
+        items.append((time.perf_counter() - t0, len(outputs) > 0, timer.reset()))
+    # a single worker, clouds every 100 ms (odometry rides along with its cloud)
+    finish, latencies = 0.0, []
+    for k, (service, window, _) in enumerate(items):
+        finish = max(finish, 0.1 * k) + service
+        if window:
+            latencies.append(finish - 0.1 * k)
+    windows = [st for _, w, st in items if w]
+    per_stage = {s: [st.get(s, 0.0) for st in windows] for s in STAGES}
+    window_s = [service for service, w, _ in items if w]
+    stats = core.graph_stats
+    return {
+        "backend": backend, "frames": frames, "keyframes": core.counters.keyframes,
+        "windows": core.counters.windows, "loop_closures": int(stats.loop_factors),
+        "per_stage_ms_median": {s: round(1e3 * float(np.median(v)), 2) for s, v in per_stage.items()},
+        "per_stage_ms_mean": {s: round(1e3 * float(np.mean(v)), 2) for s, v in per_stage.items()},
+        "window_item_ms_p50": round(1e3 * float(np.median(window_s)), 1),
+        "window_item_ms_p95": round(1e3 * float(np.percentile(window_s, 95)), 1),
+        "latency_10hz_p50_s": round(float(np.median(latencies)), 3),
+        "latency_10hz_p95_s": round(float(np.percentile(latencies, 95)), 3),
+        "total_s": round(sum(s for s, _, _ in items), 2),
+        "per_keyframe_ms": round(1e3 * sum(s for s, _, _ in items) / max(core.counters.keyframes, 1), 1),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backends", nargs="+", default=["gicp", "dsmnet"])
+    parser.add_argument("--frames", type=int, default=260, help="clouds streamed (a lap is 200: the rest revisit)")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per backend (medians are reported)")
+    parser.add_argument("--set", action="append", default=[], help="config override section.leaf=value")
+    parser.add_argument("--label", default="", help="a name for this configuration in the table")
+    parser.add_argument("--out", default=str(REPO / "docs" / "bench_window_stages"), help="path stem for .md/.json")
+    args = parser.parse_args()
+    import torch
+
+    from dsmnet_ros.io.atomic import atomic_write_text
+    from dsmnet_ros.geometry.voxels import VoxelHashMap
+    from dsmnet_ros.pipeline.core import RefinerCore
+    from dsmnet_ros.pipeline.graph import PoseGraph
+    from dsmnet_ros.pipeline.keyframe_map import KeyframeMap
+    from dsmnet_ros.pipeline.backend import make_backend
+
+    torch.set_num_threads(1)
+    extra = dict(s.split("=", 1) for s in args.set)
+    drive = load_drive()
+    timer = StageTimer()
+    timer.wrap(RefinerCore, "_process", "intake")
+    timer.wrap(RefinerCore, "_run_window", "other")
+    timer.wrap(RefinerCore, "_add_registration_factors", "gate")
+    timer.wrap(RefinerCore, "_close_loops", "loops")
+    timer.wrap(PoseGraph, "update", "isam2")
+    timer.wrap(KeyframeMap, "update", "map")
+    timer.wrap(VoxelHashMap, "insert", "surface", skip_inside="map")
+    results = []
+    for backend in args.backends:
+        timer.wrap(type(make_backend(backend, {})), "refine", "backend")
+        runs = [run_backend(backend, drive, args.frames, timer, extra) for _ in range(args.repeats)]
+        med = dict(runs[0])
+        for key in ("window_item_ms_p50", "window_item_ms_p95", "latency_10hz_p50_s", "latency_10hz_p95_s",
+                    "total_s", "per_keyframe_ms"):
+            med[key] = float(np.median([r[key] for r in runs]))
+        for key in ("per_stage_ms_median", "per_stage_ms_mean"):
+            med[key] = {s: float(np.median([r[key][s] for r in runs])) for s in STAGES}
+        med["runs"] = runs
+        med["kiss_icp_ms_per_frame"] = round(1e3 * drive.kiss_s_per_frame, 1)
+        med["per_keyframe_over_kiss"] = round(med["per_keyframe_ms"] / (1e3 * drive.kiss_s_per_frame), 2)
+        results.append(med)
+        print(json.dumps({k: v for k, v in med.items() if k != "runs"}), flush=True)
+    command = "python benchmarks/bench_window_stages.py " + " ".join(sys.argv[1:])
+    lines = [f"# Per-stage cost of a window at street scale{' (' + args.label + ')' if args.label else ''}", "",
+             f"Command: `{command}` (after `. launch_scripts/env.sh`); {args.frames} clouds of the street drive "
+             f"(about {int(np.median([len(c) for c in drive.clouds]))} points, every cloud a keyframe, K = 5, "
+             f"stride 2, vehicle profile), {args.repeats} runs per backend, medians; torch on 1 thread; "
+             f"{os.cpu_count()} cores shared with other work (load {os.getloadavg()[0]:.1f}).", "",
+             "Per window, milliseconds (median over windows; exclusive of the stages nested inside):", "",
+             "| backend | " + " | ".join(STAGES) + " | window item p50 / p95 | latency at 10 Hz p50 / p95 | "
+             "per keyframe | / KISS-ICP per frame |",
+             "|---|" + "---|" * (len(STAGES) + 4)]
+    for r in results:
+        st = r["per_stage_ms_median"]
+        lines.append(f"| {r['backend']} | " + " | ".join(f"{st[s]:.1f}" for s in STAGES)
+                     + f" | {r['window_item_ms_p50']:.0f} / {r['window_item_ms_p95']:.0f} ms"
+                     + f" | {r['latency_10hz_p50_s']:.2f} / {r['latency_10hz_p95_s']:.2f} s"
+                     + f" | {r['per_keyframe_ms']:.0f} ms | {r['per_keyframe_over_kiss']:.1f}x"
+                     + f" ({r['kiss_icp_ms_per_frame']:.1f} ms) |")
+    lines += ["", "Mean per window (ms), where rare expensive windows (loop closures, re-fusion) show:", "",
+              "| backend | " + " | ".join(STAGES) + " |", "|---|" + "---|" * len(STAGES)]
+    for r in results:
+        st = r["per_stage_ms_mean"]
+        lines.append(f"| {r['backend']} | " + " | ".join(f"{st[s]:.1f}" for s in STAGES) + " |")
+    md = "\n".join(lines) + "\n"
+    atomic_write_text(Path(args.out).with_suffix(".md"), md)
+    atomic_write_text(Path(args.out).with_suffix(".json"), json.dumps(
+        {"command": command, "cpu": platform.processor() or platform.machine(), "results": results}, indent=2) + "\n")
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
