@@ -45,6 +45,7 @@
   <exec_depend>python3-fpsample-pip</exec_depend>
   <exec_depend>python3-embreex-pip</exec_depend>
   <exec_depend>python3-gtsam-pip</exec_depend>
+  <exec_depend>python3-ray-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
