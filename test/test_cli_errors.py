@@ -250,5 +250,5 @@ def test_ply_and_tum_writers_raise_typed_errors(tmp_path):
 
 
 def test_unknown_subcommand_is_one_line(capsys):
-    assert cli.main(["refine-bags", "x"]) == 2
-    _one_line_error(capsys, "unknown command 'refine-bags'", "refine-bag")
+    assert cli.main(["refine-bagz", "x"]) == 2
+    _one_line_error(capsys, "unknown command 'refine-bagz'", "refine-bag")
