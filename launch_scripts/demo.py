@@ -4,22 +4,25 @@ installed ``refiner`` node over loopback DDS and show the map before and after.
 
 Steps:
 
-1. simulate a small deterministic HPMB-like capture (an eval-seed chair 2 m from a VLP-16 on a
-   rail, 30 frames) with KISS-ICP run on the simulated frames as the odometry (the priors), and
-   write it as an MCAP bag plus ground truth (``dsmnet_ros.sim``). ``--odometry gt+drift`` gives
-   the simulator's smooth drift model instead: there the classical BALM-style fallback gains and
-   DSMNet loses F-score (see docs/RESULTS.md);
-2. start the installed refiner (resolved like ``ros2 run dsmnet_ros refiner``) with
+1. simulate a deterministic capture and write it as an MCAP bag plus ground truth
+   (``dsmnet_ros.sim``). The default (``--scene loop``) is a VLP-16 drive once around a city
+   block (eval seed, 130 frames at 7 m/s) that ends where it started, with drifting odometry
+   (``gt+drift``): the case the pose graph is for, a revisit that closes a loop. ``--scene
+   object`` is an HPMB-like capture instead (an eval-seed chair 2 m from a VLP-16 on a rail and
+   turntable, 30 frames, KISS-ICP priors, the DSMNet backend when its weights load);
+2. start the installed refiner (resolved like ``ros2 run dsmnet_ros refiner``): for the loop
+   with its default settings (profile ``auto``, default backend), for the object with
    object-scale parameters and the chosen backend;
 3. replay the bag's ``/points`` and ``/odom`` into it with ``dsmnet replay``;
 4. collect ``~/cloud``, ``~/map``, ``~/path`` and ``~/odometry``, wait for the node to finish the
    windows, call ``~/save_map`` (map.ply + trajectory.tum), stop the node with SIGINT;
-5. print a before/after table (raw odometry map vs refined map: F-score@1%, Chamfer, pose
-   error) and write ``demo_maps.png`` (top and side views against the ground truth) and
+5. print a before/after table (raw odometry map vs refined map: F-score, Chamfer, pose error,
+   and for the loop the end-to-start error) and write ``demo_maps.png`` (top and side views of
+   both maps against the ground truth, with the input, refined and true trajectories) and
    ``summary.json`` to the output directory (``out/demo`` by default).
 
 Run it in the project environment (``. launch_scripts/env.sh``, which ``make demo`` sources):
-``python launch_scripts/demo.py [--backend auto|dsmnet|balm|mls|gicp|passthrough] [--out DIR]``.
+``python launch_scripts/demo.py [--scene loop|object] [--backend default|auto|dsmnet|balm|mls|gicp|passthrough] [--out DIR]``.
 """
 from __future__ import annotations
 
@@ -55,6 +58,18 @@ OBJECT_PARAMS: dict[str, object] = {
 }
 
 
+#: loop-scene parameters: only what a replay needs; everything else is the node's default
+#: (profile auto -> vehicle, the default backend, the pose graph)
+LOOP_PARAMS: dict[str, object] = {
+    "input.qos_depth": 200,
+    "input.cloud_queue_size": 400,
+    "map.publish_period_s": 1.0,
+    "output.diagnostics_period_s": 0.5,
+}
+#: F-score threshold of the loop scene: 1% of a street block's diagonal is ~40 cm and saturates
+LOOP_TAU_M = 0.10
+
+
 def log(message: str) -> None:
     print(f"[demo] {message}", flush=True)
 
@@ -63,19 +78,29 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=REPO / "out" / "demo", help="output directory")
+    parser.add_argument("--scene", choices=("loop", "object"), default="loop",
+                        help="loop: a street block driven once around (default); object: HPMB-like capture")
+    parser.add_argument("--frames", type=int, default=130, help="frames of the loop drive (>= 125 at 7 m/s: once around)")
     parser.add_argument("--object", default="chair", help="procedural object (dsmnet_ros.sim.objects)")
     parser.add_argument("--seed", type=int, default=10_000, help="object seed (a held-out EVAL_SEEDS one)")
     parser.add_argument("--sensor", default="vlp16", help="vlp16 or xt32")
-    parser.add_argument("--odometry", default="kiss",
-                        help="odometry of the priors: kiss (default), icp, gicp, gt+drift")
+    parser.add_argument("--odometry", default=None,
+                        help="odometry of the priors: gt+drift (loop default), kiss (object default), icp, "
+                             "gicp, gt+noise")
     parser.add_argument("--n-groups", type=int, default=6, help="rail groups (5 turntable steps each)")
-    parser.add_argument("--backend", default="auto",
-                        help="refiner backend; auto = dsmnet when its weights load, else balm")
+    parser.add_argument("--backend", default=None,
+                        help="refiner backend; 'default' (the node's, loop default), 'auto' (object default) "
+                             "= dsmnet when its weights load, else balm; or a backend name")
     parser.add_argument("--rate", type=float, default=2.0, help="replay speed factor")
     parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
     parser.add_argument("--results", type=Path, default=None,
                         help="also write the table into this markdown file's 'demo' section (e.g. docs/RESULTS.md)")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.odometry is None:
+        args.odometry = "gt+drift" if args.scene == "loop" else "kiss"
+    if args.backend is None:
+        args.backend = "default" if args.scene == "loop" else "auto"
+    return args
 
 
 def choose_backend(requested: str) -> tuple[str, str]:
@@ -237,15 +262,20 @@ def main(argv: list[str] | None = None) -> int:
     from dsmnet_ros.io.ply import read_ply
     from dsmnet_ros.io.trajectory import read_tum
     from dsmnet_ros.sim.bagout import write_capture
-    from dsmnet_ros.sim.capture import simulate_hpmb
+    from dsmnet_ros.sim.capture import simulate_hpmb, simulate_loop
 
     # 1. the capture
     t0 = time.monotonic()
-    capture = simulate_hpmb(args.object, sensor=args.sensor, seed=args.seed, n_groups=args.n_groups,
-                            odometry=args.odometry)
+    if args.scene == "loop":
+        capture = simulate_loop(sensor=args.sensor, seed=args.seed, n_frames=args.frames, odometry=args.odometry)
+        what = "a street block driven once around"
+    else:
+        capture = simulate_hpmb(args.object, sensor=args.sensor, seed=args.seed, n_groups=args.n_groups,
+                                odometry=args.odometry)
+        what = args.object
     paths = write_capture(capture, out / "capture.mcap", overwrite=True)
     frames = capture.frames_xyz()
-    log(f"simulated {args.object} (seed {args.seed}) with a {args.sensor}: {capture.n_frames} frames, "
+    log(f"simulated {what} (seed {args.seed}) with a {args.sensor}: {capture.n_frames} frames, "
         f"median {int(np.median([len(f) for f in frames]))} points/frame, {args.odometry} odometry "
         f"({time.monotonic() - t0:.1f} s) -> {paths['bag']}")
     if not np.all(np.isfinite(capture.T_world_sensor_odom)):
@@ -253,10 +283,17 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
     # 2. the node
-    backend, why = choose_backend(args.backend)
-    log(f"backend: {backend} ({why})")
     refined_dir = out / "refined"
-    params = {**OBJECT_PARAMS, **backend_params(backend), "output.output_dir": str(refined_dir)}
+    if args.backend == "default":
+        from dsmnet_ros.config import DEFAULT_BACKEND
+
+        backend, why = DEFAULT_BACKEND, "the node's default backend"
+        scene_params = dict(LOOP_PARAMS if args.scene == "loop" else OBJECT_PARAMS)
+    else:
+        backend, why = choose_backend(args.backend)
+        scene_params = {**(LOOP_PARAMS if args.scene == "loop" else OBJECT_PARAMS), **backend_params(backend)}
+    log(f"backend: {backend} ({why})")
+    params = {**scene_params, "output.output_dir": str(refined_dir)}
     exe = Path(get_package_prefix("dsmnet_ros")) / "lib" / "dsmnet_ros" / "refiner"
     cmd = [str(exe), "--ros-args"]
     for key, value in params.items():
@@ -331,29 +368,52 @@ def main(argv: list[str] | None = None) -> int:
     log(f"refiner exited with status {proc.returncode}")
 
     # 5. before / after
-    map_voxel = float(OBJECT_PARAMS["map.voxel_size_m"])
+    if args.scene == "loop":
+        from dsmnet_ros.config import RefinerConfig
+
+        map_voxel, tau = RefinerConfig().map.voxel_size_m, LOOP_TAU_M
+    else:
+        map_voxel, tau = float(OBJECT_PARAMS["map.voxel_size_m"]), None
     refined_points = read_ply(refined_dir / "map.ply")["points"]
     refined_stamps, refined_poses = read_tum(refined_dir / "trajectory.tum")
-    raw_points = compare.fused_map(frames, capture.T_world_sensor_odom, map_voxel)
+    # the input odometry's map over the same keyframes the refiner kept
+    index = {int(st): i for i, st in enumerate(capture.stamps_ns)}
+    kf = np.array([index[int(st)] for st in refined_stamps if int(st) in index], dtype=np.int64)
+    raw_points = compare.fused_map([frames[i] for i in kf], capture.T_world_sensor_odom[kf], map_voxel)
     gt = capture.gt_surface
     scores = [
-        compare.score_map(f"raw ({args.odometry} odometry)", raw_points, gt, capture.stamps_ns,
-                          capture.T_world_sensor_odom, capture.stamps_ns, capture.T_world_sensor_gt),
+        compare.score_map(f"raw ({args.odometry} odometry)", raw_points, gt, capture.stamps_ns[kf],
+                          capture.T_world_sensor_odom[kf], capture.stamps_ns, capture.T_world_sensor_gt, tau=tau),
         compare.score_map(f"refined ({backend})", refined_points, gt, refined_stamps, refined_poses,
-                          capture.stamps_ns, capture.T_world_sensor_gt),
+                          capture.stamps_ns, capture.T_world_sensor_gt, tau=tau),
     ]
+    trajectories = {scores[0].label: capture.T_world_sensor_odom[kf, :3, 3],
+                    scores[1].label: refined_poses[:, :3, 3], "ground truth": capture.T_world_sensor_gt[kf, :3, 3]}
+    f_name = "F@10cm" if args.scene == "loop" else "F-score@1%"
     figure = compare.plot_maps(out / "demo_maps.png", gt, {scores[0].label: raw_points, scores[1].label: refined_points},
-                               title=f"{args.object} seed {args.seed}, {args.sensor}, {capture.n_frames} frames: "
-                                     f"F-score@1% {scores[0].fscore:.3f} -> {scores[1].fscore:.3f}")
+                               title=f"{what} seed {args.seed}, {args.sensor}, {capture.n_frames} frames: "
+                                     f"{f_name} {scores[0].fscore:.3f} -> {scores[1].fscore:.3f}, "
+                                     f"ATE {scores[0].ate_mm / 1000:.3f} -> {scores[1].ate_mm / 1000:.3f} m",
+                               trajectories=trajectories, tau=tau)
     table = compare.table(scores)
+    end_to_start = {}
+    if args.scene == "loop":
+        rel_gt = np.linalg.inv(capture.T_world_sensor_gt[kf[0]]) @ capture.T_world_sensor_gt[kf[-1]]
+        for label, T in ((scores[0].label, capture.T_world_sensor_odom[kf]), (scores[1].label, refined_poses)):
+            rel = np.linalg.inv(T[0]) @ T[-1]
+            end_to_start[label] = float(np.linalg.norm(rel[:3, 3] - rel_gt[:3, 3]))
+        table += "\n\nEnd-to-start error (the last keyframe relative to the first, against the truth): " + \
+            "; ".join(f"{k} {v:.3f} m" for k, v in end_to_start.items())
     print()
     print(table)
     print()
     summary = {
-        "capture": {"object": args.object, "seed": args.seed, "sensor": args.sensor, "odometry": args.odometry,
+        "capture": {"scene": args.scene, "object": args.object if args.scene == "object" else "street block",
+                    "seed": args.seed, "sensor": args.sensor, "odometry": args.odometry,
                     "n_frames": int(capture.n_frames), "bag": str(paths["bag"])},
         "backend": backend, "backend_choice": why, "params": params, "received": counts,
         "output_frame_ids": frame_ids, "diagnostics": diag, "scores": compare.scores_as_dicts(scores),
+        "end_to_start_m": end_to_start,
         "files": {"map": str(refined_dir / "map.ply"), "trajectory": str(refined_dir / "trajectory.tum"),
                   "figure": str(figure)},
         "wall_s": time.monotonic() - t_start,
@@ -369,15 +429,22 @@ def main(argv: list[str] | None = None) -> int:
         update_section(args.results, "demo", "\n".join([
             "## Demo (`make demo`)", "",
             f"Command: `make demo` (= `python launch_scripts/demo.py`), {summary['wall_s']:.0f} s here. "
-            f"{args.object} seed {args.seed}, {args.sensor}, {capture.n_frames} frames, {args.odometry} odometry, "
+            f"{what} seed {args.seed}, {args.sensor}, {capture.n_frames} frames, {args.odometry} odometry, "
             f"refined by the `{backend}` backend in the installed refiner node over loopback DDS.", "",
             table, "", "![raw vs refined maps against ground truth](demo_maps.png)", ""]))
     gained = scores[1].fscore - scores[0].fscore
-    log(f"F-score@1% {scores[0].fscore:.3f} -> {scores[1].fscore:.3f} ({'+' if gained >= 0 else ''}{gained:.3f}); "
+    log(f"{f_name} {scores[0].fscore:.3f} -> {scores[1].fscore:.3f} ({'+' if gained >= 0 else ''}{gained:.3f}), "
+        f"ATE {scores[0].ate_mm / 1000:.3f} -> {scores[1].ate_mm / 1000:.3f} m; "
         f"wrote {figure}, {out / 'summary.json'}, {refined_dir / 'map.ply'}, {refined_dir / 'trajectory.tum'} "
         f"({summary['wall_s']:.0f} s)")
     return 0 if proc.returncode == 0 else 1
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from dsmnet_ros.errors import DsmnetError
+
+    try:
+        sys.exit(main())
+    except DsmnetError as err:  # a bad option value (e.g. --frames too short for a loop): one line
+        print(f"[demo] error: {err}", file=sys.stderr)
+        sys.exit(2)

@@ -48,12 +48,14 @@ def fused_map(points_sensor: list[np.ndarray], T_world_sensor: np.ndarray, voxel
 
 
 def score_map(label: str, points_world: np.ndarray, gt_points: np.ndarray, stamps_ns: np.ndarray,
-              T_world_sensor: np.ndarray, gt_stamps_ns: np.ndarray, T_world_sensor_gt: np.ndarray) -> MapScore:
-    """Surface figures of ``points_world`` and pose figures of the poses at ``stamps_ns`` that
-    have a ground-truth pose at the same stamp."""
+              T_world_sensor: np.ndarray, gt_stamps_ns: np.ndarray, T_world_sensor_gt: np.ndarray, *,
+              tau: float | None = None) -> MapScore:
+    """Surface figures of ``points_world`` (F-score at ``tau``, default 1% of the ground truth's
+    diagonal) and pose figures of the poses at ``stamps_ns`` that have a ground-truth pose at the
+    same stamp."""
     if len(points_world) == 0:
         raise MetricError(f"{label}: the map is empty")
-    surf = surface_metrics(points_world, gt_points)
+    surf = surface_metrics(points_world, gt_points, tau=tau)
     index = {int(s): i for i, s in enumerate(gt_stamps_ns)}
     keep = [i for i, s in enumerate(stamps_ns) if int(s) in index]
     E_R = E_t = ate = float("nan")
@@ -68,7 +70,8 @@ def score_map(label: str, points_world: np.ndarray, gt_points: np.ndarray, stamp
 
 def table(scores: list[MapScore]) -> str:
     """A markdown before/after table."""
-    lines = ["| map | points | F-score@1% | precision | recall | CD-L1 (mm) | CD-L2 (mm^2) | E_R (deg) | E_t (mm) "
+    tau = f"{scores[0].tau_mm / 1000:.2f} m" if scores else "tau"
+    lines = [f"| map | points | F-score@{tau} | precision | recall | CD-L1 (mm) | CD-L2 (mm^2) | E_R (deg) | E_t (mm) "
              "| ATE (mm) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for s in scores:
@@ -82,9 +85,12 @@ def scores_as_dicts(scores: list[MapScore]) -> list[dict]:
 
 
 def plot_maps(path: str | os.PathLike[str], gt_points: np.ndarray, maps: dict[str, np.ndarray],
-              title: str = "", max_points: int = 60000) -> Path:
+              title: str = "", max_points: int = 60000, *,
+              trajectories: dict[str, np.ndarray] | None = None, tau: float | None = None) -> Path:
     """PNG: rows = top (x-y) and side (x-z) views; columns = ground truth then each map, the
-    maps coloured by their distance to the ground truth (mm, clipped at 3 tau). Atomic write."""
+    maps coloured by their distance to the ground truth (mm, clipped at 3 tau). ``trajectories``
+    ({label: (N, 3) positions}) are drawn on the top views: each map's own (the one with its
+    label) and 'ground truth' dashed on every panel. Atomic write."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -97,8 +103,9 @@ def plot_maps(path: str | os.PathLike[str], gt_points: np.ndarray, maps: dict[st
     def thin(points: np.ndarray) -> np.ndarray:
         return points if len(points) <= max_points else points[rng.choice(len(points), max_points, replace=False)]
 
-    tau = default_tau(gt_points)
+    tau = default_tau(gt_points) if tau is None else float(tau)
     tree = cKDTree(gt_points)
+    trajectories = trajectories or {}
     columns = [("ground truth", thin(gt_points), None)]
     for label, points in maps.items():
         shown = thin(np.asarray(points))
@@ -106,6 +113,11 @@ def plot_maps(path: str | os.PathLike[str], gt_points: np.ndarray, maps: dict[st
         columns.append((label, shown, 1000 * dist))
     fig, axes = plt.subplots(2, len(columns), figsize=(4.2 * len(columns), 8.0), squeeze=False)
     lo, hi = gt_points.min(axis=0), gt_points.max(axis=0)
+    if trajectories:  # a drive: frame the part of the scene around the trajectories
+        xyz = np.concatenate([np.asarray(t)[:, :3] for t in trajectories.values()])
+        t_lo, t_hi = xyz.min(axis=0), xyz.max(axis=0)
+        margin = 0.4 * float((t_hi - t_lo)[:2].max()) + 5.0
+        lo[:2], hi[:2] = np.maximum(lo[:2], t_lo[:2] - margin), np.minimum(hi[:2], t_hi[:2] + margin)
     pad = 0.08 * (hi - lo).max()
     scatter = None
     for col, (label, points, dist_mm) in enumerate(columns):
@@ -117,6 +129,15 @@ def plot_maps(path: str | os.PathLike[str], gt_points: np.ndarray, maps: dict[st
                 order = np.argsort(dist_mm)  # far points drawn last, on top
                 scatter = ax.scatter(points[order, a], points[order, b], s=0.3, c=dist_mm[order], cmap="viridis",
                                      vmin=0.0, vmax=3000 * tau, linewidths=0)
+            if row == 0 and trajectories:
+                truth = trajectories.get("ground truth")
+                if truth is not None:
+                    ax.plot(truth[:, 0], truth[:, 1], "--", color="black", lw=0.8, label="ground truth")
+                own = trajectories.get(label)
+                if own is not None:
+                    ax.plot(own[:, 0], own[:, 1], "-", color="tab:red", lw=1.0, label="trajectory")
+                    ax.plot(own[-1:, 0], own[-1:, 1], "o", color="tab:red", ms=3)
+                ax.legend(fontsize=6, loc="lower right")
             ax.set_xlim(lo[a] - pad, hi[a] + pad)
             ax.set_ylim(lo[b] - pad, hi[b] + pad)
             ax.set_aspect("equal")
