@@ -186,3 +186,33 @@ def test_engine_isolates_a_dead_worker_and_stays_on_loopback() -> None:
     assert all(re.fullmatch(r"(127\.0\.0\.1|\[::ffff:127\.0\.0\.1\]|\[::1\]):\d+", a) for a in listeners), listeners
     assert "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER" not in os.environ  # restored after the session
     assert np.isfinite(sum(o.wall_s for o in report.outcomes))
+
+
+def test_benchmark_grid_on_the_engine_gives_the_serial_rows(capsys) -> None:
+    import ray.cloudpickle
+    import test_eval_benchmark as synthetic
+
+    from dsmnet_ros.eval import benchmark as bench
+    from dsmnet_ros.tools import cli
+
+    config = bench.BenchmarkConfig(objects=["sphere", "ball"], seeds=[10_001], sensors=["xt32"],
+                                   odometries=["icp", "kiss"], methods=["none", "mls"], vehicle=False)
+
+    def figures(results):  # repr: NaN figures (not computed) compare equal
+        return [repr({k: v for k, v in r.items() if k != "s_per_window"}) for r in bench.rows_as_dicts(results.object_rows)]
+
+    serial = bench.run_benchmark(config, capture_loader=synthetic._sphere_capture,
+                                 odometry_runner=synthetic._noisy_odometry)
+    lines: list[str] = []
+    ray.cloudpickle.register_pickle_by_value(synthetic)  # workers do not see test/
+    try:
+        batch = bench.run_benchmark(config, log=lines.append, capture_loader=synthetic._sphere_capture,
+                                    odometry_runner=synthetic._noisy_odometry, workers=2)
+    finally:
+        ray.cloudpickle.unregister_pickle_by_value(synthetic)
+    assert len(serial.object_rows) == 8 and figures(batch) == figures(serial)
+    assert {r.status for r in batch.object_rows} == {"ok", "error: odometry diverged (3 non-finite poses)"}
+    assert any("batch engine: 2 captures on 2 workers" in line for line in lines), lines
+    assert any(line.startswith("[benchmark] ball#10001/xt32: 6 frames") for line in lines), lines  # workers' logs
+    assert cli.main(["benchmark", "--workers", "0", "--quiet"]) == 2
+    assert "--workers must be >= 1, got 0" in capsys.readouterr().err

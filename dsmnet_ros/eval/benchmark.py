@@ -427,13 +427,101 @@ def _odometry_failure(T_world_sensor_odom: np.ndarray) -> str:
     return f"error: odometry diverged ({int(bad.sum())} non-finite poses)" if bad.any() else ""
 
 
+def _run_methods(config: BenchmarkConfig, pending: dict[str, str], capture: EvalCapture,
+                 row_key: tuple[str, int, str, str], scale: str, trajectory: bool, say: Callable[[str], None],
+                 fixed_tau_m: float | None = None) -> list[Row]:
+    """Every configured method on one capture: one Row each (``row_key``: object, seed, sensor, odometry)."""
+    if config.profile == "scale":  # the hand-set settings of the scale's profile
+        options, profile = config.options(scale), scale
+        settings = config.pipeline if scale == "object" else config.vehicle_pipeline
+    else:  # what the core makes of the profile, as a user's run: only the overrides are set
+        options, profile, settings = ({name: dict(config.backend_overrides.get(name, {}))
+                                       for name in METHOD_BACKENDS.values()}, config.profile, None)
+    rows = []
+    failure = _odometry_failure(capture.T_world_sensor_odom)
+    for method in config.methods:
+        row = Row(*row_key, method)
+        if method in pending:
+            row.status = "pending"
+        elif failure:
+            row.status = failure
+        else:
+            run = run_method(capture, method, options[METHOD_BACKENDS[method]], settings, profile)
+            score(capture, run, row, with_trajectory=trajectory, fixed_tau_m=fixed_tau_m)
+            say(f"[benchmark]   {method:7s} F@1% {row.fscore:.3f}  CD-L1 {row.cd_l1_mm:6.1f} mm  "
+                f"E_R {row.E_R_deg:.2f} deg  E_t {row.E_t_mm:.1f} mm  ATE {row.ate_m:.3f} m  "
+                f"{row.s_per_window:.3f} s/window  profile {row.profile}")
+        rows.append(row)
+    if failure:
+        say(f"[benchmark]   {capture.name}: {failure}")
+    return rows
+
+
+def _object_rows(config: BenchmarkConfig, pending: dict[str, str], object_name: str, seed: int, sensor: str,
+                 loader: Callable[[str, int, str, int], EvalCapture],
+                 odometry_fn: Callable[[EvalCapture, str], np.ndarray], say: Callable[[str], None]) -> list[Row]:
+    """One (object, seed, sensor) capture: simulated once, then every odometry x method."""
+    t0 = time.perf_counter()
+    base = loader(object_name, seed, sensor, config.n_groups)
+    say(f"[benchmark] {base.name}: {len(base.points_sensor)} frames, "
+        f"{int(np.median([len(p) for p in base.points_sensor]))} points/frame (median), "
+        f"simulated in {time.perf_counter() - t0:.1f} s")
+    rows: list[Row] = []
+    for odometry in config.odometries:
+        t0 = time.perf_counter()
+        capture = with_odometry(base, odometry, odometry_fn(base, odometry))
+        say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
+        rows += _run_methods(config, pending, capture, (object_name, seed, sensor, odometry), "object",
+                             trajectory=False, say=say)
+    return rows
+
+
+def _vehicle_rows(config: BenchmarkConfig, pending: dict[str, str],
+                  odometry_fn: Callable[[EvalCapture, str], np.ndarray], say: Callable[[str], None]) -> list[Row]:
+    """The vehicle-scale sequence: simulated once, then every vehicle odometry x method."""
+    t0 = time.perf_counter()
+    base = load_vehicle_capture(config.vehicle_sensor, config.vehicle_frames, config.vehicle_seed)
+    say(f"[benchmark] {base.name}: {len(base.points_sensor)} frames simulated in {time.perf_counter() - t0:.1f} s")
+    rows: list[Row] = []
+    for odometry in config.vehicle_odometries:
+        t0 = time.perf_counter()
+        capture = with_odometry(base, odometry, odometry_fn(base, odometry))
+        say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
+        rows += _run_methods(config, pending, capture, ("vehicle", config.vehicle_seed, config.vehicle_sensor, odometry),
+                             "vehicle", trajectory=True, say=say, fixed_tau_m=config.vehicle_tau_m)
+    return rows
+
+
+def _capture_job(kind: str, config: BenchmarkConfig, pending: dict[str, str], key: tuple[Any, ...],
+                 loader: Callable[[str, int, str, int], EvalCapture],
+                 odometry_fn: Callable[[EvalCapture, str], np.ndarray]) -> tuple[list[Row], list[str]]:
+    """One capture of the grid in a batch worker (dsmnet_ros.eval.batch): its rows and its log lines."""
+    lines: list[str] = []
+    if kind == "vehicle":
+        return _vehicle_rows(config, pending, odometry_fn, lines.append), lines
+    return _object_rows(config, pending, *key, loader, odometry_fn, lines.append), lines
+
+
+def _failed_rows(config: BenchmarkConfig, kind: str, key: tuple[Any, ...], error: str) -> list[Row]:
+    """The rows of a capture whose batch job failed, each with the error as its status."""
+    if kind == "vehicle":
+        keys = [("vehicle", config.vehicle_seed, config.vehicle_sensor, od) for od in config.vehicle_odometries]
+    else:
+        keys = [(*key, od) for od in config.odometries]
+    return [Row(*k, m, status=f"error: {error}") for k in keys for m in config.methods]
+
+
 def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = None,
                   capture_loader: Callable[[str, int, str, int], EvalCapture] | None = None,
-                  odometry_runner: Callable[[EvalCapture, str], np.ndarray] | None = None) -> BenchmarkResults:
+                  odometry_runner: Callable[[EvalCapture, str], np.ndarray] | None = None, *,
+                  workers: int | None = None, address: str | None = None) -> BenchmarkResults:
     """Run every (object, seed, sensor, odometry, method) and the vehicle table; see module doc.
 
     ``capture_loader(object, seed, sensor, n_groups)`` and ``odometry_runner(capture, odometry)``
     default to the simulator and the project's odometry; tests pass small synthetic ones.
+    ``workers``: run the captures (one job per object x seed x sensor, and the vehicle sequence)
+    on the batch engine (:mod:`dsmnet_ros.eval.batch`, Ray; ``address`` joins a cluster), that
+    many at once; None runs them here, one after another. The rows are the same either way.
     """
     config.validate()
     say = log or (lambda _msg: None)
@@ -447,61 +535,35 @@ def run_benchmark(config: BenchmarkConfig, log: Callable[[str], None] | None = N
             pending[method] = why
             say(f"[benchmark] {method}: pending ({why})")
 
-    def run_all(capture: EvalCapture, make_row: Callable[[str], Row], scale: str, trajectory: bool,
-                fixed_tau_m: float | None = None) -> list[Row]:
-        if config.profile == "scale":  # the hand-set settings of the scale's profile
-            options, profile = config.options(scale), scale
-            settings = config.pipeline if scale == "object" else config.vehicle_pipeline
-        else:  # what the core makes of the profile, as a user's run: only the overrides are set
-            options, profile, settings = ({name: dict(config.backend_overrides.get(name, {}))
-                                           for name in METHOD_BACKENDS.values()}, config.profile, None)
-        rows = []
-        failure = _odometry_failure(capture.T_world_sensor_odom)
-        for method in config.methods:
-            row = make_row(method)
-            if method in pending:
-                row.status = "pending"
-            elif failure:
-                row.status = failure
-            else:
-                run = run_method(capture, method, options[METHOD_BACKENDS[method]], settings, profile)
-                score(capture, run, row, with_trajectory=trajectory, fixed_tau_m=fixed_tau_m)
-                say(f"[benchmark]   {method:7s} F@1% {row.fscore:.3f}  CD-L1 {row.cd_l1_mm:6.1f} mm  "
-                    f"E_R {row.E_R_deg:.2f} deg  E_t {row.E_t_mm:.1f} mm  ATE {row.ate_m:.3f} m  "
-                    f"{row.s_per_window:.3f} s/window  profile {row.profile}")
-            rows.append(row)
-        if failure:
-            say(f"[benchmark]   {capture.name}: {failure}")
-        return rows
-
     object_rows: list[Row] = []
-    for object_name in config.objects:
-        for seed in config.seeds:
-            for sensor in config.sensors:
-                t0 = time.perf_counter()
-                base = loader(object_name, seed, sensor, config.n_groups)
-                say(f"[benchmark] {base.name}: {len(base.points_sensor)} frames, "
-                    f"{int(np.median([len(p) for p in base.points_sensor]))} points/frame (median), "
-                    f"simulated in {time.perf_counter() - t0:.1f} s")
-                for odometry in config.odometries:
-                    t0 = time.perf_counter()
-                    capture = with_odometry(base, odometry, odometry_fn(base, odometry))
-                    say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
-                    object_rows += run_all(
-                        capture, lambda m, o=object_name, s=seed, se=sensor, od=odometry: Row(o, s, se, od, m),
-                        "object", trajectory=False)
     vehicle_rows: list[Row] = []
+    captures = [("object", (o, s, se)) for o in config.objects for s in config.seeds for se in config.sensors]
     if config.vehicle:
-        t0 = time.perf_counter()
-        base = load_vehicle_capture(config.vehicle_sensor, config.vehicle_frames, config.vehicle_seed)
-        say(f"[benchmark] {base.name}: {len(base.points_sensor)} frames simulated in {time.perf_counter() - t0:.1f} s")
-        for odometry in config.vehicle_odometries:
-            t0 = time.perf_counter()
-            capture = with_odometry(base, odometry, odometry_fn(base, odometry))
-            say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
-            vehicle_rows += run_all(
-                capture, lambda m, od=odometry: Row("vehicle", config.vehicle_seed, config.vehicle_sensor, od, m),
-                "vehicle", trajectory=True, fixed_tau_m=config.vehicle_tau_m)
+        captures.append(("vehicle", ()))
+    if workers is None:
+        for kind, key in captures:
+            if kind == "vehicle":
+                vehicle_rows += _vehicle_rows(config, pending, odometry_fn, say)
+            else:
+                object_rows += _object_rows(config, pending, *key, loader, odometry_fn, say)
+    else:
+        from dsmnet_ros.eval.batch import run_jobs
+
+        def done(outcome) -> None:
+            for line in outcome.value[1] if outcome.ok else [f"[benchmark] {outcome.key}: FAILED: {outcome.error}"]:
+                say(line)
+
+        jobs = [("/".join(map(str, key)) or kind, (kind, config, pending, key, loader, odometry_fn))
+                for kind, key in captures]
+        report = run_jobs(_capture_job, jobs, workers=workers, address=address, on_done=done)
+        say(f"[benchmark] batch engine: {len(jobs)} captures on {report.workers} workers in {report.wall_s:.1f} s "
+            f"(+ {report.startup_s:.1f} s Ray start-up)")
+        for (kind, key), outcome in zip(captures, report.outcomes):
+            rows = outcome.value[0] if outcome.ok else _failed_rows(config, kind, key, outcome.error)
+            if kind == "vehicle":
+                vehicle_rows += rows
+            else:
+                object_rows += rows
     return BenchmarkResults(object_rows, vehicle_rows, config, pending, time.perf_counter() - t_start,
                             machine_description())
 

@@ -59,6 +59,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scene:odometry cases of the suite (default: all 12)")
     parser.add_argument("--suite-seeds", nargs="+", type=int, default=None,
                         help="seeds of the suite (default: the split's first)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="run the grid's captures on the batch engine (Ray), N at once; default: "
+                             "one after another in this process (the same rows either way)")
+    parser.add_argument("--address", default=None,
+                        help="with --workers: join this Ray cluster ('auto', HOST:PORT, ray://HOST:10001)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--quiet", action="store_true", help="print only the final tables")
 
@@ -102,7 +107,9 @@ def run(args: argparse.Namespace) -> int:
         return run_suite(args)
     config = config_from_args(args)
     log = None if args.quiet else (lambda msg: print(msg, flush=True))
-    results = bench.run_benchmark(config, log=log)
+    if args.workers is not None and args.workers < 1:
+        raise bench.BenchmarkError(f"--workers must be >= 1, got {args.workers}")
+    results = bench.run_benchmark(config, log=log, workers=args.workers, address=args.address)
     command = "dsmnet benchmark " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 \
         else "dsmnet benchmark"
     results_path: Path = args.results
