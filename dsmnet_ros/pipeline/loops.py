@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dsmnet_ros.config import GraphConfig
+from dsmnet_ros.geometry import gicp_prep
 from dsmnet_ros.geometry.se3 import invert, make_T, transform_points
 from dsmnet_ros.pipeline.information import align, prepare_target
 
@@ -99,23 +100,23 @@ class LoopDetector:
         return LoopCandidate(old, query, T_old_new, information, inlier_ratio, residual)
 
     def _register(self, target_world: np.ndarray, source: np.ndarray, T_init: np.ndarray):
-        import small_gicp
-
         c = self.config
         target = prepare_target(target_world)
         if target is None:
             return None
         best = None
+        # downsampled clouds, covariances and the KD-tree once for all yaw hypotheses (the numpy
+        # small_gicp.align rebuilt them on every try; same result, geometry.gicp_prep)
+        target_gicp = gicp_prep.prepare(target_world, c.loop_downsampling_m)
+        source_gicp = gicp_prep.prepare(source, c.loop_downsampling_m)
         centre = transform_points(T_init, source).mean(axis=0)
         for yaw in COARSE_YAWS_DEG:
             # rotate the prior about the scan's centre, so a yaw hypothesis does not also shift it
             R = make_T(_rz(np.radians(yaw)))
             shift = make_T(translation=centre) @ R @ make_T(translation=-centre)
             init = shift @ T_init
-            res = small_gicp.align(target_world, source, init, registration_type="GICP",
-                                   downsampling_resolution=c.loop_downsampling_m,
-                                   max_correspondence_distance=c.loop_max_correspondence_m,
-                                   num_threads=1, max_iterations=30)
+            res = gicp_prep.align(target_gicp, source_gicp, init, max_correspondence_m=c.loop_max_correspondence_m,
+                                  max_iterations=30)
             if not res.converged:
                 continue
             T = np.array(res.T_target_source, dtype=np.float64)
