@@ -291,6 +291,11 @@ class PoseGraph:
             return None
         jitter_t = float(np.sqrt(np.mean(np.sum(recent[:, trans] ** 2, axis=1)) / 3.0 / 2.0))
         jitter_r = float(np.sqrt(np.mean(np.sum(recent[:, :3] ** 2, axis=1)) / 3.0 / 2.0))
+        if jitter_t < 0.5 * c.anchor_sigma_m:
+            # step errors far below the anchors' own floor: the registrations were too weak to
+            # see the input's errors (their unmeasured parts are the odometry's), not evidence
+            # of a drift-free input
+            return None
         return jitter_t, jitter_r
 
     def set_initial(self, index: int, T_map_sensor: np.ndarray) -> bool:
