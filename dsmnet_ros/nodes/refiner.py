@@ -154,6 +154,7 @@ class RefinerNode(Node):
         self._map_readout: _MapReadout | None = None
         self._map_message: tuple[tuple[int, int, int], Any] | None = None  # (version, PointCloud2)
         self._map_wanted = False  # the map timer found the worker busy: the worker reads it out
+        self._path_cache = messages.PathCache()
         self._pending_config: RefinerConfig | None = None
         self._throttle = _Throttle(self.config.output.log_throttle_s)
         self._counts_lock = threading.Lock()
@@ -483,8 +484,9 @@ class RefinerNode(Node):
         self._stamp_ns = output.stamp_ns
         self.pub_cloud.publish(messages.cloud_message(PointCloud2, Header, frames.map_frame,
                                                       output.stamp_ns, output.points_map))
-        self.pub_path.publish(messages.path_message(PathMsg, frames.map_frame, output.stamp_ns,
-                                                    stamps, poses))
+        # the whole re-optimised path, its unchanged poses' messages reused (PathCache)
+        self.pub_path.publish(self._path_cache.message(PathMsg, frames.map_frame, output.stamp_ns,
+                                                       stamps, poses))
 
     def _take_snapshot(self, previous: _Snapshot | None) -> _Snapshot:
         """A fresh snapshot of the core (call with the core lock held, or before the worker runs)."""

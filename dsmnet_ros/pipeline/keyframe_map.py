@@ -10,8 +10,19 @@ The voxels live in a :class:`~dsmnet_ros.geometry.voxels.VoxelHashMap`, so fusin
 keyframe costs O(its points), whatever the size of the map (``benchmarks/bench_keyframe_map.py``,
 docs/bench_keyframe_map.md). :attr:`KeyframeMap.version` changes whenever the voxels do, so
 readers (the node's map publication) read the map out again only when it changed.
+
+The stored clouds (about 240 kB per 20k-point keyframe: 2.4 MB/s when every 10 Hz cloud is a
+keyframe) would make memory grow without bound over a long drive. Only the newest
+:data:`RESIDENT_KEYFRAMES` stay in memory; every cloud is also appended, as raw float32 bytes,
+to an anonymous temporary file (deleted when closed) and read back from it when an older
+keyframe is needed (a loop submap, a re-fusion): the same bytes, so the same results, and the
+OS page cache, not the process, holds the rest.
 """
 from __future__ import annotations
+
+import collections
+import os
+import tempfile
 
 import numpy as np
 
@@ -19,6 +30,8 @@ from dsmnet_ros.geometry.se3 import transform_points
 from dsmnet_ros.geometry.voxels import VoxelHashMap
 from dsmnet_ros.pipeline.map_fusion import voxel_downsample
 
+#: keyframe clouds kept in memory (the newest); older ones are read back from the spill file
+RESIDENT_KEYFRAMES = 64
 #: hash-table slots to start with, at most: 16 MB of table and 28 MB of rows; a larger map
 #: doubles the table (a rehash, O(voxels), once per doubling)
 MAX_INITIAL_SLOTS = 1 << 20
@@ -39,7 +52,7 @@ class KeyframeMap:
         self.voxel_size_m = float(voxel_size_m)
         self.refuse_translation_m = float(refuse_translation_m)
         self.refuse_rotation_deg = float(refuse_rotation_deg)
-        self._clouds: list[np.ndarray] = []
+        self._clouds = _CloudStore(RESIDENT_KEYFRAMES)
         self._fused: list[np.ndarray | None] = []
         self.refused = 0  # keyframes re-fused after their pose moved (since the last clear)
         self.version = 0  # changes with every change of the voxels
@@ -61,7 +74,7 @@ class KeyframeMap:
     def add_keyframe(self, points_sensor: np.ndarray) -> int:
         """Store a keyframe's (N, 3) sensor-frame cloud (thinned to the map voxel); not fused yet."""
         cloud = voxel_downsample(np.asarray(points_sensor, dtype=np.float32), self.voxel_size_m)
-        self._clouds.append(np.ascontiguousarray(cloud, dtype=np.float32))
+        self._clouds.append(cloud)
         self._fused.append(None)
         return len(self._clouds) - 1
 
@@ -102,3 +115,52 @@ class KeyframeMap:
 
     def counts(self) -> np.ndarray:
         return self.voxels.counts()
+
+
+class _CloudStore:
+    """Append-only (N_i, 3) float32 clouds: the newest ``resident`` in memory, all of them in an
+    anonymous temporary file (written as each cloud arrives)."""
+
+    def __init__(self, resident: int) -> None:
+        self._resident = int(resident)
+        self._memory: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
+        self._offsets: list[tuple[int, int]] = []  # (byte offset, points) of every cloud
+        self._file = None
+        self._end = 0
+
+    def __len__(self) -> int:
+        return len(self._offsets)
+
+    def append(self, cloud: np.ndarray) -> None:
+        cloud = np.ascontiguousarray(cloud, dtype=np.float32).reshape(-1, 3)
+        index = len(self._offsets)
+        if self._file is None:
+            self._file = tempfile.TemporaryFile(prefix="dsmnet_keyframes_")
+        os.pwrite(self._file.fileno(), cloud.tobytes(), self._end)
+        self._offsets.append((self._end, len(cloud)))
+        self._end += cloud.nbytes
+        self._memory[index] = cloud
+        while len(self._memory) > self._resident:
+            self._memory.popitem(last=False)
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        if index < 0:
+            index += len(self._offsets)
+        cloud = self._memory.get(index)
+        if cloud is not None:
+            return cloud
+        offset, n = self._offsets[index]
+        data = os.pread(self._file.fileno(), 12 * n, offset)
+        return np.frombuffer(data, dtype=np.float32).reshape(n, 3)
+
+    def clear(self) -> None:
+        self._memory.clear()
+        self._offsets.clear()
+        self._end = 0
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __del__(self) -> None:
+        if self._file is not None:
+            self._file.close()
