@@ -169,12 +169,16 @@ class GraphConfig:
                                 "the anchors)", lo=0.0, hi=10.0)
     anchor_sigma_deg: float = _leaf(0.5, "... rotation sigma at the start (deg)", lo=1e-6, hi=180.0)
     anchor_deg_per_m: float = _leaf(0.1, "... growing by this many degrees per metre", lo=0.0, hi=100.0)
+    anchor_kernel_k: float = _leaf(2.0, "Cauchy kernel width of the anchors (whitened units): an "
+                                   "input pose many sigmas off pulls little", lo=0.01, hi=1000.0)
     anchor_white_correlation: float = _leaf(
         -0.25, "the input counts as drift-free (white per-pose noise) when its step errors against "
         "the registrations have a lag-1 autocorrelation at most this (white noise: -0.5); its "
         "anchors then stop growing with the path", lo=-1.0, hi=1.0)
     anchor_white_min_samples: int = _leaf(12, "... judged on at least this many consecutive steps",
                                           lo=2, hi=100000)
+    odom_kernel_k: float = _leaf(3.0, "Huber kernel width of the odometry factors (whitened units; "
+                                 "0: Gaussian)", lo=0.0, hi=1000.0)
     prior_sigma_m: float = _leaf(1e-3, "prior on the first keyframe (it defines the map frame)",
                                  lo=1e-9, hi=100.0)
     prior_sigma_deg: float = _leaf(1e-2, "... its rotation sigma (deg)", lo=1e-9, hi=180.0)

@@ -187,6 +187,9 @@ class PoseGraph:
         self.jitter_correlation = float("nan")
         self.stats = GraphStats()
         self._registration_kernel = self._kernel(config.registration_kernel, config.registration_kernel_k)
+        self._anchor_kernel = self._kernel("cauchy", config.anchor_kernel_k)
+        self._odometry_kernel = (self._kernel("huber", config.odom_kernel_k)
+                                 if config.odom_kernel_k > 0 else None)
 
     @staticmethod
     def _kernel(name: str, k: float):
@@ -224,8 +227,10 @@ class PoseGraph:
                 sig = sigmas_from_covariances(self._cov[-1], covariance)
             if sig is None:
                 sig = odometry_sigmas(step, self.config)
-            self._graph.add(gtsam.BetweenFactorPose3(key(index - 1), key(index), pose3(step),
-                                                     gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            # robust too: a stack's failure (a jump, a stall) is one step many sigmas off, and
+            # then the registrations decide it
+            odom_noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(sig), self._odometry_kernel)
+            self._graph.add(gtsam.BetweenFactorPose3(key(index - 1), key(index), pose3(step), odom_noise))
             self.stats.odometry_factors += 1
             self._path_m += float(np.linalg.norm(step[:3, 3]))
             c = self.config
@@ -234,8 +239,10 @@ class PoseGraph:
                 # a drift-free input keeps registrations from walking away from it, a drifting
                 # one lets them correct it (a loose spring per keyframe, not a constraint)
                 anchor = self._anchor_sigmas()
-                self._graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_odom_sensor),
-                                                       gtsam.noiseModel.Diagonal.Sigmas(anchor)))
+                # robust: an input that failed outright (a jump, a stall) is far outside the
+                # anchor's sigma, and then pulls little; a drift-free one is inside it
+                noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(anchor), self._anchor_kernel)
+                self._graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_odom_sensor), noise))
                 self._anchors.append((index, T_odom_sensor.copy(), anchor))
         self._values.insert(key(index), pose3(T_init))
         self._estimates.append(orthonormalize(T_init))
@@ -374,7 +381,9 @@ class PoseGraph:
         total = float(self._isam.getFactorsUnsafe().error(estimate))
         for index, T_input, sigmas in self._anchors:
             xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ matrix(estimate.atPose3(key(index)))))).reshape(6)
-            total -= 0.5 * float(np.sum((xi / sigmas) ** 2))
+            r2 = float(np.sum((xi / sigmas) ** 2))
+            k = self.config.anchor_kernel_k  # the anchors' Cauchy loss, as gtsam counts it
+            total -= 0.5 * k * k * float(np.log1p(r2 / (k * k)))
         return total
 
     def _add_loops(self) -> None:
