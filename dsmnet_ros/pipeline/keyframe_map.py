@@ -53,14 +53,18 @@ class KeyframeMap:
         self.refuse_translation_m = float(refuse_translation_m)
         self.refuse_rotation_deg = float(refuse_rotation_deg)
         self._clouds = _CloudStore(RESIDENT_KEYFRAMES)
-        self._fused: list[np.ndarray | None] = []
+        # the pose each keyframe was fused with, in arrays (not a list): the per-window test of
+        # which keyframes moved stays vectorised over thousands of keyframes
+        self._fused_T = np.zeros((0, 4, 4))
+        self._is_fused = np.zeros(0, dtype=bool)
         self.refused = 0  # keyframes re-fused after their pose moved (since the last clear)
         self.version = 0  # changes with every change of the voxels
 
     def clear(self) -> None:
         self.voxels.clear()
         self._clouds.clear()
-        self._fused.clear()
+        self._fused_T = np.zeros((0, 4, 4))
+        self._is_fused = np.zeros(0, dtype=bool)
         self.refused = 0
         self.version += 1
 
@@ -75,7 +79,10 @@ class KeyframeMap:
         """Store a keyframe's (N, 3) sensor-frame cloud (thinned to the map voxel); not fused yet."""
         cloud = voxel_downsample(np.asarray(points_sensor, dtype=np.float32), self.voxel_size_m)
         self._clouds.append(cloud)
-        self._fused.append(None)
+        if len(self._clouds) > len(self._is_fused):  # grow by doubling
+            size = max(2 * len(self._is_fused), 64)
+            self._fused_T = np.concatenate([self._fused_T, np.zeros((size - len(self._fused_T), 4, 4))])
+            self._is_fused = np.concatenate([self._is_fused, np.zeros(size - len(self._is_fused), dtype=bool)])
         return len(self._clouds) - 1
 
     def cloud(self, index: int) -> np.ndarray:
@@ -88,11 +95,11 @@ class KeyframeMap:
         if n == 0:
             return 0
         T_new_all = np.asarray(T_map_sensor[:n], dtype=np.float64)
-        fused = np.array([f is not None for f in self._fused[:n]])
+        fused = self._is_fused[:n]
         todo = np.nonzero(~fused)[0].tolist()
         if fused.any():
             idx = np.nonzero(fused)[0]
-            T_old = np.stack([self._fused[i] for i in idx])
+            T_old = self._fused_T[idx]
             # relative motion of every fused keyframe, vectorised: R_old^T R_new and the offset
             R_rel = np.einsum("nji,njk->nik", T_old[:, :3, :3], T_new_all[idx, :3, :3])
             moved_m = np.linalg.norm(T_new_all[idx, :3, 3] - T_old[:, :3, 3], axis=1)
@@ -100,12 +107,12 @@ class KeyframeMap:
             moved = (moved_m > self.refuse_translation_m) | (np.degrees(np.arccos(cos)) > self.refuse_rotation_deg)
             todo += idx[moved].tolist()
         for i in sorted(todo):
-            T_old_i = self._fused[i]
-            if T_old_i is not None:
-                self.voxels.remove(transform_points(T_old_i, self._clouds[i]))
+            if self._is_fused[i]:
+                self.voxels.remove(transform_points(self._fused_T[i], self._clouds[i]))
                 self.refused += 1
             self.voxels.insert(transform_points(T_new_all[i], self._clouds[i]))
-            self._fused[i] = T_new_all[i].copy()
+            self._fused_T[i] = T_new_all[i]
+            self._is_fused[i] = True
         if todo:
             self.version += 1
         return len(todo)
