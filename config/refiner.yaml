@@ -53,6 +53,54 @@ refiner:
       diagnostics_window: 100
       drop_warn_fraction: 0.1
       stall_timeout_s: 10.0
+    graph:
+      # the pose graph over all keyframes (docs/NODE.md, 'The pose graph'); the profiles
+      # (config/profiles/) scale these to an object or a street
+      odom_covariance: "auto"
+      odom_sigma_trans_m: 0.01
+      odom_sigma_trans_per_m: 0.03
+      odom_sigma_rot_deg: 0.1
+      odom_sigma_rot_per_deg: 0.03
+      odom_sigma_rot_deg_per_m: 0.1
+      anchor_sigma_m: 0.05
+      anchor_per_m: 0.01
+      anchor_sigma_deg: 0.5
+      anchor_deg_per_m: 0.1
+      anchor_kernel_k: 2.0
+      anchor_white_correlation: -0.25
+      anchor_white_min_samples: 12
+      odom_kernel_k: 3.0
+      prior_sigma_m: 0.001
+      prior_sigma_deg: 0.01
+      registration_point_sigma_m: 0.03
+      registration_effective_points: 200.0
+      registration_sigma_min_m: 0.002
+      registration_sigma_min_deg: 0.02
+      registration_degenerate_sigma_m: 0.02
+      registration_degenerate_sigma_deg: 1.0
+      registration_degenerate_ratio: 0.05
+      registration_max_distance_m: 0.5
+      registration_kernel: "cauchy"
+      registration_kernel_k: 3.0
+      gate: true
+      gate_margin: 1.0
+      loop_closure: true
+      loop_radius_m: 10.0
+      loop_min_gap_keyframes: 6
+      loop_min_path_m: 3.0
+      loop_every_keyframes: 2
+      loop_submap_keyframes: 5
+      loop_max_correspondence_m: 2.0
+      loop_downsampling_m: 0.25
+      loop_inlier_distance_m: 0.2
+      loop_min_inlier_ratio: 0.6
+      loop_effective_points: 200.0
+      loop_max_chi2: 30.0
+      loop_iterations: 4
+      relinearize_threshold: 0.01
+      extra_iterations: 1
+      refuse_translation_m: 0.02
+      refuse_rotation_deg: 0.2
     backend:
       # gicp by default. dsmnet (the trained model in dsmnet_ros/model/weights) is opt-in:
       # with the shipped weights it makes maps worse than the raw odometry on our benchmark
