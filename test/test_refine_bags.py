@@ -199,7 +199,8 @@ def test_benchmark_grid_on_the_engine_gives_the_serial_rows(capsys) -> None:
                                    odometries=["icp", "kiss"], methods=["none", "mls"], vehicle=False)
 
     def figures(results):  # repr: NaN figures (not computed) compare equal
-        return [repr({k: v for k, v in r.items() if k != "s_per_window"}) for r in bench.rows_as_dicts(results.object_rows)]
+        return [repr({k: v for k, v in r.items() if k != "s_per_window"})
+                for r in bench.rows_as_dicts(results.object_rows)]
 
     serial = bench.run_benchmark(config, capture_loader=synthetic._sphere_capture,
                                  odometry_runner=synthetic._noisy_odometry)

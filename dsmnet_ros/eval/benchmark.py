@@ -487,8 +487,9 @@ def _vehicle_rows(config: BenchmarkConfig, pending: dict[str, str],
         t0 = time.perf_counter()
         capture = with_odometry(base, odometry, odometry_fn(base, odometry))
         say(f"[benchmark]  {capture.name}: odometry in {time.perf_counter() - t0:.1f} s")
-        rows += _run_methods(config, pending, capture, ("vehicle", config.vehicle_seed, config.vehicle_sensor, odometry),
-                             "vehicle", trajectory=True, say=say, fixed_tau_m=config.vehicle_tau_m)
+        key = ("vehicle", config.vehicle_seed, config.vehicle_sensor, odometry)
+        rows += _run_methods(config, pending, capture, key, "vehicle", trajectory=True, say=say,
+                             fixed_tau_m=config.vehicle_tau_m)
     return rows
 
 
