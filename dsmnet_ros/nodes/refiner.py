@@ -120,6 +120,7 @@ class _Snapshot:
     counters: Counters
     pending_clouds: int
     map_voxels: int
+    map_version: tuple[int, int, int]  # which state of the map this snapshot saw (_map_version)
     stamps_ns: np.ndarray  # (N,) int64 keyframe stamps
     T_map_sensor: np.ndarray  # (N, 4, 4) float64
 
@@ -494,10 +495,12 @@ class RefinerNode(Node):
         unchanged = previous is not None and (c.keyframes, c.windows, c.resets) == (
             previous.counters.keyframes, previous.counters.windows, previous.counters.resets)
         map_voxels = len(self.core.map)  # O(1): the map itself is read out only to publish or save
+        version = self._map_version()
         if unchanged:
-            return _Snapshot(c, self.core.pending_clouds, map_voxels, previous.stamps_ns, previous.T_map_sensor)
+            return _Snapshot(c, self.core.pending_clouds, map_voxels, version, previous.stamps_ns,
+                             previous.T_map_sensor)
         stamps, poses = self.core.trajectory()
-        return _Snapshot(c, self.core.pending_clouds, map_voxels, stamps, poses)
+        return _Snapshot(c, self.core.pending_clouds, map_voxels, version, stamps, poses)
 
     def _map_version(self) -> tuple[int, int, int]:
         return (self.core.counters.resets, id(self.core.map), self.core.map.version)
@@ -652,11 +655,31 @@ class RefinerNode(Node):
     def save(self, directory: str | None = None) -> tuple[Path, Path]:
         """Write map.ply and trajectory.tum (atomically) into ``directory`` / output.output_dir."""
         out_dir = Path(directory or self.config.output.output_dir).expanduser()
-        with self._core_lock:  # a save waits for at most the window in progress
-            snapshot, readout = self._snapshot, self._read_map()
+        snapshot, readout = self._map_for_save()
         ply = write_ply(out_dir / "map.ply", readout.points, count=readout.counts)
         tum = write_tum(out_dir / "trajectory.tum", snapshot.stamps_ns, snapshot.T_map_sensor)
         return ply, tum
+
+    def _map_for_save(self) -> tuple[_Snapshot, _MapReadout]:
+        """The snapshot and a map read-out for a save, without waiting for a window: with the
+        core free, the map as of the snapshot; while a window is being refined, the last read-out
+        (the map as ~/map last published it, at most one publish period older than the
+        trajectory) unless the snapshot's map was empty or never read out."""
+        if self._core_lock.acquire(blocking=False):
+            try:
+                return self._snapshot, self._read_map()
+            finally:
+                self._core_lock.release()
+        snapshot, readout = self._snapshot, self._map_readout
+        if readout is not None and readout.version == snapshot.map_version:
+            return snapshot, readout
+        if snapshot.map_voxels == 0:
+            empty = np.zeros((0, 3), dtype=np.float32)
+            return snapshot, _MapReadout(snapshot.map_version, empty, np.zeros(0, dtype=np.uint32))
+        if readout is not None:
+            return snapshot, readout
+        with self._core_lock:  # the map was never read out: once, for this save
+            return self._snapshot, self._read_map()
 
     def _on_save_map(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         try:

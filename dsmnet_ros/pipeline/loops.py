@@ -20,7 +20,7 @@ import numpy as np
 from dsmnet_ros.config import GraphConfig
 from dsmnet_ros.geometry import gicp_prep
 from dsmnet_ros.geometry.se3 import invert, make_T, transform_points
-from dsmnet_ros.pipeline.information import align, prepare_target
+from dsmnet_ros.pipeline.information import NORMAL_NEIGHBOURS, align, prepare_target
 
 #: coarse stage: yaw offsets (deg) tried around the prior when the prior alone does not verify
 COARSE_YAWS_DEG = (0.0, -10.0, 10.0, -25.0, 25.0)
@@ -101,9 +101,9 @@ class LoopDetector:
 
     def _register(self, target_world: np.ndarray, source: np.ndarray, T_init: np.ndarray):
         c = self.config
-        target = prepare_target(target_world)
-        if target is None:
-            return None
+        if len(target_world) < NORMAL_NEIGHBOURS + 1:
+            return None  # prepare_target would give None: no loop
+        target = None  # the point-to-plane target, built on the first converged hypothesis only
         best = None
         # downsampled clouds, covariances and the KD-tree once for all yaw hypotheses (the numpy
         # small_gicp.align rebuilt them on every try; same result, geometry.gicp_prep)
@@ -122,6 +122,8 @@ class LoopDetector:
             T = np.array(res.T_target_source, dtype=np.float64)
             if not np.all(np.isfinite(T)):
                 continue
+            if target is None:
+                target = prepare_target(target_world)
             a = align(source, T, target, max_distance_m=c.loop_inlier_distance_m,
                       point_sigma_m=c.registration_point_sigma_m,
                       effective_points=c.loop_effective_points)
