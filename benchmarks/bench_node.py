@@ -92,7 +92,7 @@ def main() -> int:
     from nav_msgs.msg import Odometry
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
-    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.qos import QoSProfile
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Header
 
@@ -113,8 +113,9 @@ def main() -> int:
     node = Node("bench_node_driver")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    pub_points = node.create_publisher(PointCloud2, "/points", qos_profile_sensor_data)
-    pub_odom = node.create_publisher(Odometry, "/odom", qos_profile_sensor_data)
+    reliable = QoSProfile(depth=20)  # the node's default input QoS (input.reliability: reliable)
+    pub_points = node.create_publisher(PointCloud2, "/points", reliable)
+    pub_odom = node.create_publisher(Odometry, "/odom", reliable)
     diagnostics: list[tuple[float, dict[str, str]]] = []
 
     def on_diag(msg: DiagnosticArray) -> None:
