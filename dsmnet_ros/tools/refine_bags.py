@@ -229,7 +229,7 @@ def refine_bags(pattern: str, out_dir: str | os.PathLike[str], *, config: Refine
     if len(results):
         say(f"refine-bags: {len(results)} of {len(bags)} bags done by an earlier run (skipped)")
     out.mkdir(parents=True, exist_ok=True)
-    bar = progress_bar(len(jobs), progress, unit="bag", desc="refine-bags")
+    bar = progress_bar(len(jobs), progress and bool(jobs), unit="bag", desc="refine-bags")
 
     def done(outcome) -> None:
         bar.update(1)
@@ -304,7 +304,8 @@ def run(args: argparse.Namespace) -> int:
     print(summary_table(summary.results))
     failed = [r for r in summary.results if r.status == "failed"]
     refined = [r for r in summary.results if r.status == "ok"]
+    engine = (f"{summary.workers} workers, {summary.wall_s:.1f} s (+ {summary.startup_s:.1f} s Ray start-up)"
+              if refined or failed else "nothing left to refine, Ray not started")
     print(f"refine-bags: {len(refined)} refined, {len(summary.results) - len(refined) - len(failed)} skipped "
-          f"(done), {len(failed)} failed; {summary.workers} workers, {summary.wall_s:.1f} s "
-          f"(+ {summary.startup_s:.1f} s Ray start-up); wrote {Path(args.out) / 'summary.json'}")
+          f"(done), {len(failed)} failed; {engine}; wrote {Path(args.out) / 'summary.json'}")
     return 1 if failed else 0
