@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -67,19 +68,24 @@ def main() -> int:
     duration_s = write_bag(bag, args.frames)
     rows = []
     for backend in args.backends:
-        walls = []
+        walls, cpus = [], []
         for r in range(args.repeats):
             out = work / f"refined_{backend}_{r}.mcap"
             t0 = time.perf_counter()
+            c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             proc = subprocess.run(["dsmnet", "refine-bag", str(bag), "--out", str(out), "--profile", "vehicle",
                                    "--backend", backend, "--overwrite", "-q"], capture_output=True, text=True)
             walls.append(time.perf_counter() - t0)
+            c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpus.append((c1.ru_utime - c0.ru_utime) + (c1.ru_stime - c0.ru_stime))
             if proc.returncode != 0:
                 print(proc.stdout[-2000:], proc.stderr[-2000:], file=sys.stderr)
                 return 1
-        wall = statistics.median(walls)
+        wall, cpu = statistics.median(walls), statistics.median(cpus)
         rows.append({"backend": backend, "wall_s": [round(w, 2) for w in walls], "wall_median_s": round(wall, 2),
-                     "real_time_factor": round(duration_s / wall, 3)})
+                     "cpu_s": [round(c, 2) for c in cpus], "cpu_median_s": round(cpu, 2),
+                     "real_time_factor_wall": round(duration_s / wall, 3),
+                     "real_time_factor_cpu": round(duration_s / cpu, 3)})
         print(json.dumps(rows[-1]), flush=True)
     shutil.rmtree(work, ignore_errors=True)
     targets = {"gicp": ">= 5x", "dsmnet": ">= 1x"}
@@ -89,11 +95,15 @@ def main() -> int:
              f"({duration_s:.0f} s at 10 Hz, about {int(np.median([len(c) for c in load_drive().clouds]))} "
              "points each, simulated VLP-16 with KISS-ICP odometry), `--profile vehicle` (every cloud a keyframe, "
              f"K = 5, stride 2, the pose graph with loop closures), wall time of the whole command, median of "
-             f"{args.repeats}; {os.cpu_count()} cores shared with other work (load {os.getloadavg()[0]:.1f}).", "",
-             "| backend | wall time | real-time factor | target |", "|---|---|---|---|"]
+             f"{args.repeats}; {os.cpu_count()} cores shared with other work (load {os.getloadavg()[0]:.1f}). "
+             "CPU time is the command's user + system time (what it costs on one free core); on a loaded "
+             "machine the wall time is longer.", "",
+             "| backend | CPU time | real-time factor (CPU) | wall time | real-time factor (wall) | target |",
+             "|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['backend']} | {r['wall_median_s']:.1f} s ({', '.join(f'{w:.1f}' for w in r['wall_s'])}) "
-                     f"| {r['real_time_factor']:.2f}x | {targets.get(r['backend'], 'report')} |")
+        lines.append(f"| {r['backend']} | {r['cpu_median_s']:.1f} s | {r['real_time_factor_cpu']:.2f}x | "
+                     f"{r['wall_median_s']:.1f} s ({', '.join(f'{w:.1f}' for w in r['wall_s'])}) "
+                     f"| {r['real_time_factor_wall']:.2f}x | {targets.get(r['backend'], 'report')} |")
     md = "\n".join(lines) + "\n"
     atomic_write_text(Path(args.out).with_suffix(".md"), md)
     atomic_write_text(Path(args.out).with_suffix(".json"), json.dumps(

@@ -46,9 +46,13 @@ STAGES = ("intake", "backend", "gate", "isam2", "loops", "map", "surface", "snap
 
 
 class StageTimer:
-    """Exclusive wall time per stage: a stage's time excludes the stages that run inside it."""
+    """Exclusive time per stage (a stage's time excludes the stages that run inside it), on the
+    clock ``clock``: thread CPU time by default (everything here runs on this one thread: torch
+    on 1 thread, small_gicp on 1), which the other work on a shared machine disturbs far less
+    than wall time."""
 
-    def __init__(self) -> None:
+    def __init__(self, clock=time.thread_time) -> None:
+        self.clock = clock
         self.stack: list[list] = []  # [name, start, nested]
         self.totals: dict[str, float] = {}
 
@@ -58,13 +62,13 @@ class StageTimer:
 
     @contextlib.contextmanager
     def stage(self, name: str):
-        frame = [name, time.perf_counter(), 0.0]
+        frame = [name, self.clock(), 0.0]
         self.stack.append(frame)
         try:
             yield
         finally:
             self.stack.pop()
-            elapsed = time.perf_counter() - frame[1]
+            elapsed = self.clock() - frame[1]
             self.totals[name] = self.totals.get(name, 0.0) + elapsed - frame[2]
             if self.stack:
                 self.stack[-1][2] += elapsed
@@ -102,22 +106,29 @@ def run_backend(backend: str, drive, frames: int, timer: StageTimer, extra: dict
     for k in range(frames):
         stamp, cloud, T = drive.frame(k, D)
         timer.reset()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         outputs = core.add_odometry(stamp, T)
         outputs += core.add_cloud(stamp, cloud)
         with timer.stage("snapshot"):
             core.counters.copy()
             core.trajectory()
-        items.append((time.perf_counter() - t0, len(outputs) > 0, timer.reset()))
-    # a single worker, clouds every 100 ms (odometry rides along with its cloud)
-    finish, latencies = 0.0, []
-    for k, (service, window, _) in enumerate(items):
-        finish = max(finish, 0.1 * k) + service
-        if window:
-            latencies.append(finish - 0.1 * k)
-    windows = [st for _, w, st in items if w]
+        items.append((time.thread_time() - c0, len(outputs) > 0, timer.reset(), time.perf_counter() - t0))
+    # a single worker on one free core, clouds every 100 ms (odometry rides along with its cloud):
+    # service times are the items' CPU times (wall times, on this shared machine, in "wall_*")
+    def latency(services: list[float]) -> list[float]:
+        finish, out = 0.0, []
+        for k, (service, (_, window, _, _)) in enumerate(zip(services, items)):
+            finish = max(finish, 0.1 * k) + service
+            if window:
+                out.append(finish - 0.1 * k)
+        return out
+
+    latencies = latency([it[0] for it in items])
+    wall_latencies = latency([it[3] for it in items])
+    windows = [st for _, w, st, _ in items if w]
     per_stage = {s: [st.get(s, 0.0) for st in windows] for s in STAGES}
-    window_s = [service for service, w, _ in items if w]
+    window_s = [service for service, w, _, _ in items if w]
+    window_wall_s = [wall for _, w, _, wall in items if w]
     stats = core.graph_stats
     return {
         "backend": backend, "frames": frames, "keyframes": core.counters.keyframes,
@@ -128,8 +139,12 @@ def run_backend(backend: str, drive, frames: int, timer: StageTimer, extra: dict
         "window_item_ms_p95": round(1e3 * float(np.percentile(window_s, 95)), 1),
         "latency_10hz_p50_s": round(float(np.median(latencies)), 3),
         "latency_10hz_p95_s": round(float(np.percentile(latencies, 95)), 3),
-        "total_s": round(sum(s for s, _, _ in items), 2),
-        "per_keyframe_ms": round(1e3 * sum(s for s, _, _ in items) / max(core.counters.keyframes, 1), 1),
+        "wall_window_item_ms_p50": round(1e3 * float(np.median(window_wall_s)), 1),
+        "wall_latency_10hz_p50_s": round(float(np.median(wall_latencies)), 3),
+        "wall_latency_10hz_p95_s": round(float(np.percentile(wall_latencies, 95)), 3),
+        "total_s": round(sum(it[0] for it in items), 2),
+        "wall_total_s": round(sum(it[3] for it in items), 2),
+        "per_keyframe_ms": round(1e3 * sum(it[0] for it in items) / max(core.counters.keyframes, 1), 1),
     }
 
 
@@ -154,6 +169,15 @@ def main() -> int:
     torch.set_num_threads(1)
     extra = dict(s.split("=", 1) for s in args.set)
     drive = load_drive()
+    # KISS-ICP's CPU time per frame on the same clouds (process CPU: its TBB threads included)
+    from dsmnet_ros.odometry.runner import run_odometry
+    stamps = np.array([drive.frame(k)[0] for k in range(drive.n)], dtype=np.int64)
+    kiss_cpu = []
+    for _ in range(3):
+        c0 = time.process_time()
+        run_odometry(drive.clouds, stamps, "kiss", initial=drive.T_odom_sensor[0])
+        kiss_cpu.append((time.process_time() - c0) / drive.n)
+    kiss_cpu_ms = 1e3 * float(np.median(kiss_cpu))
     timer = StageTimer()
     timer.wrap(RefinerCore, "_process", "intake")
     timer.wrap(RefinerCore, "_run_window", "other")
@@ -168,13 +192,15 @@ def main() -> int:
         runs = [run_backend(backend, drive, args.frames, timer, extra) for _ in range(args.repeats)]
         med = dict(runs[0])
         for key in ("window_item_ms_p50", "window_item_ms_p95", "latency_10hz_p50_s", "latency_10hz_p95_s",
-                    "total_s", "per_keyframe_ms"):
+                    "total_s", "per_keyframe_ms", "wall_window_item_ms_p50", "wall_latency_10hz_p50_s",
+                    "wall_latency_10hz_p95_s", "wall_total_s"):
             med[key] = float(np.median([r[key] for r in runs]))
         for key in ("per_stage_ms_median", "per_stage_ms_mean"):
             med[key] = {s: float(np.median([r[key][s] for r in runs])) for s in STAGES}
         med["runs"] = runs
-        med["kiss_icp_ms_per_frame"] = round(1e3 * drive.kiss_s_per_frame, 1)
-        med["per_keyframe_over_kiss"] = round(med["per_keyframe_ms"] / (1e3 * drive.kiss_s_per_frame), 2)
+        med["kiss_icp_ms_per_frame"] = round(kiss_cpu_ms, 1)
+        med["kiss_icp_wall_ms_per_frame"] = round(1e3 * drive.kiss_s_per_frame, 1)
+        med["per_keyframe_over_kiss"] = round(med["per_keyframe_ms"] / kiss_cpu_ms, 2)
         results.append(med)
         print(json.dumps({k: v for k, v in med.items() if k != "runs"}), flush=True)
     command = "python benchmarks/bench_window_stages.py " + " ".join(sys.argv[1:])
@@ -183,17 +209,20 @@ def main() -> int:
              f"(about {int(np.median([len(c) for c in drive.clouds]))} points, every cloud a keyframe, K = 5, "
              f"stride 2, vehicle profile), {args.repeats} runs per backend, medians; torch on 1 thread; "
              f"{os.cpu_count()} cores shared with other work (load {os.getloadavg()[0]:.1f}).", "",
-             "Per window, milliseconds (median over windows; exclusive of the stages nested inside):", "",
+             "CPU time of the worker thread per window, milliseconds (median over windows; exclusive of "
+             "the stages nested inside). Latency at 10 Hz: a single worker on one free core, clouds every "
+             "100 ms, from these CPU times (the same from wall times on this shared machine in brackets):", "",
              "| backend | " + " | ".join(STAGES) + " | window item p50 / p95 | latency at 10 Hz p50 / p95 | "
-             "per keyframe | / KISS-ICP per frame |",
+             "per keyframe (CPU) | / KISS-ICP per frame (CPU) |",
              "|---|" + "---|" * (len(STAGES) + 4)]
     for r in results:
         st = r["per_stage_ms_median"]
         lines.append(f"| {r['backend']} | " + " | ".join(f"{st[s]:.1f}" for s in STAGES)
                      + f" | {r['window_item_ms_p50']:.0f} / {r['window_item_ms_p95']:.0f} ms"
-                     + f" | {r['latency_10hz_p50_s']:.2f} / {r['latency_10hz_p95_s']:.2f} s"
+                     + f" | {r['latency_10hz_p50_s']:.2f} / {r['latency_10hz_p95_s']:.2f} s "
+                     + f"({r['wall_latency_10hz_p50_s']:.2f} / {r['wall_latency_10hz_p95_s']:.2f})"
                      + f" | {r['per_keyframe_ms']:.0f} ms | {r['per_keyframe_over_kiss']:.1f}x"
-                     + f" ({r['kiss_icp_ms_per_frame']:.1f} ms) |")
+                     + f" (KISS-ICP {r['kiss_icp_ms_per_frame']:.1f} ms CPU per frame) |")
     lines += ["", "Mean per window (ms), where rare expensive windows (loop closures, re-fusion) show:", "",
               "| backend | " + " | ".join(STAGES) + " |", "|---|" + "---|" * len(STAGES)]
     for r in results:
