@@ -84,7 +84,10 @@ def test_malformed_input_is_dropped_counted_and_outputs_continue(tmp_path):
         assert int(diag["drops.malformed"]) == n_injected["malformed"]
         assert int(diag["drops.empty"]) == n_injected["empty"]
         assert int(diag["drops.out_of_order"]) >= 1
-        assert int(diag["windows"]) >= 5 and len(driver.received["cloud"]) >= 5, diag
+        # 3 windows in the first pass and 1-2 in the second: how many keyframes the second pass
+        # keeps depends on whether its first clouds beat the old pass's late odometry (those
+        # are dropped after the loop), which DDS under load does not fix
+        assert int(diag["windows"]) >= 4 and len(driver.received["cloud"]) >= 4, diag
         # outputs kept coming after the loop: a path restarted at the first stamp
         last_path = driver.received["path"][-1]
         assert ma.stamp_ns_from_header(last_path.poses[0].header) == s[0]
