@@ -66,6 +66,9 @@ refiner:
       anchor_per_m: 0.01
       anchor_sigma_deg: 0.5
       anchor_deg_per_m: 0.1
+      anchor_min_per_m: 0.002
+      anchor_min_deg_per_m: 0.02
+      anchor_drift_factor: 3.0
       anchor_kernel_k: 2.0
       anchor_white_correlation: -0.25
       anchor_white_min_samples: 12

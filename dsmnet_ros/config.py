@@ -165,10 +165,16 @@ class GraphConfig:
                                             lo=0.0, hi=100.0)
     anchor_sigma_m: float = _leaf(0.05, "every keyframe is also softly anchored to its input pose: "
                                   "translation sigma at the start", lo=1e-6, hi=1e6)
-    anchor_per_m: float = _leaf(0.01, "... growing by this fraction of the path travelled (0 disables "
-                                "the anchors)", lo=0.0, hi=10.0)
+    anchor_per_m: float = _leaf(0.01, "... growing by at most this fraction of the path travelled "
+                                "(0 disables the anchors)", lo=0.0, hi=10.0)
     anchor_sigma_deg: float = _leaf(0.5, "... rotation sigma at the start (deg)", lo=1e-6, hi=180.0)
-    anchor_deg_per_m: float = _leaf(0.1, "... growing by this many degrees per metre", lo=0.0, hi=100.0)
+    anchor_deg_per_m: float = _leaf(0.1, "... growing by at most this many degrees per metre", lo=0.0, hi=100.0)
+    anchor_min_per_m: float = _leaf(0.002, "... the anchors' growth never below this fraction per metre",
+                                    lo=0.0, hi=10.0)
+    anchor_min_deg_per_m: float = _leaf(0.02, "... nor below this many degrees per metre", lo=0.0, hi=100.0)
+    anchor_drift_factor: float = _leaf(3.0, "the anchors loosen this many times faster than the input is "
+                                       "seen to drift against the registrations (their mean step error)",
+                                       lo=0.0, hi=1000.0)
     anchor_kernel_k: float = _leaf(2.0, "Cauchy kernel width of the anchors (whitened units): an "
                                    "input pose many sigmas off pulls little", lo=0.01, hi=1000.0)
     anchor_white_correlation: float = _leaf(

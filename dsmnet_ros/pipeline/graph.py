@@ -180,7 +180,8 @@ class PoseGraph:
         self._pending_loops: list[LoopFactor] = []
         self._n_factors = 0  # factors handed to iSAM2 so far (indices for removal)
         self._path_m = 0.0  # odometry path length so far
-        self._anchors: list[tuple[int, np.ndarray, np.ndarray]] = []  # (keyframe, input pose, sigmas)
+        self._anchors: list[tuple[int, np.ndarray, np.ndarray, bool]] = []  # (keyframe, input, sigmas, robust)
+        self._white = False  # the input was recognised as drift-free
         self._discrepancies: list[np.ndarray] = []  # odometry-vs-registration step errors (6,)
         self._discrepancy_next: list[bool] = []  # whether the next entry is the following step
         self._last_discrepancy_index = -10
@@ -238,12 +239,14 @@ class PoseGraph:
                 # the input's own pose, as a weak absolute prior whose sigma grows with the path:
                 # a drift-free input keeps registrations from walking away from it, a drifting
                 # one lets them correct it (a loose spring per keyframe, not a constraint)
-                anchor = self._anchor_sigmas()
-                # robust: an input that failed outright (a jump, a stall) is far outside the
-                # anchor's sigma, and then pulls little; a drift-free one is inside it
-                noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(anchor), self._anchor_kernel)
-                self._graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_odom_sensor), noise))
-                self._anchors.append((index, T_odom_sensor.copy(), anchor))
+                anchor, white = self._anchor_sigmas()
+                if white and not self._white:
+                    # the input was just recognised as drift-free: anchor the keyframes before
+                    # too, so that what the registrations walked off early comes back
+                    self._white = True
+                    for earlier in range(1, index):
+                        self._add_anchor(earlier, self._T_odom[earlier], anchor, robust=False)
+                self._add_anchor(index, T_odom_sensor, anchor, robust=not white)
         self._values.insert(key(index), pose3(T_init))
         self._estimates.append(orthonormalize(T_init))
         self._T_odom.append(T_odom_sensor.copy())
@@ -251,24 +254,56 @@ class PoseGraph:
         self.stats.keyframes += 1
         return index
 
-    def _anchor_sigmas(self) -> np.ndarray:
-        """(6,) sigmas of the next input anchor.
+    def _add_anchor(self, index: int, T_input: np.ndarray, sigmas: np.ndarray, *, robust: bool) -> None:
+        gtsam = _gtsam()
+        base = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+        # robust (drifting input): an input that failed outright (a jump, a stall) is far outside
+        # the anchor's sigma, and then pulls little. Gaussian (drift-free input): its poses are
+        # right on average, however far a chain of registrations has walked from them
+        noise = self._robust(base, self._anchor_kernel) if robust else base
+        self._graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_input), noise))
+        self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, robust))
 
-        By default they grow with the path (a drifting input). When the input looks drift-free
-        (:attr:`input_jitter`: its step errors against the registrations alternate in sign, as
-        white per-pose noise does, lag-1 autocorrelation <= ``anchor_white_correlation``), the
-        anchor is the input's own noise level and stops growing: the input is then right on
-        average, and a chain of registrations must not walk away from it.
+    def drift_rates(self) -> tuple[float, float]:
+        """(translation fraction per metre, degrees per metre) the anchors loosen by.
+
+        The input's drift as the registrations see it: the mean (not the spread) of its step
+        errors ``d_k``, per metre travelled, times ``anchor_drift_factor``, between the floors
+        ``anchor_min_*`` and the caps ``anchor_per_m`` / ``anchor_deg_per_m``. Until
+        ``anchor_white_min_samples`` steps are seen, the caps.
         """
         c = self.config
-        sigma_t = c.anchor_sigma_m + c.anchor_per_m * self._path_m
-        sigma_r = np.radians(c.anchor_sigma_deg + c.anchor_deg_per_m * self._path_m)
+        d = self._discrepancies
+        if len(d) < c.anchor_white_min_samples or self._path_m <= 0:
+            return c.anchor_per_m, c.anchor_deg_per_m
+        recent = np.array(d[-4 * c.anchor_white_min_samples:])
+        step_m = max(self._path_m / max(len(self._T_odom) - 1, 1), 1e-6)
+        bias_t = float(np.linalg.norm(recent[:, 3:].mean(axis=0))) / step_m
+        bias_deg = float(np.degrees(np.linalg.norm(recent[:, :3].mean(axis=0)))) / step_m
+        k = c.anchor_drift_factor
+        return (float(np.clip(k * bias_t, c.anchor_min_per_m, c.anchor_per_m)),
+                float(np.clip(k * bias_deg, c.anchor_min_deg_per_m, c.anchor_deg_per_m)))
+
+    def _anchor_sigmas(self) -> tuple[np.ndarray, bool]:
+        """(6,) sigmas of the next input anchor, and whether the input is drift-free.
+
+        By default they grow with the path, as fast as the input is seen to drift
+        (:meth:`drift_rates`). When the input looks drift-free (:attr:`input_jitter`: its step
+        errors against the registrations alternate in sign, as white per-pose noise does, lag-1
+        autocorrelation <= ``anchor_white_correlation``), the anchor is the input's own noise
+        level and stops growing: the input is then right on average, and a chain of
+        registrations must not walk away from it.
+        """
+        c = self.config
+        rate_t, rate_deg = self.drift_rates()
+        sigma_t = c.anchor_sigma_m + rate_t * self._path_m
+        sigma_r = np.radians(c.anchor_sigma_deg + rate_deg * self._path_m)
         jitter = self.input_jitter
         if jitter is not None:
             jitter_t, jitter_r = jitter
             sigma_t = min(sigma_t, max(c.anchor_sigma_m, 2.0 * jitter_t))
             sigma_r = min(sigma_r, max(np.radians(c.anchor_sigma_deg), 2.0 * jitter_r))
-        return np.array([sigma_r] * 3 + [sigma_t] * 3)
+        return np.array([sigma_r] * 3 + [sigma_t] * 3), jitter is not None
 
     @property
     def input_jitter(self) -> tuple[float, float] | None:
@@ -289,9 +324,12 @@ class PoseGraph:
         if len(a) < c.anchor_white_min_samples // 2:
             return None
         centred_a, centred_b = a - a.mean(axis=0), b - b.mean(axis=0)
-        trans = slice(3, 6)
-        num = float(np.sum(centred_a[:, trans] * centred_b[:, trans]))
-        den = float(np.sqrt(np.sum(centred_a[:, trans] ** 2) * np.sum(centred_b[:, trans] ** 2)))
+        trans, rot = slice(3, 6), slice(0, 3)
+        # judged on the rotation: its registration is never left to the odometry (a corridor's
+        # axis is a translation), so its errors are the input's (measured on training seeds:
+        # corridor + white noise -0.65, GICP odometry +0.34, gt+drift +0.55)
+        num = float(np.sum(centred_a[:, rot] * centred_b[:, rot]))
+        den = float(np.sqrt(np.sum(centred_a[:, rot] ** 2) * np.sum(centred_b[:, rot] ** 2)))
         rho = num / den if den > 0 else 0.0
         self.jitter_correlation = rho
         if rho > c.anchor_white_correlation:
@@ -379,11 +417,11 @@ class PoseGraph:
         gtsam = _gtsam()
         estimate = self._isam.calculateEstimate()
         total = float(self._isam.getFactorsUnsafe().error(estimate))
-        for index, T_input, sigmas in self._anchors:
+        for index, T_input, sigmas, robust in self._anchors:
             xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ matrix(estimate.atPose3(key(index)))))).reshape(6)
             r2 = float(np.sum((xi / sigmas) ** 2))
-            k = self.config.anchor_kernel_k  # the anchors' Cauchy loss, as gtsam counts it
-            total -= 0.5 * k * k * float(np.log1p(r2 / (k * k)))
+            k = self.config.anchor_kernel_k  # the anchors' loss, as gtsam counts it
+            total -= 0.5 * k * k * float(np.log1p(r2 / (k * k))) if robust else 0.5 * r2
         return total
 
     def _add_loops(self) -> None:
