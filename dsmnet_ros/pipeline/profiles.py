@@ -14,8 +14,8 @@ auto       (the default) one of the two, chosen from the first cloud: :func:`cho
 Precedence, lowest first: the built-in defaults (:class:`~dsmnet_ros.config.RefinerConfig`,
 ``config/refiner.yaml``), the profile, the values the user set. A value counts as set by the
 user when it differs from the built-in default (:func:`user_set_keys`), or when its key is
-passed in ``keep`` or marked with :func:`mark_user_set` (``dsmnet refine-bag --set``). Apply profiles to a config as the user gave
-it, never to one that a profile has already changed.
+passed in ``keep`` or marked with :func:`mark_user_set` (``dsmnet refine-bag --set``). Apply
+profiles to a config as the user gave it, never to one that a profile has already changed.
 
 :class:`ProfileHook` is what :class:`~dsmnet_ros.pipeline.core.RefinerCore` calls: it resolves
 a named profile up front, makes the ``auto`` choice on the first cloud (reported once as a
