@@ -64,8 +64,10 @@ def test_sigint_drains_the_queue_before_saving_and_a_failed_save_exits_non_zero(
     try:
         assert driver.wait_connected()
         _publish_burst(driver, capture, range(n))
-        # interrupt as soon as the node has every cloud in its queue, long before it is done
-        assert driver.wait(lambda: driver.diagnostics().get("frames_in") == str(n), 20.0), driver.diagnostics()
+        # interrupt as soon as the node has every cloud and every odometry message in its queue
+        # (under load the odometry can trail the clouds on the wire), long before it is done
+        assert driver.wait(lambda: driver.diagnostics().get("frames_in") == str(n)
+                           and driver.diagnostics().get("odom_received") == str(n), 20.0), driver.diagnostics()
         queued_at_signal = int(driver.diagnostics().get("queue_depth_clouds", 0))
     finally:
         driver.close()
