@@ -136,17 +136,18 @@ def run_suite(args: argparse.Namespace) -> int:
     """``--suite``: every case x backend, the table into --results' ``suite_<split>`` section."""
     import time
 
+    from dsmnet_ros.errors import ConfigError
     from dsmnet_ros.eval import suite
 
     cases = suite.DEFAULT_CASES
     if args.suite_cases:
-        try:
-            cases = tuple(tuple(c.split(":", 1)) for c in args.suite_cases)  # type: ignore[misc]
-        except ValueError as err:
-            raise ValueError(f"--suite-cases: expected scene:odometry, got {args.suite_cases}") from err
+        bad = [c for c in args.suite_cases if c.count(":") != 1]
+        if bad:
+            raise ConfigError(f"--suite-cases: expected scene:odometry, got {' '.join(bad)}")
+        cases = tuple(tuple(c.split(":", 1)) for c in args.suite_cases)  # type: ignore[misc]
         for scene, odometry in cases:
             if scene not in suite.SCENES or odometry not in suite.SUITE_ODOMETRIES:
-                raise ValueError(f"--suite-cases: {scene}:{odometry} is unknown (scenes {', '.join(suite.SCENES)}; "
+                raise ConfigError(f"--suite-cases: {scene}:{odometry} is unknown (scenes {', '.join(suite.SCENES)}; "
                                  f"odometries {', '.join(suite.SUITE_ODOMETRIES)})")
     log = None if args.quiet else (lambda msg: print(msg, flush=True))
     t0 = time.perf_counter()
