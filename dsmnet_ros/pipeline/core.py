@@ -7,26 +7,33 @@ Usage (the node's worker thread and ``dsmnet refine-bag`` do exactly this)::
 
     core = RefinerCore(load_config("config/refiner.yaml"))   # or RefinerCore(RefinerConfig())
     for each message in stamp order:
-        outputs = core.add_odometry(stamp_ns, T_odom_sensor)            # (4, 4) float64
+        outputs = core.add_odometry(stamp_ns, T_odom_sensor,            # (4, 4) float64
+                                    covariance=None)                    # or the (6, 6) ROS one
         outputs = core.add_cloud(stamp_ns, points, point_times_s=None,  # (N, 3) float32
                                  frame="sensor")                        # or "odom"
         for out in outputs: ...                                         # WindowOutput
     outputs = core.flush()                 # end of input: pending clouds, last partial window
-    stamps_ns, T_map_sensor = core.trajectory()   # (N,), (N, 4, 4): refined keyframe poses
-    points_map = core.map_points()                # (M, 3) float32 voxel-fused global map
+    stamps_ns, T_map_sensor = core.trajectory()   # (N,), (N, 4, 4): optimised keyframe poses
+    points_map = core.map_points()                # (M, 3) float32: keyframes under those poses
+    core.surface_points()                         # (S, 3) float32: the backends' window surfaces
     core.T_map_odom                               # (4, 4) current correction
     core.correct(T_odom_sensor)                   # T_map_odom @ T_odom_sensor
-    core.counters                                 # frames in, keyframes, windows, drops by reason
+    core.counters                                 # frames, keyframes, windows, drops, graph counts
     core.reset()                                  # forget everything (a bag loop does it too)
 
 Data flow: a cloud waits (bounded) until odometry reaches its stamp, takes the interpolated pose
 (:mod:`~dsmnet_ros.pipeline.sync`), is optionally deskewed with its per-point times, is turned
 into the sensor frame if it came in the odom frame, and becomes a keyframe when the selector
-says so. Every ``stride`` keyframes a window of the last K goes to the backend
-(:func:`~dsmnet_ros.pipeline.backend.make_backend`); its refined poses replace the keyframes'
-``T_map_sensor``, its cloud is fused into the :class:`~dsmnet_ros.geometry.voxels.VoxelHashMap`,
-and the newest keyframe's correction becomes ``T_map_odom``. New keyframes start from
-``T_map_odom @ T_odom_sensor``.
+says so. Each keyframe is a variable of the pose graph (:mod:`~dsmnet_ros.pipeline.graph`),
+linked to the one before by the odometry and softly anchored to its input pose; its cloud is
+stored in the :class:`~dsmnet_ros.pipeline.keyframe_map.KeyframeMap`. Every ``stride``
+keyframes a window of the last K goes to the backend
+(:func:`~dsmnet_ros.pipeline.backend.make_backend`) with the graph's estimates as priors; its
+refined poses become registration factors (gated, with point-to-plane information,
+:mod:`~dsmnet_ros.pipeline.information`), loop closures are searched for the new keyframes
+(:mod:`~dsmnet_ros.pipeline.loops`), iSAM2 updates every keyframe's pose, the map re-fuses the
+keyframes that moved, and the newest keyframe's correction becomes ``T_map_odom``. The window's
+backend output is fused into the surface map. See docs/NODE.md, "The pose graph".
 
 Determinism: no randomness, no wall-clock dependence in the results, and a cloud's pose depends
 only on the odometry around its stamp, so the same messages give the same outputs whether clouds
