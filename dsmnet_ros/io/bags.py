@@ -47,7 +47,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from dsmnet_ros.errors import InputFileError
-from dsmnet_ros.io.atomic import atomic_path
+from dsmnet_ros.io.atomic import atomic_path, deferred_signals
 
 #: Storage plugins BagWriter can write into a rosbag2 directory.
 STORAGES = ("mcap", "sqlite3")
@@ -497,8 +497,9 @@ class BagWriter:
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
-        staging = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".staging", dir=tmp_path.parent))
-        stack.callback(shutil.rmtree, staging, True)
+        with deferred_signals():  # a signal between the two would leave the staging folder behind
+            staging = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".staging", dir=tmp_path.parent))
+            stack.callback(shutil.rmtree, staging, True)
         self._staged_dir = staging / self.path.name
         self._atomic_tmp = tmp_path
         plugin = StoragePlugin.MCAP if self.storage == "mcap" else StoragePlugin.SQLITE3
