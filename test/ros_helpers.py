@@ -43,12 +43,18 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float, spin: Callable[[],
     return predicate()
 
 
+#: the node drains its queue for up to output.shutdown_drain_s (10 s) before it saves and exits:
+#: never give up on it sooner (a test that wants a quick exit asserts on the time taken)
+MIN_EXIT_WAIT_S = 30.0
+
+
 def interrupt(proc: subprocess.Popen, timeout_s: float = 5.0) -> tuple[int | None, float]:
-    """Send SIGINT; return (exit status or None if it did not exit, seconds taken)."""
+    """Send SIGINT; return (exit status or None if it did not exit, seconds taken). Waits at
+    least MIN_EXIT_WAIT_S, whatever ``timeout_s`` says."""
     t0 = time.monotonic()
     proc.send_signal(signal.SIGINT)
     try:
-        rc = proc.wait(timeout=timeout_s)
+        rc = proc.wait(timeout=max(timeout_s, MIN_EXIT_WAIT_S))
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
