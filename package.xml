@@ -22,7 +22,6 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
-  <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <!-- /tf and /tf_static messages; built by launch_scripts/build_tf2_msgs.sh where no ROS provides it -->
   <exec_depend>tf2_msgs</exec_depend>
@@ -38,6 +37,7 @@
   <!-- pip-only dependencies (rosdep keys of the python3-*-pip family) -->
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-ruamel.yaml</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
   <exec_depend>python3-mcap-ros2-support-pip</exec_depend>
   <exec_depend>python3-small-gicp-pip</exec_depend>
