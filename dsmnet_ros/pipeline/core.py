@@ -176,9 +176,7 @@ class RefinerCore:
         # the backends' window surfaces (PCS, MLS, or the window union), fused as they come: the
         # surface output, beside the raw keyframe map
         self.surface = make_voxel_map(c.map.voxel_size_m, c.map.max_voxels)
-        self._keyframes: list[Keyframe] = []
         self._odom_covariance: np.ndarray | None = None
-        self._graph_stats_base = GraphStats()
         self._pending: collections.deque[_PendingCloud] = collections.deque()
         self._traj_stamps: list[int] = []
         self._T_map_odom = np.eye(4)
@@ -486,6 +484,8 @@ class RefinerCore:
         """Refine one window with the backend, turn it into graph factors (gated), look for loop
         closures, update iSAM2, and bring the map and ``T_map_odom`` in line with the graph."""
         t0 = time.perf_counter()
+        stats_before = (self.graph.stats.registration_factors, self.graph.stats.loop_factors,
+                        self.graph.stats.rejected_loops)
         n_fixed = 0
         while n_fixed < len(keyframes) and keyframes[n_fixed].refined:
             n_fixed += 1
@@ -525,10 +525,10 @@ class RefinerCore:
         before = self.map.refused
         self.map.update(estimates, upto=keyframes[-1].index + 1)
         self.counters.refused_keyframes += self.map.refused - before
-        stats = self.graph.stats
-        self.counters.registration_factors = self._graph_stats_base.registration_factors + stats.registration_factors
-        self.counters.loop_closures = self._graph_stats_base.loop_factors + stats.loop_factors
-        self.counters.loops_rejected = self._graph_stats_base.rejected_loops + stats.rejected_loops
+        stats = self.graph.stats  # this window's factors, added to the counters (which survive resets)
+        self.counters.registration_factors += stats.registration_factors - stats_before[0]
+        self.counters.loop_closures += stats.loop_factors - stats_before[1]
+        self.counters.loops_rejected += stats.rejected_loops - stats_before[2]
         T_map_sensor = estimates[[k.index for k in keyframes]]
         for k, T in zip(keyframes, T_map_sensor):
             k.T_map_sensor = T.copy()
