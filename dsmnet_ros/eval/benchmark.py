@@ -2,7 +2,7 @@
 
 For each held-out object (seeds from :data:`dsmnet_ros.sim.splits.EVAL_SEEDS`), each sensor and
 each odometry (the "preprocessing"), a simulated HPMB-protocol capture is run offline through the
-refiner core (:class:`dsmnet_ros.pipeline.core.RefinerCore`, the same entry point as the node)
+refiner session (:class:`dsmnet_ros.pipeline.session.RefinerSession`, the same entry point as the node)
 once per post-processing method:
 
 ==========  =====================================================================
@@ -330,22 +330,23 @@ def run_method(capture: EvalCapture, method: str, options: dict[str, Any], setti
                profile: str = "object") -> MethodRun:
     """Drive the refiner core over the capture in stamp order (odometry first, then the cloud);
     ``settings``/``profile`` as in :func:`refiner_config`."""
-    from dsmnet_ros.pipeline.core import RefinerCore
+    from dsmnet_ros.pipeline.records import CloudRecord, OdometryRecord
+    from dsmnet_ros.pipeline.session import RefinerSession
 
-    core = RefinerCore(refiner_config(method, options, settings, profile))
+    session = RefinerSession(refiner_config(method, options, settings, profile))
     T_odom = capture.T_world_sensor_odom
-    times: list[float] = []
     outputs = []
     for k, stamp in enumerate(capture.stamps_ns):
-        outputs += core.add_odometry(int(stamp), T_odom[k])
-        outputs += core.add_cloud(int(stamp), capture.points_sensor[k])
-    outputs += core.flush()
+        outputs += session.add_odometry(OdometryRecord(int(stamp), T_odom[k], frame_id="odom",
+                                                       child_frame_id="sensor"))
+        outputs += session.add_cloud(CloudRecord(int(stamp), capture.points_sensor[k], frame_id="sensor"))
+    outputs += session.flush()
     times = [float(out.process_s) for out in outputs]
-    stamps_ns, T_world_sensor = core.trajectory()
-    choice = core.profile_choice
+    stamps_ns, T_world_sensor = session.trajectory()
+    choice = session.profile_choice
     return MethodRun(np.asarray(stamps_ns, dtype=np.int64), np.asarray(T_world_sensor, dtype=np.float64),
-                     np.asarray(core.surface_points(), dtype=np.float32), times,
-                     backend_errors=int(core.counters.drops.get("backend_error", 0)),
+                     np.asarray(session.surface_points(), dtype=np.float32), times,
+                     backend_errors=int(session.counters().drops.get("backend_error", 0)),
                      profile=choice.name if choice else "")
 
 

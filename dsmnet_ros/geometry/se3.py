@@ -1,7 +1,8 @@
 """SE(3) helpers on float64 4x4 matrices named ``T_target_source``.
 
 Quaternions are (x, y, z, w) as in ROS messages and TUM files. Rotations go through
-scipy.spatial.transform.Rotation, whose conventions match.
+scipy.spatial.transform.Rotation, whose conventions match; output quaternions come from
+:func:`msgs_adapters.quaternion_from_rotation` (numpy only), as in every message msgs_adapters builds.
 """
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from dsmnet_ros.errors import DsmnetError
+from msgs_adapters.quaternion import quaternion_from_rotation
 
 
 class PoseError(DsmnetError):
@@ -63,9 +65,9 @@ def quat_to_R(quat_xyzw: np.ndarray, name: str = "quaternion") -> np.ndarray:
 
 
 def R_to_quat(R: np.ndarray) -> np.ndarray:
-    """(3, 3) -> (x, y, z, w) with w >= 0."""
-    q = Rotation.from_matrix(R).as_quat()
-    return -q if q[3] < 0 else q
+    """(3, 3) -> (x, y, z, w) with w >= 0: :func:`msgs_adapters.quaternion_from_rotation`, the one
+    function every output quaternion (messages, /tf, TUM files) is built with."""
+    return quaternion_from_rotation(R)
 
 
 def T_from_xyz_quat(xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:

@@ -2,7 +2,11 @@
 
 Clouds and odometry have separate bounds (a cloud is ~100x an odometry message) but one arrival
 sequence: :meth:`InputQueues.get` hands items to the worker in the order the callbacks enqueued
-them, so the core sees the same interleaving as the wire. No rclpy import here.
+them, so the core sees the same interleaving as the wire. In the shutdown drain
+(:meth:`InputQueues.merge_by_stamp`) clouds and odometry are merged by stamp instead, odometry
+first on a tie: under load the odometry can trail the clouds on the wire, and the clouds queued
+behind it would otherwise overflow the core's wait for odometry (``pending_overflow``). No rclpy
+import here.
 """
 from __future__ import annotations
 
@@ -22,6 +26,11 @@ class QueueItem:
     payload: Any
     seq: int = 0
     received_s: float = field(default_factory=time.monotonic)
+    #: the message stamp (clouds and odometry), for :meth:`InputQueues.merge_by_stamp`
+    stamp_ns: int | None = None
+
+#: on a stamp tie, odometry goes first (it lets a cloud of the same stamp resolve)
+_TIE_RANK = {"command": 0, "odom": 1, "cloud": 2}
 
 
 class InputQueues:
@@ -35,10 +44,18 @@ class InputQueues:
         self._seq = itertools.count()
         self.dropped = {"cloud": 0, "odom": 0, "command": 0}
         self._closed = False
+        self._merge_skew_ns: int | None = None
 
     def set_capacity(self, cloud_capacity: int, odom_capacity: int) -> None:
         with self._cond:
             self._capacity["cloud"], self._capacity["odom"] = int(cloud_capacity), int(odom_capacity)
+
+    def merge_by_stamp(self, max_skew_ns: int) -> None:
+        """From now on hand out clouds and odometry in stamp order (odometry first on a tie), as a
+        bag is read, while their heads are at most ``max_skew_ns`` apart (further apart, e.g.
+        across a bag loop, arrival order holds). Commands keep their place in arrival order."""
+        with self._cond:
+            self._merge_skew_ns = int(max_skew_ns)
 
     def put(self, item: QueueItem) -> QueueItem | None:
         """Enqueue; returns the item dropped to make room (the oldest of its kind), if any."""
@@ -61,12 +78,23 @@ class InputQueues:
                 heads = [q[0] for q in self._queues.values() if q]
                 if heads:
                     first = min(heads, key=lambda it: it.seq)
+                    first = self._by_stamp(first)
                     return self._queues[first.kind].popleft()
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return None
                 self._cond.wait(remaining)
             return None
+
+    def _by_stamp(self, first: QueueItem) -> QueueItem:
+        """The head to hand out in stamp-merge mode (``first``: the oldest by arrival)."""
+        cloud, odom = self._queues["cloud"], self._queues["odom"]
+        if self._merge_skew_ns is None or first.kind == "command" or not cloud or not odom:
+            return first
+        a, b = cloud[0], odom[0]
+        if a.stamp_ns is None or b.stamp_ns is None or abs(a.stamp_ns - b.stamp_ns) > self._merge_skew_ns:
+            return first
+        return min((a, b), key=lambda it: (it.stamp_ns, _TIE_RANK[it.kind]))
 
     def depth(self) -> dict[str, int]:
         with self._cond:

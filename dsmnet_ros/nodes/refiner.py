@@ -60,8 +60,9 @@ from dsmnet_ros.nodes.parameters import (check_parameter_overrides, config_from_
                                          declare_config_parameters)
 from dsmnet_ros.nodes.queues import InputQueues, QueueItem
 from dsmnet_ros.pipeline.backend import make_backend
-from dsmnet_ros.pipeline.core import Counters, RefinerCore, WindowOutput
-from dsmnet_ros.pipeline.frames import CloudFramePolicy, FrameDrop, Resolved
+from dsmnet_ros.pipeline.core import WindowOutput
+from dsmnet_ros.pipeline.records import MalformedMessageError, cloud_record, odometry_record
+from dsmnet_ros.pipeline.session import NOTE, MapView, RefinerSession, SessionSnapshot
 from dsmnet_ros.pipeline.stream_time import StreamClock
 
 NODE_NAME = "refiner"
@@ -107,33 +108,6 @@ class _Throttle:
         return False, 0
 
 
-@dataclass(frozen=True)
-class _Snapshot:
-    """What timers and services read, so they never wait for a window being refined.
-
-    The worker replaces it (one attribute assignment) after every item it handles; the
-    trajectory arrays are rebuilt only when a keyframe, a window or a reset changed them. The map
-    is not in it: reading out the whole map costs O(voxels), so that is done at most once per
-    ``map.publish_period_s`` and only when the map changed (:class:`_MapReadout`).
-    """
-
-    counters: Counters
-    pending_clouds: int
-    map_voxels: int
-    map_version: tuple[int, int, int]  # which state of the map this snapshot saw (_map_version)
-    stamps_ns: np.ndarray  # (N,) int64 keyframe stamps
-    T_map_sensor: np.ndarray  # (N, 4, 4) float64
-
-
-@dataclass(frozen=True)
-class _MapReadout:
-    """The map as last read out (for ~/map and ~/save_map), and which state of the map it is."""
-
-    version: tuple[int, int, int]  # (core resets, id of the map object, map version)
-    points: np.ndarray  # (M, 3) float32, map frame, voxel-key order
-    counts: np.ndarray  # (M,) uint32 points fused per voxel
-
-
 class RefinerNode(Node):
     """See the module docstring."""
 
@@ -144,27 +118,27 @@ class RefinerNode(Node):
         for note in notes:
             self.get_logger().info(note)
         self.config = config_from_parameters(self)
-        self.core = RefinerCore(self.config)
-        problem = backend_problem(self.core.backend)
+        # the one ingestion object (frame rule, deskew, drops, outputs), shared with refine-bag
+        self.session = RefinerSession(self.config)
+        problem = backend_problem(self.session.backend)
         if problem is not None:
             raise BackendUnavailableError(
                 f"backend {self.config.backend.name!r} cannot run: {problem} (fix its options, or "
                 "choose another backend, e.g. -p backend.name:=gicp)")
         self._core_lock = threading.Lock()
-        self._snapshot = self._take_snapshot(None)
-        self._map_readout: _MapReadout | None = None
+        # what timers, services and the odometry callback read (replaced by the worker after
+        # every item); the map is read out only to publish or save (session.map_view)
+        self._snapshot: SessionSnapshot = self.session.snapshot(None)
         self._map_message: tuple[tuple[int, int, int], Any] | None = None  # (version, PointCloud2)
         self._map_wanted = False  # the map timer found the worker busy: the worker reads it out
         self._path_cache = messages.PathCache()
         self._pending_config: RefinerConfig | None = None
         self._throttle = _Throttle(self.config.output.log_throttle_s)
         self._counts_lock = threading.Lock()
-        self._node_drops: collections.Counter[str] = collections.Counter()
         self._clouds_received = 0
         self._odom_received = 0
         self._callback_s: collections.deque[float] = collections.deque(maxlen=LATENCY_HISTORY * 5)
         self._latencies_s: collections.deque[float] = collections.deque(maxlen=LATENCY_HISTORY)
-        self._T_map_odom = np.eye(4)  # swapped atomically by the worker, read by the odom callback
         # ~/odometry never goes back in time: out-of-order input is not republished (loops are)
         self._odom_out_clock = StreamClock(int(self.config.sync.time_jump_back_s * 1e9))
         # False once shutdown began: later input is counted, not queued. Odometry is taken a while
@@ -218,10 +192,8 @@ class RefinerNode(Node):
         self._diag_timer = None
         self._make_timers(timers)
 
-        # Frames (docs/NODE.md "Frames"): the cloud-frame rule, shared with refine-bag, and TF:
-        # map->odom out on /tf at every odometry message, extrinsics in from /tf_static.
-        self._frames = CloudFramePolicy(self.config.frames, max_waiting=self.config.sync.max_pending_clouds)
-        self._ingest_lock = threading.Lock()  # clouds released by an odometry keep their order
+        # Frames (docs/NODE.md "Frames"): the session applies the cloud-frame rule in the worker;
+        # TF: map->odom out on /tf at every odometry message, extrinsics in from /tf_static.
         self._tf_broadcaster: MapOdomBroadcaster | None = None
         if self.config.output.publish_tf:
             try:
@@ -284,8 +256,7 @@ class RefinerNode(Node):
 
     # ---- callbacks: convert and enqueue only ---------------------------------------------------
     def _count_drop(self, reason: str) -> None:
-        with self._counts_lock:
-            self._node_drops[reason] += 1
+        self.session.drop(reason)
 
     def _warn(self, kind: str, message: str) -> None:
         with self._counts_lock:
@@ -308,44 +279,23 @@ class RefinerNode(Node):
 
     def _convert_points(self, msg: PointCloud2) -> None:
         try:
-            stamp_ns = messages.stamp_ns_from_header(msg.header)
-            points = messages.read_xyz(msg, skip_nans=False)
-        except (ValueError, TypeError, AttributeError) as err:
+            record = cloud_record(msg, point_times=self.session.wants_point_times)
+        except MalformedMessageError as err:
             self._count_drop("malformed")
-            self._warn("malformed", f"dropped a malformed PointCloud2 on 'points': {err}")
+            self._warn("malformed", f"dropped a {err} on 'points'")
             return
-        times = None
-        if self.config.input.deskew:
-            try:
-                times = messages.read_point_times(msg)
-            except (ValueError, TypeError) as err:  # a bad time field only costs the deskew
-                self._warn("deskew", f"cloud at {stamp_ns} ns: unusable per-point times ({err}); not deskewed")
-        self._frames.set_config(self.config.frames)
-        with self._ingest_lock:
-            self._enqueue_clouds(self._frames.submit(msg.header.frame_id, (stamp_ns, points, times)))
+        self._enqueue(QueueItem("cloud", record, stamp_ns=record.stamp_ns), "cloud",
+                      self.config.input.cloud_queue_size)
 
-    def _enqueue_clouds(self, resolved: list[Resolved]) -> None:
-        """Clouds whose frame is decided (:mod:`dsmnet_ros.pipeline.frames`): moved into the frame
-        the core reads, then queued; a cloud in an unresolvable frame is counted and warned about
-        (throttled per frame)."""
-        for payload, decision in resolved:
-            if isinstance(decision, FrameDrop):
-                self._count_drop(decision.reason)
-                self._warn(decision.kind, decision.message)
-                continue
-            stamp_ns, points, times = payload
-            dropped = self._queues.put(QueueItem("cloud", (stamp_ns, decision.apply(points), times,
-                                                           decision.frame)))
-            if dropped is not None:
-                self._count_drop("queue_full")
-                self._warn("queue_full", f"worker is behind: dropped the oldest queued cloud "
-                           f"(input.cloud_queue_size={self.config.input.cloud_queue_size})")
-        for note in self._frames.drain_notes():
-            self.get_logger().warning(note)
+    def _enqueue(self, item: QueueItem, what: str, capacity: int) -> None:
+        if self._queues.put(item) is not None:
+            self._count_drop("queue_full")
+            option = "cloud_queue_size" if what == "cloud" else "odom_queue_size"
+            self._warn("queue_full", f"worker is behind: dropped the oldest queued {what} "
+                       f"(input.{option}={capacity})")
 
     def _on_static_transform(self, parent: str, child: str, T_parent_child: np.ndarray) -> None:
-        known = dict((c, p) for p, c in self._frames.statics.edges())
-        if self._frames.statics.set(parent, child, T_parent_child) and known.get(child) != parent:
+        if self.session.add_static_transform(parent, child, T_parent_child):
             self.get_logger().info(f"extrinsic {parent} -> {child} from /tf_static")
 
     def _broadcast_map_odom(self, odom_msg: Odometry, T_map_odom: np.ndarray) -> None:
@@ -359,39 +309,32 @@ class RefinerNode(Node):
     def _on_odom(self, msg: Odometry) -> None:
         self._odom_received += 1  # only this callback (its own mutually exclusive group) writes it
         try:
-            stamp_ns = messages.stamp_ns_from_header(msg.header)
-            T_odom_sensor = messages.T_from_odometry(msg)
-        except (ValueError, TypeError, AttributeError) as err:
+            record = odometry_record(msg)
+        except MalformedMessageError as err:
             self._count_drop("malformed")
-            self._warn("malformed", f"dropped a malformed Odometry on 'odom': {err}")
+            self._warn("malformed", f"dropped a {err} on 'odom'")
             return
-        self._odom_frame_seen = msg.header.frame_id
-        with self._ingest_lock:  # clouds that waited for the first odometry go in before it
-            self._enqueue_clouds(self._frames.observe_odometry(msg.header.frame_id, msg.child_frame_id))
+        self._odom_frame_seen = record.frame_id
         if not self._accepting_odom:
             self._ignored_at_shutdown += 1
             return
         self._last_input_s = time.monotonic()
-        verdict = self._odom_out_clock.judge(stamp_ns)
+        verdict = self._odom_out_clock.judge(record.stamp_ns)
         republish = verdict.kind in ("first", "ok", "loop")  # never back in time, except a loop
-        covariance = np.asarray(msg.pose.covariance, dtype=np.float64)  # the graph's odometry sigmas
-        dropped = self._queues.put(QueueItem("odom", (stamp_ns, T_odom_sensor, covariance)))
-        if dropped is not None:
-            self._count_drop("queue_full")
-            self._warn("queue_full", "worker is behind: dropped the oldest queued odometry "
-                       f"(input.odom_queue_size={self.config.input.odom_queue_size})")
+        self._enqueue(QueueItem("odom", record, stamp_ns=record.stamp_ns), "odometry",
+                      self.config.input.odom_queue_size)
         if not republish:
             return
         out = Odometry()
         out.header.frame_id = self.config.frames.map_frame
         out.header.stamp = msg.header.stamp
         out.child_frame_id = self.config.frames.sensor_frame or msg.child_frame_id
-        T_map_odom = self._T_map_odom  # read once: ~/odometry and /tf carry the same correction
-        messages.fill_pose(out.pose.pose, T_map_odom @ T_odom_sensor)
+        snapshot = self._snapshot  # read once: ~/odometry and /tf carry the same correction
+        messages.fill_pose(out.pose.pose, snapshot.correct(record.T_odom_sensor))
         out.pose.covariance = msg.pose.covariance
         out.twist = msg.twist  # body-frame twist: unchanged by a map correction
         self.pub_odom.publish(out)
-        self._broadcast_map_odom(msg, T_map_odom)
+        self._broadcast_map_odom(msg, snapshot.T_map_odom)
 
     # ---- parameters --------------------------------------------------------------------------
     def _on_set_parameters(self, params: list) -> SetParametersResult:
@@ -455,25 +398,24 @@ class RefinerNode(Node):
             if item.kind == "command":
                 if item.payload == "config" and self._pending_config is not None:
                     config, self._pending_config = self._pending_config, None
-                    self.core.set_config(config)
+                    self.session.set_config(config)
                     self.config = config
                     self.get_logger().info(f"parameters applied (backend={config.backend.name})")
                 elif item.payload == "reset":
-                    self.core.reset("~/reset service")
+                    self.session.reset("~/reset service")
                 outputs = []
             elif item.kind == "odom":
-                stamp_ns, T_odom_sensor, covariance = item.payload
-                outputs = self.core.add_odometry(stamp_ns, T_odom_sensor, covariance=covariance)
+                outputs = self.session.add_odometry(item.payload)
             else:
-                stamp_ns, points, times, frame = item.payload
-                outputs = self.core.add_cloud(stamp_ns, points, point_times_s=times, frame=frame)
-            events = self.core.drain_events()
-            self._T_map_odom = self.core.T_map_odom
-            self._snapshot = self._take_snapshot(self._snapshot)
+                outputs = self.session.add_cloud(item.payload)
+            events = self.session.drain_events()
+            self._snapshot = self.session.snapshot(self._snapshot)
             stamps, poses = self._snapshot.stamps_ns, self._snapshot.T_map_sensor
         for kind, message in events:
             if kind in ("reset", "profile"):  # profile: the auto choice, once (issue 16)
                 self.get_logger().info(message)
+            elif kind == NOTE:  # one-time frame notes
+                self.get_logger().warning(message)
             else:
                 self._warn(kind, message)
         for output in outputs:
@@ -489,32 +431,10 @@ class RefinerNode(Node):
         self.pub_path.publish(self._path_cache.message(PathMsg, frames.map_frame, output.stamp_ns,
                                                        stamps, poses))
 
-    def _take_snapshot(self, previous: _Snapshot | None) -> _Snapshot:
-        """A fresh snapshot of the core (call with the core lock held, or before the worker runs)."""
-        c = self.core.counters.copy()
-        unchanged = previous is not None and (c.keyframes, c.windows, c.resets) == (
-            previous.counters.keyframes, previous.counters.windows, previous.counters.resets)
-        map_voxels = len(self.core.map)  # O(1): the map itself is read out only to publish or save
-        version = self._map_version()
-        if unchanged:
-            return _Snapshot(c, self.core.pending_clouds, map_voxels, version, previous.stamps_ns,
-                             previous.T_map_sensor)
-        stamps, poses = self.core.trajectory()
-        return _Snapshot(c, self.core.pending_clouds, map_voxels, version, stamps, poses)
-
-    def _map_version(self) -> tuple[int, int, int]:
-        return (self.core.counters.resets, id(self.core.map), self.core.map.version)
-
-    def _read_map(self) -> _MapReadout:
+    def _read_map(self) -> MapView:
         """The map read out, again only if it changed since the last read (call with the core
         lock held): O(voxels log voxels) when it did, O(1) when not."""
-        version = self._map_version()
-        readout = self._map_readout
-        if readout is None or readout.version != version:
-            voxels = self.core.map.voxels.read()
-            readout = _MapReadout(version, voxels.points, voxels.counts.astype(np.uint32))
-            self._map_readout = readout
-        return readout
+        return self.session.map_view()
 
     # ---- timers ------------------------------------------------------------------------------
     def _publish_map(self) -> None:
@@ -526,14 +446,14 @@ class RefinerNode(Node):
                 self._read_map()
             finally:
                 self._core_lock.release()
-        elif self._map_readout is None or self._map_readout.version != self._map_version():
+        elif (readout := self.session.last_map_view) is None or readout.version != self._snapshot.map_version:
             self._map_wanted = True
             return
         self._send_map()
 
     def _send_map(self) -> None:
         """Publish the cached read-out; its message is built once per read-out (new stamp only)."""
-        readout = self._map_readout
+        readout = self.session.last_map_view
         if readout is None:
             return
         stamp_ns = self._stamp_ns or self.get_clock().now().nanoseconds
@@ -550,12 +470,9 @@ class RefinerNode(Node):
     def counters(self) -> dict[str, Any]:
         """Merged core + node counters (what /diagnostics reports)."""
         snapshot = self._snapshot
-        c, pending, map_size = snapshot.counters, snapshot.pending_clouds, snapshot.map_voxels
+        c = self.session.counters(snapshot)  # the core's as of the snapshot + the transports' now
+        pending, map_size = snapshot.pending_clouds, snapshot.map_voxels
         drops = dict(c.drops)
-        with self._counts_lock:
-            node_drops = dict(self._node_drops)
-        for reason, count in node_drops.items():
-            drops[reason] = drops.get(reason, 0) + count
         depth = self._queues.depth()
         latencies = np.array(self._latencies_s, dtype=np.float64)
         callbacks_ms = 1e3 * np.array(self._callback_s, dtype=np.float64)
@@ -566,6 +483,7 @@ class RefinerNode(Node):
             "odom_received": self._odom_received, "transport_lost": transport_lost,
             "keyframes": c.keyframes, "windows": c.windows, "resets": c.resets,
             "clouds_with_nan": c.clouds_with_nan, "deskewed": c.deskewed,
+            "bad_point_times": self.session.bad_point_times,
             "dropped": sum(drops.values()), "drops": drops,
             "queue_depth_clouds": depth["cloud"], "queue_depth_odom": depth["odom"],
             "pending_clouds": pending, "map_voxels": map_size,
@@ -634,7 +552,7 @@ class RefinerNode(Node):
         values = {k: v for k, v in counts.items() if k != "drops"}
         values.update({f"drops.{reason}": n for reason, n in counts["drops"].items()})
         values["backend"] = self.config.backend.name
-        choice = self.core.profile_choice  # issue 16: the profile in force and why
+        choice = self.session.profile_choice  # issue 16: the profile in force and why
         values["profile"] = choice.describe() if choice else f"{self.config.profile} (no cloud yet)"
         values["device"] = self._backend_device()
         status.values = [KeyValue(key=k, value=(f"{v:.6f}" if isinstance(v, float) else str(v)))
@@ -647,7 +565,7 @@ class RefinerNode(Node):
     def _backend_device(self) -> str:
         """The backend's device; a backend that cannot load (e.g. no weights) says why."""
         try:
-            return str(self.core.backend.device)
+            return str(self.session.backend.device)
         except Exception as err:  # noqa: BLE001 - reported in diagnostics, windows count backend_error
             return f"unavailable ({type(err).__name__}: {err})"
 
@@ -660,7 +578,7 @@ class RefinerNode(Node):
         tum = write_tum(out_dir / "trajectory.tum", snapshot.stamps_ns, snapshot.T_map_sensor)
         return ply, tum
 
-    def _map_for_save(self) -> tuple[_Snapshot, _MapReadout]:
+    def _map_for_save(self) -> tuple[SessionSnapshot, MapView]:
         """The snapshot and a map read-out for a save, without waiting for a window: with the
         core free, the map as of the snapshot; while a window is being refined, the last read-out
         (the map as ~/map last published it, at most one publish period older than the
@@ -670,12 +588,12 @@ class RefinerNode(Node):
                 return self._snapshot, self._read_map()
             finally:
                 self._core_lock.release()
-        snapshot, readout = self._snapshot, self._map_readout
+        snapshot, readout = self._snapshot, self.session.last_map_view
         if readout is not None and readout.version == snapshot.map_version:
             return snapshot, readout
         if snapshot.map_voxels == 0:
             empty = np.zeros((0, 3), dtype=np.float32)
-            return snapshot, _MapReadout(snapshot.map_version, empty, np.zeros(0, dtype=np.uint32))
+            return snapshot, MapView(snapshot.map_version, empty, np.zeros(0, dtype=np.uint32))
         if readout is not None:
             return snapshot, readout
         with self._core_lock:  # the map was never read out: once, for this save
@@ -709,6 +627,9 @@ class RefinerNode(Node):
         :meth:`stop_worker`). Logs both, and any input that arrived after the stop.
         """
         self._accepting = False
+        # the queued clouds and odometry go in by stamp, odometry first on a tie (as refine-bag
+        # reads a bag): odometry that trailed the clouds on the wire cannot leave them waiting
+        self._queues.merge_by_stamp(int(self.config.sync.time_jump_back_s * 1e9))
         depth = self._queues.depth()
         queued = depth["cloud"] + depth["odom"]
         handled_before = self._handled
@@ -741,17 +662,16 @@ class RefinerNode(Node):
             self._worker.join(timeout=timeout_s)
         depth = self._queues.depth()
         left = depth["cloud"] + depth["odom"]
-        if left:
-            with self._counts_lock:
-                self._node_drops["shutdown"] += left
+        for _ in range(left):
+            self._count_drop("shutdown")
 
     def finish(self) -> bool:
         """End of run: flush the pipeline; write the files when ``output.save_on_shutdown``.
 
         Returns False when the save failed (the node then exits non-zero)."""
         with self._core_lock:
-            self.core.flush()
-            self._snapshot = self._take_snapshot(None)
+            self.session.flush()
+            self._snapshot = self.session.snapshot(None)
         if self.config.output.save_on_shutdown:
             try:
                 ply, tum = self.save()

@@ -607,6 +607,24 @@ class RefinerCore:
                         f"({loop.inlier_ratio:.0%} inliers, residual {loop.residual_m * 1e3:.1f} mm)")
             self.graph.update()
 
+    # ---- read-only accessors for RefinerSession (pipeline/session.py, issue 11) ------------------
+    def counters_copy(self) -> Counters:
+        """A copy of the running counters."""
+        return self.counters.copy()
+
+    def map_version(self) -> tuple[int, int, int]:
+        """(resets, id of the map object, map version): changes whenever the map does."""
+        return (self.counters.resets, id(self.map), self.map.version)
+
+    def map_size(self) -> int:
+        """Voxels in the map, O(1)."""
+        return len(self.map)
+
+    def map_readout(self) -> tuple[np.ndarray, np.ndarray]:
+        """The map's (M, 3) float32 points and (M,) counts, in voxel-key order, read in one pass."""
+        voxels = self.map.voxels.read()
+        return voxels.points, voxels.counts
+
 
 def _union(T_world_sensor: np.ndarray, clouds: list[np.ndarray], max_points: int = 8000) -> np.ndarray:
     """The clouds under their poses, evenly thinned to at most ``max_points``: (M, 3) float64."""

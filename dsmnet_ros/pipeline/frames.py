@@ -254,6 +254,13 @@ class CloudFramePolicy:
         with self._lock:
             return len(self._waiting)
 
+    def take_waiting(self) -> list[Any]:
+        """Remove and return the payloads of the clouds held for the first odometry (end of input:
+        they will never get one)."""
+        with self._lock:
+            waiting, self._waiting = [payload for _, payload in self._waiting], collections.deque()
+            return waiting
+
     def drain_notes(self) -> list[str]:
         """One-time warnings (frame mismatches that were resolved or forced) since the last call."""
         with self._lock:

@@ -1,11 +1,14 @@
 """``dsmnet refine-bag IN --out OUT``: refine a whole bag offline with the node's pipeline core.
 
 Every cloud and odometry message of the bag goes, in record-time order and with nothing dropped
-for lack of time, through :class:`dsmnet_ros.pipeline.core.RefinerCore`, the entry point the
-``refiner`` node's worker drives; messages are converted with the same :mod:`msgs_adapters`
-functions the node uses, so the refined poses and map equal the node's for the same input
-(``test/test_parity.py``). The only drops are the core's own, by policy (malformed or empty
-clouds, clouds without odometry, ...); they are counted and reported.
+for lack of time, through :class:`dsmnet_ros.pipeline.session.RefinerSession`, the ingestion
+object the ``refiner`` node's worker drives; messages become records with the same
+:mod:`dsmnet_ros.pipeline.records` functions the node uses, and the session applies the same
+frame rule, deskew policy and drop accounting, so the refined poses and map equal the node's for
+the same input (``test/test_parity.py``, ``test/test_session_parity.py``). The only drops are by
+policy (malformed or empty clouds, clouds without odometry, a frame that cannot be resolved,
+...); they are counted and reported. A cloud whose time field cannot be used is kept and not
+deskewed (``bad_point_times`` in the summary), as in the node.
 
 Outputs (each complete or absent; nothing is left behind when the run fails or is interrupted):
 
@@ -46,7 +49,9 @@ from dsmnet_ros.io.atomic import check_replaceable, discard
 from dsmnet_ros.io.bags import BagReader, BagWriter, open_bag
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
-from dsmnet_ros.pipeline.frames import CloudFramePolicy, FrameDrop, Resolved, StaticTransforms
+from dsmnet_ros.pipeline.frames import StaticTransforms
+from dsmnet_ros.pipeline.records import MalformedMessageError, cloud_record, odometry_record
+from dsmnet_ros.pipeline.session import NOTE, RefinerSession
 from dsmnet_ros.tools.progress import progress_bar
 
 CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
@@ -79,6 +84,8 @@ class RefineSummary:
     graph: dict[str, int] = field(default_factory=dict)
     #: one-time frame notes (an extrinsic applied, a frame mismatch) and /tf_static problems
     notes: list[str] = field(default_factory=list)
+    #: clouds whose per-point time field could not be used: kept, not deskewed (as in the node)
+    bad_point_times: int = 0
     wall_s: float = 0.0
     outputs: list[Path] = field(default_factory=list)
 
@@ -164,26 +171,11 @@ def read_static_transforms(bag: BagReader, statics: StaticTransforms | None = No
     return statics, notes
 
 
-def cloud_frame_policy(config: RefinerConfig, bag: BagReader) -> tuple[CloudFramePolicy, list[str]]:
-    """The node's cloud-frame rule (:mod:`dsmnet_ros.pipeline.frames`) with the bag's /tf_static."""
-    policy = CloudFramePolicy(config.frames, max_waiting=config.sync.max_pending_clouds)
-    _, notes = read_static_transforms(bag, policy.statics)
-    return policy, notes
-
-
-def _count(core: Any, reason: str, n: int = 1) -> None:
-    core.counters.drops[reason] = core.counters.drops.get(reason, 0) + n
-
-
-def _add_clouds(core: Any, resolved: list[Resolved]) -> list[Any]:
-    """Clouds whose frame is decided, into the core (as the node's worker does); frame drops counted."""
-    windows: list[Any] = []
-    for (stamp_ns, points, times), decision in resolved:
-        if isinstance(decision, FrameDrop):
-            _count(core, decision.reason)
-            continue
-        windows += core.add_cloud(stamp_ns, decision.apply(points), point_times_s=times, frame=decision.frame)
-    return windows
+def session_for_bag(config: RefinerConfig, bag: BagReader) -> tuple[RefinerSession, list[str]]:
+    """The session (the node's pipeline: frame rule, deskew, drops) with the bag's /tf_static."""
+    session = RefinerSession(config)
+    _, notes = read_static_transforms(bag, session.statics)
+    return session, notes
 
 
 def default_side_paths(out_path: Path) -> tuple[Path, Path]:
@@ -250,10 +242,6 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
     :class:`~dsmnet_ros.errors.DsmnetError` subclasses for every user error; on any failure
     no output remains.
     """
-    from msgs_adapters import MsgsAdapterError, T_from_odometry, read_point_times, read_xyz, stamp_ns_from_header
-
-    from dsmnet_ros.pipeline.core import RefinerCore
-
     started = time.perf_counter()
     config = (config or RefinerConfig()).validate()
     in_path, out_path = Path(in_path), Path(out_path)
@@ -275,7 +263,6 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                                    (trajectory_path, "tum", "--trajectory")):
             check_replaceable(path, kind, option=option)
 
-    core = RefinerCore(config)
     written: list[Path] = []
     with open_bag(in_path) as bag:
         topic_notes: list[str] = []
@@ -290,7 +277,7 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
             with BagWriter(out_path, overwrite=overwrite) as writer:
                 out = _OutputTopics(writer, namespace, config)
                 copied: set[str] = set()
-                frames, summary.notes = cloud_frame_policy(config, bag)
+                session, summary.notes = session_for_bag(config, bag)
                 last_record_ns = bag.start_ns
                 for record in bag.messages(topics=read_topics):
                     last_record_ns = record.stamp_ns
@@ -302,50 +289,34 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                                              else bag.msgdef(record.msgtype))
                             copied.add(record.topic)
                         writer.write(record.topic, record.stamp_ns, record.cdr)
-                    if record.topic == odom_topic:
-                        summary.odometry += 1
-                        msg = record.message
-                        try:
-                            stamp_ns = stamp_ns_from_header(msg.header)
-                            T_odom_sensor = T_from_odometry(msg)
-                        except (MsgsAdapterError, ValueError, TypeError, AttributeError):
-                            core.counters.drops["malformed"] += 1
-                            bar.update(1)
-                            continue
-                        # clouds that waited for the first odometry go in before it (as in the node)
-                        windows = _add_clouds(core, frames.observe_odometry(msg.header.frame_id,
-                                                                            msg.child_frame_id))
-                        out.odometry(record.stamp_ns, msg, core.correct(T_odom_sensor))
-                        windows += core.add_odometry(stamp_ns, T_odom_sensor,
-                                                     covariance=np.asarray(msg.pose.covariance, dtype=np.float64))
-                    elif record.topic == points_topic:
-                        summary.clouds += 1
-                        msg = record.message
-                        try:
-                            stamp_ns = stamp_ns_from_header(msg.header)
-                            points = read_xyz(msg, skip_nans=False)
-                            times = read_point_times(msg) if config.input.deskew else None
-                        except (MsgsAdapterError, ValueError, TypeError, AttributeError):
-                            core.counters.drops["malformed"] += 1
-                            bar.update(1)
-                            continue
-                        windows = _add_clouds(core, frames.submit(msg.header.frame_id, (stamp_ns, points, times)))
-                    else:
+                    if record.topic not in (odom_topic, points_topic):
                         continue
                     bar.update(1)
-                    _write_windows(out, core, windows, record.stamp_ns)
-                if frames.waiting:  # clouds of a bag whose odometry never came
-                    _count(core, "no_odom", frames.waiting)
-                summary.notes += frames.drain_notes()
-                _write_windows(out, core, core.flush(), last_record_ns)
-                map_points = core.map_points()
-                stamps, poses = core.trajectory()
+                    try:
+                        if record.topic == odom_topic:
+                            summary.odometry += 1
+                            odom = odometry_record(record.message)
+                        else:
+                            summary.clouds += 1
+                            cloud = cloud_record(record.message, point_times=session.wants_point_times)
+                    except MalformedMessageError as err:
+                        session.drop("malformed", f"{record.topic}: {err}")
+                        continue
+                    if record.topic == odom_topic:
+                        out.odometry(record.stamp_ns, record.message, session.correct(odom.T_odom_sensor))
+                        windows = session.add_odometry(odom)
+                    else:
+                        windows = session.add_cloud(cloud)
+                    _write_windows(out, session, windows, record.stamp_ns)
+                _write_windows(out, session, session.flush(), last_record_ns)
+                view = session.map_view()
+                stamps, poses = session.trajectory()
                 if not len(stamps):  # nothing refined: write nothing, and say why
-                    raise RefineBagError(_why_nothing(bag, points_topic, odom_topic, summary, core))
+                    raise RefineBagError(_why_nothing(bag, points_topic, odom_topic, summary, session))
                 final_stamp = int(stamps[-1]) if len(stamps) else last_record_ns
-                out.cloud(last_record_ns, final_stamp, map_points, topic=out.map_topic)
+                out.cloud(last_record_ns, final_stamp, view.points, topic=out.map_topic)
                 # the side files are written inside the bag's 'with', so a failure removes all three
-                write_ply(map_path, map_points, count=core.map.counts().astype(np.uint32))
+                write_ply(map_path, view.points, count=view.counts)
                 written.append(map_path)
                 write_tum(trajectory_path, stamps, poses)
                 written.append(trajectory_path)
@@ -354,23 +325,27 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
             raise
         finally:
             bar.close()
-    counters = core.counters
+    counters = session.counters()
     summary.keyframes = counters.keyframes
     summary.windows = counters.windows
-    summary.map_points = int(len(map_points))
+    summary.map_points = int(len(view.points))
     summary.drops = {k: v for k, v in counters.drops.items() if v}
     summary.graph = {"registration_factors": counters.registration_factors,
                      "gate_rejected": counters.gate_rejected, "loop_closures": counters.loop_closures,
                      "loops_rejected": counters.loops_rejected, "refused_keyframes": counters.refused_keyframes}
-    choice = core.profile_choice
+    summary.bad_point_times = session.bad_point_times
+    choice = session.profile_choice
     summary.profile = choice.describe() if choice else config.profile
-    summary.warnings = [message for kind, message in core.drain_events() if kind == "settings"]
+    events = session.drain_events()
+    summary.warnings = [message for kind, message in events if kind == "settings"]
+    summary.notes += [message for kind, message in events if kind == NOTE]
     summary.wall_s = time.perf_counter() - started
     summary.outputs = outputs
     return summary
 
 
-def _why_nothing(bag: BagReader, points_topic: str, odom_topic: str, summary: RefineSummary, core: Any) -> str:
+def _why_nothing(bag: BagReader, points_topic: str, odom_topic: str, summary: RefineSummary,
+                 session: RefinerSession) -> str:
     """One line on why no cloud became a keyframe (stamps that never overlap, every cloud dropped)."""
     from msgs_adapters import MsgsAdapterError, stamp_ns_from_header
 
@@ -386,7 +361,7 @@ def _why_nothing(bag: BagReader, points_topic: str, odom_topic: str, summary: Re
         return f"{min(values) / 1e9:.3f}..{max(values) / 1e9:.3f} s" if values else "none"
 
     clouds, odom = spans[points_topic], spans[odom_topic]
-    drops = ", ".join(f"{k} {v}" for k, v in sorted(core.counters.drops.items()) if v) or "none"
+    drops = ", ".join(f"{k} {v}" for k, v in sorted(session.counters().drops.items()) if v) or "none"
     if clouds and odom and (max(clouds) < min(odom) or min(clouds) > max(odom)):
         why = (f"the cloud stamps ({points_topic}: {span(points_topic)}) and the odometry stamps "
                f"({odom_topic}: {span(odom_topic)}) never overlap")
@@ -397,10 +372,10 @@ def _why_nothing(bag: BagReader, points_topic: str, odom_topic: str, summary: Re
     return f"produced nothing: no cloud became a keyframe: {why}; drops: {drops}; no output written"
 
 
-def _write_windows(out: _OutputTopics, core: Any, windows: Sequence[Any], record_ns: int) -> None:
+def _write_windows(out: _OutputTopics, session: RefinerSession, windows: Sequence[Any], record_ns: int) -> None:
     if not windows:
         return
-    stamps, poses = core.trajectory()
+    stamps, poses = session.trajectory()
     for window in windows:
         out.cloud(record_ns, window.stamp_ns, window.points_map)
         # the path as the node publishes it: every keyframe so far, refined where refined
