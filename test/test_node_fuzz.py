@@ -158,13 +158,14 @@ def test_fuzzed_ingestion_never_crashes_and_counts_every_drop(fuzz_node, batch):
     # nothing escaped the worker: no exception was swallowed as worker_error
     assert counts["drops"].get("worker_error", 0) == 0, counts["drops"]
     assert counts["frames_in"] == node.sent["cloud"] and counts["odom_received"] == node.sent["odom"]
-    # every message is accounted for: in the core, dropped by the node (counted), or waiting for
-    # the first odometry in the frame rule
-    with node._counts_lock:
-        node_drops = sum(node._node_drops.values())
-    core = node.core.counters
-    assert node.sent["cloud"] + node.sent["odom"] == core.frames_in + core.odom_in + node_drops + node._frames.waiting, \
-        (node.sent, core.frames_in, core.odom_in, dict(node._node_drops), node._frames.waiting)
+    # every message is accounted for: in the core, dropped by the session before the core
+    # (decode, frame rule, queue; counted), or held for the first odometry by the frame rule
+    with node._core_lock:
+        session_drops = node.session.transport_drops()
+        core = node.session.core_counters()
+        held = node.session.held_clouds
+    assert node.sent["cloud"] + node.sent["odom"] == core.frames_in + core.odom_in + sum(session_drops.values()) + held, \
+        (node.sent, core.frames_in, core.odom_in, session_drops, held)
     # and the core's own drops never exceed what it was given
     assert sum(core.drops.values()) - core.drops.get("transport_gap", 0) <= core.frames_in + core.odom_in
 

@@ -294,7 +294,7 @@ def test_backend_that_fails_every_window_is_an_error():
             time.sleep(0.01)
         assert _byte(node.health(node.counters())[0]) == _byte(DiagnosticStatus.OK)
         with node._core_lock:  # after the first cloud: profile 'auto' has built its backend by then
-            node.core.backend = Failing()
+            node.session.backend = Failing()
         for i in range(1, 12):
             node._on_odom(odometry(capture.T_odom_sensor[i], capture.stamps_ns[i]))
             node._on_points(cloud_xyz(capture.clouds_sensor[i], capture.stamps_ns[i]))

@@ -15,7 +15,8 @@ from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.geometry.se3 import T_from_xyz_quat, invert
 from dsmnet_ros.io.ply import read_ply
 from dsmnet_ros.io.trajectory import read_tum
-from dsmnet_ros.sim.capture import START_STAMP_NS, simulate_hpmb, simulate_vehicle, write_capture
+from dsmnet_ros.sim.bagout import write_capture
+from dsmnet_ros.sim.capture import START_STAMP_NS, simulate_hpmb, simulate_vehicle
 from dsmnet_ros.sim.trajectories import rot_z
 from msgs_adapters import XYZIRT_DTYPE
 

@@ -239,7 +239,7 @@ def load_hpmb_capture(object_name: str, seed: int, sensor: str, n_groups: int) -
     from dsmnet_ros.sim.capture import simulate_hpmb
 
     capture = simulate_hpmb(object_name, sensor=sensor, seed=seed, odometry="gt", n_groups=n_groups)
-    return _adapt(capture, f"{object_name}#{seed}/{sensor}")
+    return eval_capture(capture, f"{object_name}#{seed}/{sensor}")
 
 
 def load_vehicle_capture(sensor: str, n_frames: int, seed: int) -> EvalCapture:
@@ -247,7 +247,7 @@ def load_vehicle_capture(sensor: str, n_frames: int, seed: int) -> EvalCapture:
     from dsmnet_ros.sim.capture import simulate_vehicle
 
     capture = simulate_vehicle(sensor=sensor, seed=seed, odometry="gt", n_frames=n_frames)
-    return _adapt(capture, f"vehicle#{seed}/{sensor}")
+    return eval_capture(capture, f"vehicle#{seed}/{sensor}")
 
 
 def run_odometry(capture: EvalCapture, odometry: str) -> np.ndarray:
@@ -265,7 +265,7 @@ def with_odometry(capture: EvalCapture, odometry: str, T_world_sensor_odom: np.n
                                T_world_sensor_odom=np.asarray(T_world_sensor_odom, dtype=np.float64))
 
 
-def _adapt(capture: Any, name: str) -> EvalCapture:
+def eval_capture(capture: Any, name: str) -> EvalCapture:
     """dsmnet_ros.sim.capture.Capture -> EvalCapture (xyz only, float32)."""
     return EvalCapture(
         name=name,
@@ -275,6 +275,10 @@ def _adapt(capture: Any, name: str) -> EvalCapture:
         T_world_sensor_gt=np.asarray(capture.T_world_sensor_gt, dtype=np.float64),
         gt_points=np.asarray(capture.gt_surface, dtype=np.float32),
     )
+
+
+#: the old private name (eval/suite.py still imports it; use :func:`eval_capture`)
+_adapt = eval_capture
 
 
 # ---- one method on one capture -------------------------------------------------------------------

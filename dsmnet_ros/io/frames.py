@@ -252,7 +252,7 @@ def read_poses(path: str | os.PathLike[str]) -> tuple[np.ndarray | None, np.ndar
 
 def read_times(path: str | os.PathLike[str]) -> np.ndarray:
     """KITTI ``times.txt`` (one time in seconds per line) -> (K,) int64 ns, exact for 9 decimals."""
-    from dsmnet_ros.io.trajectory import _seconds_to_ns
+    from dsmnet_ros.io.trajectory import seconds_to_ns
 
     p = Path(path)
     if not p.is_file():
@@ -266,7 +266,7 @@ def read_times(path: str | os.PathLike[str]) -> np.ndarray:
             float(text)
         except ValueError as err:
             raise InputFileError(f"{p}:{lineno}: not a time in seconds: {text!r}") from err
-        stamps.append(_seconds_to_ns(text))
+        stamps.append(seconds_to_ns(text))
     return np.array(stamps, dtype=np.int64)
 
 

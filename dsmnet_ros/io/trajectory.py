@@ -47,12 +47,12 @@ def read_tum(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
             values = [float(c) for c in cols[1:]]
         except ValueError as err:
             raise InputFileError(f"{p}:{lineno}: not a number ({err})") from err
-        stamps.append(_seconds_to_ns(cols[0]))
+        stamps.append(seconds_to_ns(cols[0]))
         poses.append(T_from_xyz_quat(np.array(values[:3]), np.array(values[3:])))
     return np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)
 
 
-def _seconds_to_ns(text: str) -> int:
+def seconds_to_ns(text: str) -> int:
     """Exact decimal seconds -> integer ns (no float rounding for 9-digit fractions)."""
     if "e" in text.lower():
         return int(round(float(text) * 1e9))

@@ -118,6 +118,11 @@ class RefinerSession:
     def backend(self) -> Backend:
         return self._core.backend
 
+    @backend.setter
+    def backend(self, backend: Backend) -> None:
+        """Swap the backend object (a custom one) without a reset; owner thread."""
+        self._core.backend = backend
+
     @property
     def wants_point_times(self) -> bool:
         """Whether transports should decode per-point times (``input.deskew``)."""
@@ -245,6 +250,21 @@ class RefinerSession:
             for reason, n in self._drops.items():
                 c.drops[reason] = c.drops.get(reason, 0) + n
         return c
+
+    def transport_drops(self) -> dict[str, int]:
+        """The drops the session itself counted (frame rule, decode, transports), by reason; the
+        core's own are in ``counters(...)`` only. Any thread."""
+        with self._lock:
+            return dict(self._drops)
+
+    def core_counters(self) -> Counters:
+        """The core's counters alone (what reached it and what it dropped); owner thread."""
+        return self._core.counters_copy()
+
+    @property
+    def held_clouds(self) -> int:
+        """Clouds held by the frame rule until the first odometry."""
+        return self._frames.waiting
 
     @property
     def bad_point_times(self) -> int:

@@ -399,11 +399,3 @@ def simulate_corridor(*, sensor: str = "vlp16", seed: int = 0, n_frames: int = 2
                                  "start_x_m": start_x, "start_accel_mps2": accel, "wobble_m": wobble_m,
                                  "axis": [1.0, 0.0, 0.0]}})
 
-
-def __getattr__(name: str):
-    # write_capture lives beside the bag code; re-exported here for the documented interface
-    if name in ("write_capture", "capture_paths"):
-        from dsmnet_ros.sim import bagout
-
-        return getattr(bagout, name)
-    raise AttributeError(name)

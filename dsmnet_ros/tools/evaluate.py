@@ -40,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dsmnet_ros.io.atomic import atomic_write_text
     from dsmnet_ros.model.data import RegistrationData, SamplingData
-    from dsmnet_ros.model.evaluation import (evaluate_registration, evaluate_sampling, evaluate_windows,
+    from dsmnet_ros.eval.model_eval import (evaluate_registration, evaluate_sampling, evaluate_windows,
                                              registration_table, sampling_table, windows_table)
     from dsmnet_ros.model.inference import DSMNetInference
     from dsmnet_ros.sim.splits import EVAL_SEEDS

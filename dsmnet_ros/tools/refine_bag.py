@@ -86,6 +86,8 @@ class RefineSummary:
     notes: list[str] = field(default_factory=list)
     #: clouds whose per-point time field could not be used: kept, not deskewed (as in the node)
     bad_point_times: int = 0
+    #: clouds deskewed with their per-point times
+    deskewed: int = 0
     wall_s: float = 0.0
     outputs: list[Path] = field(default_factory=list)
 
@@ -334,6 +336,7 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                      "gate_rejected": counters.gate_rejected, "loop_closures": counters.loop_closures,
                      "loops_rejected": counters.loops_rejected, "refused_keyframes": counters.refused_keyframes}
     summary.bad_point_times = session.bad_point_times
+    summary.deskewed = counters.deskewed
     choice = session.profile_choice
     summary.profile = choice.describe() if choice else config.profile
     events = session.drain_events()
@@ -460,6 +463,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"refine-bag: graph: {g['registration_factors']} registration factors "
               f"({g['gate_rejected']} refused by the quality gate), {g['loop_closures']} loop closures "
               f"({g['loops_rejected']} removed as inconsistent), {g['refused_keyframes']} keyframes re-fused")
+    if summary.bad_point_times:
+        print(f"refine-bag: {summary.bad_point_times} clouds with an unusable per-point time field: kept, "
+              "not deskewed")
     for note in summary.notes:
         print(f"refine-bag: note: {note}")
     print("refine-bag: wrote " + ", ".join(str(p) for p in summary.outputs))
