@@ -32,6 +32,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 from bench_voxel_map import block_points, fill  # noqa: E402
+
 from dsmnet_ros.geometry.se3 import exp_se3  # noqa: E402
 from dsmnet_ros.io.atomic import atomic_write_text  # noqa: E402
 from dsmnet_ros.pipeline.keyframe_map import KeyframeMap  # noqa: E402

@@ -173,7 +173,8 @@ def main() -> int:
         "rss_end_mb": round(rss_after[-1], 1) if rss_after else None,
         "rss_growth_mb": round(rss_after[-1] - rss_after[0], 1) if rss_after else None,
         "rss_trace_mb": [[round(t, 1), round(m, 1)] for t, m in rss[::6]],
-        "backend": args.backend, "params": params, "points_per_cloud_median": int(np.median([len(c) for c in drive.clouds])),
+        "backend": args.backend, "params": params,
+               "points_per_cloud_median": int(np.median([len(c) for c in drive.clouds])),
         "refiner_exit_status": rc, "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
         "load_avg_end": os.getloadavg()[0],
     }

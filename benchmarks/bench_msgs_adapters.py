@@ -33,7 +33,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -210,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.repeats} runs (struct reference: {args.reference_repeats}), after one warm-up run.",
         "",
         f"- command: `. launch_scripts/env.sh && {command}`",
-        f"- date (UTC): {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M')}",
+        f"- date (UTC): {datetime.now(UTC).strftime('%Y-%m-%d %H:%M')}",
         f"- machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}; "
         f"Python {platform.python_version()}, numpy {numpy.__version__}; shared with other jobs, so "
         "expect some spread between runs",
@@ -242,7 +242,7 @@ def update_summary(doc: Path, rows: list[Row], command: str, args: argparse.Name
     block = "\n".join([
         SUMMARY_BEGIN,
         f"Command: `. launch_scripts/env.sh && {command}` "
-        f"({datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M')} UTC, {os.cpu_count()}-CPU shared machine; "
+        f"({datetime.now(UTC).strftime('%Y-%m-%d %H:%M')} UTC, {os.cpu_count()}-CPU shared machine; "
         f"full table for both layouts and both message flavours: [{link}]({link})).",
         "",
         *verdict(rows),

@@ -30,7 +30,7 @@ import statistics
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -122,7 +122,6 @@ def main() -> int:
         tmp_path = Path(tmp)
         freeze_code(tmp_path / "code")
         import dsmnet_ros
-
         from dsmnet_ros.io.atomic import atomic_write_text
 
         assert Path(dsmnet_ros.__file__).is_relative_to(tmp_path), dsmnet_ros.__file__
@@ -159,7 +158,7 @@ def main() -> int:
     w1, w2 = m(engine[1], "wall_s"), m(engine[2], "wall_s")
     e1, e2 = m(engine[1], "end_to_end_s"), m(engine[2], "end_to_end_s")
     results = {
-        "date_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M"),
+        "date_utc": datetime.now(UTC).strftime("%Y-%m-%d %H:%M"),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}; Python "
                    f"{platform.python_version()}; load average before {load_before[0]:.2f}",
         "bags": args.bags, "frames_per_bag": frames, "repeats": args.repeats,

@@ -34,7 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -219,7 +219,7 @@ def main() -> int:
         "Written by `benchmarks/bench_replay.py` (do not edit by hand). "
         f"Medians of {args.repeats} runs after one warm-up run.", "",
         f"- command: `. launch_scripts/env.sh && {command.strip()}`",
-        f"- date (UTC): {datetime.now(timezone.utc):%Y-%m-%d %H:%M}",
+        f"- date (UTC): {datetime.now(UTC):%Y-%m-%d %H:%M}",
         f"- machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}; Python "
         f"{platform.python_version()}; shared with other jobs, so expect some spread",
         f"- replay: {args.messages} clouds of {POINTS} points (velodyne packed layout, "

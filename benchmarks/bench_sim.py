@@ -27,7 +27,7 @@ import statistics
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -83,7 +83,8 @@ def main() -> int:
     rng = np.random.default_rng(0)
     quadruped = RayScene(make_object("quadruped", 0))
     view = hpmb_viewpoint(turn_deg=30.0, rail_offset_m=0.0, distance_m=2.0, sensor_height_m=0.35)
-    speed["vlp16 frame, object at 2 m (ms)"] = 1e3 * _median_s(lambda: scan(quadruped, "vlp16", view, rng), max(args.repeats, 5))
+    speed["vlp16 frame, object at 2 m (ms)"] = 1e3 * _median_s(lambda: scan(quadruped, "vlp16", view, rng),
+                                                               max(args.repeats, 5))
     street = make_street_scene(seed=0, length_m=60.0)
     street_scene = RayScene(street.mesh, street.reflectivity)
     T_street = np.eye(4)
@@ -133,7 +134,7 @@ def main() -> int:
                          "source": source, "ms_per_frame": 1e3 * t_odom, **_errors(poses, vehicle.T_world_sensor_gt)})
 
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} logical cores, load {os.getloadavg()[0]:.1f}"
-    stamp = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines = [f"# Simulator benchmark ({stamp})", "",
              f"Produced by `python benchmarks/bench_sim.py --repeats {args.repeats} --vehicle-frames "
              f"{args.vehicle_frames}` on {machine} (shared machine: absolute times vary with load).", "",
@@ -152,14 +153,17 @@ def main() -> int:
             rows = [r for r in accuracy if r["sensor"] == sensor and r["source"] == source]
             summary[f"{sensor}/{source}"] = {k: float(np.mean([r[k] for r in rows]))
                                              for k in ("mean_E_t_m", "mean_E_R_deg", "ate_rmse_m")}
-    lines += ["", "Mean over the four HPMB objects:", "", "| sensor/source | mean E_t (m) | mean E_R (deg) | ATE RMSE (m) |",
+    lines += ["", "Mean over the four HPMB objects:", "",
+              "| sensor/source | mean E_t (m) | mean E_R (deg) | ATE RMSE (m) |",
               "|---|---|---|---|"]
-    lines += [f"| {k} | {v['mean_E_t_m']:.3f} | {v['mean_E_R_deg']:.2f} | {v['ate_rmse_m']:.3f} |" for k, v in summary.items()]
+    lines += [f"| {k} | {v['mean_E_t_m']:.3f} | {v['mean_E_R_deg']:.2f} | {v['ate_rmse_m']:.3f} |" for k,
+              v in summary.items()]
     text = "\n".join(lines) + "\n"
     out = Path(args.out)
     atomic_write_text(out, text)
     atomic_write_text(out.with_suffix(".json"), json.dumps(
-        {"stamp": stamp, "machine": machine, "speed": speed, "accuracy": accuracy, "summary": summary}, indent=2) + "\n")
+        {"stamp": stamp, "machine": machine, "speed": speed, "accuracy": accuracy, "summary": summary},
+                                                           indent=2) + "\n")
     print(text)
     return 0
 

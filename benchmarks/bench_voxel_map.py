@@ -18,13 +18,14 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
 import statistics
 import sys
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -108,7 +109,7 @@ def bench_size(n_voxels: int, repeats: int) -> dict:
     row["new_nbytes_mb"] = new.nbytes / 1e6
     row["new_remove_ms"], row["new_remove_cpu_ms"] = timed_many(new.remove, batch)
     row["new_points_ms"] = 1e3 * timed(new.points)
-    row["new_read_unsorted_ms"] = 1e3 * timed(lambda: new.read(by_key=False))
+    row["new_read_unsorted_ms"] = 1e3 * timed(functools.partial(new.read, by_key=False))
     del new
     capped = VoxelHashMap(VOXEL_M, n_voxels, initial_capacity=sized)
     fill(capped, points)
@@ -146,7 +147,7 @@ def main() -> int:
         "",
         f"`python benchmarks/bench_voxel_map.py --repeats {args.repeats}` on {platform.machine()}, "
         f"{os.cpu_count()} CPUs shared with other jobs (load average {os.getloadavg()[0]:.1f} at the end), "
-        f"numpy {np.__version__}, {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}.",
+        f"numpy {np.__version__}, {datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')}.",
         "",
         f"Median of {args.repeats} windows of {WINDOW_POINTS:,} points (half on a 20 x 20 m patch of voxels already "
         "in the map, half on a new patch), 0.1 m voxels. Each cell: wall time, and in brackets the thread's CPU "

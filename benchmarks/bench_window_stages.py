@@ -159,12 +159,12 @@ def main() -> int:
     args = parser.parse_args()
     import torch
 
-    from dsmnet_ros.io.atomic import atomic_write_text
     from dsmnet_ros.geometry.voxels import VoxelHashMap
+    from dsmnet_ros.io.atomic import atomic_write_text
+    from dsmnet_ros.pipeline.backend import make_backend
     from dsmnet_ros.pipeline.core import RefinerCore
     from dsmnet_ros.pipeline.graph import PoseGraph
     from dsmnet_ros.pipeline.keyframe_map import KeyframeMap
-    from dsmnet_ros.pipeline.backend import make_backend
 
     torch.set_num_threads(1)
     extra = dict(s.split("=", 1) for s in args.set)

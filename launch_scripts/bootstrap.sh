@@ -2,6 +2,7 @@
 # One idempotent set-up used by both README commands (make demo, make test):
 #   1. creates .venv (Python >= 3.11),
 #   2. installs torch (TORCH_SPEC, default torch==2.13.0), ROS 2 Jazzy wheels and requirements.txt,
+#      at the versions of constraints.txt (launch_scripts/freeze_constraints.py writes it),
 #   3. builds the tf2_msgs interface package into .venv (launch_scripts/build_tf2_msgs.sh),
 #   4. colcon-builds dsmnet_ros into install/ (so ament finds it and lib/dsmnet_ros/refiner exists),
 #   5. puts `refiner` and `dsmnet` wrappers into .venv/bin.
@@ -35,12 +36,12 @@ fi
 hash_of() { cat "$@" 2>/dev/null | sha256sum | cut -c1-16; }
 
 deps_stamp="$VENV/.dsmnet_deps_stamp"
-deps_hash="$(printf '%s\n' "$TORCH_SPEC" | cat - requirements.txt | sha256sum | cut -c1-16)"
+deps_hash="$(printf '%s\n' "$TORCH_SPEC" | cat - requirements.txt constraints.txt | sha256sum | cut -c1-16)"
 if [ "$(cat "$deps_stamp" 2>/dev/null || true)" != "$deps_hash" ]; then
   say "installing Python dependencies (torch: $TORCH_SPEC)"
   python -m pip install --disable-pip-version-check -q --upgrade pip 'setuptools<80' wheel
   python -m pip install --disable-pip-version-check -q "$TORCH_SPEC"
-  python -m pip install --disable-pip-version-check -q -r requirements.txt
+  python -m pip install --disable-pip-version-check -q -c constraints.txt -r requirements.txt
   echo "$deps_hash" > "$deps_stamp"
 else
   say "Python dependencies up to date"

@@ -22,7 +22,8 @@ Steps:
    ``summary.json`` to the output directory (``out/demo`` by default).
 
 Run it in the project environment (``. launch_scripts/env.sh``, which ``make demo`` sources):
-``python launch_scripts/demo.py [--scene loop|object] [--backend default|auto|dsmnet|balm|mls|gicp|passthrough] [--out DIR]``.
+``python launch_scripts/demo.py [--scene loop|object]
+[--backend default|auto|dsmnet|balm|mls|gicp|passthrough] [--out DIR]``.
 """
 from __future__ import annotations
 
@@ -80,7 +81,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, default=REPO / "out" / "demo", help="output directory")
     parser.add_argument("--scene", choices=("loop", "object"), default="loop",
                         help="loop: a street block driven once around (default); object: HPMB-like capture")
-    parser.add_argument("--frames", type=int, default=130, help="frames of the loop drive (>= 125 at 7 m/s: once around)")
+    parser.add_argument("--frames", type=int, default=130,
+                        help="frames of the loop drive (>= 125 at 7 m/s: once around)")
     parser.add_argument("--object", default="chair", help="procedural object (dsmnet_ros.sim.objects)")
     parser.add_argument("--seed", type=int, default=10_000, help="object seed (a held-out EVAL_SEEDS one)")
     parser.add_argument("--sensor", default="vlp16", help="vlp16 or xt32")
@@ -156,7 +158,8 @@ class Collector:
     def __init__(self, node_ns: str = "/refiner") -> None:
         import rclpy
         from diagnostic_msgs.msg import DiagnosticArray
-        from nav_msgs.msg import Odometry, Path as PathMsg
+        from nav_msgs.msg import Odometry
+        from nav_msgs.msg import Path as PathMsg
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.node import Node
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -257,7 +260,6 @@ def main(argv: list[str] | None = None) -> int:
         pass
     from ament_index_python.packages import get_package_prefix
 
-    import msgs_adapters as ma
     from dsmnet_ros.eval import compare
     from dsmnet_ros.io.ply import read_ply
     from dsmnet_ros.io.trajectory import read_tum
@@ -390,7 +392,8 @@ def main(argv: list[str] | None = None) -> int:
     trajectories = {scores[0].label: capture.T_world_sensor_odom[kf, :3, 3],
                     scores[1].label: refined_poses[:, :3, 3], "ground truth": capture.T_world_sensor_gt[kf, :3, 3]}
     f_name = "F@10cm" if args.scene == "loop" else "F-score@1%"
-    figure = compare.plot_maps(out / "demo_maps.png", gt, {scores[0].label: raw_points, scores[1].label: refined_points},
+    figure = compare.plot_maps(out / "demo_maps.png", gt, {scores[0].label: raw_points,
+                                                           scores[1].label: refined_points},
                                title=f"{what} seed {args.seed}, {args.sensor}, {capture.n_frames} frames: "
                                      f"{f_name} {scores[0].fscore:.3f} -> {scores[1].fscore:.3f}, "
                                      f"ATE {scores[0].ate_mm / 1000:.3f} -> {scores[1].ate_mm / 1000:.3f} m",

@@ -104,7 +104,8 @@ def test_ros1_bag_is_read_and_converted_to_ros2_cdr(tmp_path: Path) -> None:
         header=types["std_msgs/msg/Header"](seq=42, stamp=types["builtin_interfaces/msg/Time"](sec=5, nanosec=7),
                                             frame_id="velodyne"),
         height=1, width=10,
-        fields=[types["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")],
+        fields=[types["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=7, count=1) for i,
+                n in enumerate("xyz")],
         is_bigendian=False, point_step=12, row_step=120, data=np.frombuffer(pts.tobytes(), np.uint8), is_dense=True)
     with Ros1Writer(path) as writer:
         conn = writer.add_connection("/velodyne_points", CLOUD, typestore=ros1)

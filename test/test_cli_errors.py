@@ -138,10 +138,10 @@ def test_read_only_output_folder_is_one_line(tmp_path, capsys):
 
 
 def test_refine_bag_that_produces_nothing_fails_naming_why(tmp_path, capsys):
-    from msgs_adapters import create_cloud_xyz32, header_from, odometry_from_T
     from test_refine_bag import TS, synthetic_drive
 
     from dsmnet_ros.io.bags import BagWriter
+    from msgs_adapters import create_cloud_xyz32, header_from, odometry_from_T
 
     cloud_stamps, _, clouds, odom_stamps, odom = synthetic_drive(6, 0, 500)
     bag = tmp_path / "apart.mcap"

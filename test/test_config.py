@@ -6,8 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from dsmnet_ros.config import (RefinerConfig, apply_flat, config_from_dict, flatten, load_config,
-                               to_flat)
+from dsmnet_ros.config import RefinerConfig, apply_flat, config_from_dict, flatten, load_config, to_flat
 from dsmnet_ros.errors import ConfigError, InputFileError
 
 REPO = Path(__file__).resolve().parents[1]

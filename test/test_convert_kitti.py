@@ -131,7 +131,8 @@ def test_convert_kitti_errors(tmp_path: Path, case: str) -> None:
         (seq / "velodyne" / "000005.bin").unlink()
         expected = "6 times for 5 scans"
     out = tmp_path / "out.mcap"
-    done = subprocess.run([sys.executable, "-m", "dsmnet_ros.tools.cli", "convert-kitti", *args, "--out", str(out), "-q"],
+    done = subprocess.run([sys.executable, "-m", "dsmnet_ros.tools.cli", "convert-kitti", *args, "--out", str(out),
+                           "-q"],
                           env=ros_env(), capture_output=True, text=True, timeout=60)
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2

@@ -6,13 +6,12 @@ import subprocess
 import sys
 
 import numpy as np
+from conftest import REPO
 from ros_helpers import ros_env
 
 from dsmnet_ros.eval.compare import fused_map, score_map
 from dsmnet_ros.io.ply import read_ply
 from dsmnet_ros.io.trajectory import read_tum
-
-from conftest import REPO
 
 
 def _run_demo(out, *args, timeout_s: float = 420.0, results=None):

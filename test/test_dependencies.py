@@ -5,13 +5,12 @@ from __future__ import annotations
 import ast
 import re
 import sys
-from pathlib import Path
 from xml.etree import ElementTree
 
 from conftest import REPO
 
 #: requirements that only build or test the package (no package.xml exec_depend)
-BUILD_OR_TEST = {"colcon-common-extensions", "setuptools", "pytest", "hypothesis"}
+BUILD_OR_TEST = {"colcon-common-extensions", "setuptools", "pytest", "hypothesis", "ruff"}
 #: the ROS interface-generation wheels build tf2_msgs at set-up (package.xml: tf2_msgs)
 ROS_BUILD_WHEELS = {"ament-cmake", "ament-package", "ament-cmake-include-directories", "ament-cmake-ros",
                     "ament-cmake-gtest", "ament-cmake-gmock", "ament-cmake-pytest", "python-cmake-module",
@@ -101,3 +100,34 @@ def test_every_declared_ros_interface_package_is_used():
         if requirement.startswith("ros-jazzy-") and requirement.endswith(("-msgs", "-srvs")):
             module = requirement[len("ros-jazzy-"):].replace("-", "_")
             assert re.search(rf"\b{module}\b", sources), f"{requirement} is declared but {module} is never used"
+
+
+def test_constraints_pin_every_requirement_within_its_range():
+    """constraints.txt (launch_scripts/freeze_constraints.py) pins each requirement, except torch
+    (bootstrap.sh installs TORCH_SPEC first), at a version its requirements.txt range allows."""
+    from packaging.requirements import Requirement
+
+    def canonical(name: str) -> str:
+        return re.sub(r"[-_.]+", "-", name).lower()
+
+    pins = {}
+    for line in (REPO / "constraints.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            name, sep, version = line.partition("==")
+            assert sep and version, f"constraints.txt: {line!r} is not NAME==VERSION"
+            pins[canonical(name)] = version
+    assert "torch" not in pins, "torch is TORCH_SPEC's (bootstrap.sh), not constraints.txt's"
+    for line in (REPO / "requirements.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        requirement = Requirement(line)
+        name = canonical(requirement.name)
+        if name == "torch":
+            continue
+        assert name in pins, f"{requirement.name} (requirements.txt) has no pin in constraints.txt"
+        assert requirement.specifier.contains(pins[name], prereleases=True), \
+            f"constraints.txt pins {name}=={pins[name]}, outside requirements.txt's {requirement}"
+    bootstrap = (REPO / "launch_scripts" / "bootstrap.sh").read_text()
+    assert "-c constraints.txt -r requirements.txt" in bootstrap

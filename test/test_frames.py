@@ -5,13 +5,19 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from dsmnet_ros.config import RefinerConfig, config_from_dict
 from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.geometry.se3 import invert, make_T
-from dsmnet_ros.pipeline.frames import (CloudFrame, CloudFramePolicy, FrameDrop, FrameLookupError,
-                                        StaticTransforms, parse_xyz_rpy)
-from scipy.spatial.transform import Rotation
+from dsmnet_ros.pipeline.frames import (
+    CloudFrame,
+    CloudFramePolicy,
+    FrameDrop,
+    FrameLookupError,
+    StaticTransforms,
+    parse_xyz_rpy,
+)
 
 
 def _T(xyz, rpy) -> np.ndarray:

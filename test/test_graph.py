@@ -16,7 +16,7 @@ def _square(n_side: int = 10, side_m: float = 10.0) -> np.ndarray:
     poses, T = [np.eye(4)], np.eye(4)
     step = exp_se3(np.array([0.0, 0.0, 0.0, side_m / n_side, 0.0, 0.0]))
     turn = exp_se3(np.array([0.0, 0.0, np.pi / 2, 0.0, 0.0, 0.0]))
-    for side in range(4):
+    for _side in range(4):
         for i in range(n_side):
             T = T @ step
             if i == n_side - 1:
@@ -124,6 +124,37 @@ def test_corridor_keeps_the_odometry_along_its_free_axis():
     assert abs(T1[0, 3] - odom[1][0, 3]) < 0.05, f"slid along the free axis to x={T1[0, 3]:.3f}"
     assert abs(T1[1, 3] - gt[1][1, 3]) < 0.02, f"lateral error not removed: y={T1[1, 3]:.3f}"
 
+
+def test_corridor_roll_is_measured_although_yaw_is_pinned_far_better():
+    """In a long corridor, yaw and pitch have the walls' length as lever arm and roll only the
+    cross-section, so roll's information is a few percent of yaw's. It is still measured (to a
+    fraction of a degree): a registration that fixes a 2 deg roll error must move the pose. A
+    ratio test on rotations (``registration_degenerate_ratio_rot``, off by default) would call
+    roll degenerate and keep the odometry's error: seen on a drifting corridor, where the graph
+    kept 44 of 51 deg of accumulated roll."""
+    world = _corridor(length_m=50.0, n=40000)
+    target = prepare_target(world)
+    gt = [exp_se3(np.array([0.0, 0.0, 0.0, x, 0.0, 1.2])) for x in (0.0, 1.0)]
+    odom = [gt[0], gt[1] @ exp_se3(np.array([np.radians(2.0), 0.0, 0.0, 0.0, 0.0, 0.0]))]  # 2 deg roll error
+    scan = transform_points(invert(gt[1]), world[np.abs(world[:, 0] - 1.0) < 20.0])
+    info = align(scan, gt[1], target, max_distance_m=0.3, point_sigma_m=0.03, effective_points=200.0).information
+    w, V = np.linalg.eigh(info)
+    roll = int(np.argmax(np.abs(V[0])))
+    rot = [k for k in range(6) if np.sum(V[:3, k] ** 2) > 0.5]
+    assert w[roll] < 0.05 * max(w[k] for k in rot), "the case must have roll far weaker than yaw"
+
+    def roll_left(config: GraphConfig) -> float:
+        graph = PoseGraph(config)
+        for T in odom:
+            graph.add_keyframe(T)
+        T_rel = graph.add_registration(0, 1, invert(gt[0]) @ gt[1], info)
+        graph.set_initial(1, graph.estimate(0) @ T_rel)  # as the core does
+        graph.update()
+        R_err = invert(gt[1]) @ graph.estimate(1)
+        return abs(float(np.degrees(np.arctan2(R_err[2, 1], R_err[2, 2]))))
+
+    assert roll_left(GraphConfig()) < 1.0, "the measured roll must win over the odometry's 2 deg error"
+    assert roll_left(GraphConfig(registration_degenerate_ratio_rot=0.05)) > 1.8  # the old rule kept it
 
 def test_keyframe_map_refuses_moved_keyframes_and_fuses_each_once():
     rng = np.random.default_rng(3)

@@ -107,8 +107,10 @@ def test_create_cloud_xyz32(flavour):
 
 def test_write_errors_name_the_field():
     header = ma.header_from("lidar", 0, TYPESTORE)
-    fields = [ma.point_field("x", 0, ma.FLOAT32, msg_cls=TYPESTORE), ma.point_field("ring", 4, ma.UINT8, msg_cls=TYPESTORE)]
-    with pytest.raises(ma.PointCloudLayoutError, match=r"field 'ring' \(uint8\) cannot hold the given values \(range \[0.0, 300.0\]\)"):
+    fields = [ma.point_field("x", 0, ma.FLOAT32, msg_cls=TYPESTORE), ma.point_field("ring", 4, ma.UINT8,
+                                                                                    msg_cls=TYPESTORE)]
+    with pytest.raises(ma.PointCloudLayoutError,
+                       match=r"field 'ring' \(uint8\) cannot hold the given values \(range \[0.0, 300.0\]\)"):
         ma.create_cloud(header, fields, [(0.0, 0), (1.0, 300)])
     with pytest.raises(ma.PointCloudLayoutError, match=r"points have shape \(2, 3\); expected \(\.\.\., 2\)"):
         ma.create_cloud(header, fields, np.zeros((2, 3)))

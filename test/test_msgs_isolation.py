@@ -40,7 +40,8 @@ T = np.eye(4); T[:3, 3] = [1, 2, 3]
 points = np.zeros(4, dtype=ma.XYZIRT_DTYPE); points["ring"] = [0, 1, 2, 3]
 cloud = ma.create_cloud_structured(points, frame_id="v", stamp_ns=10**18 + 5, msg_cls=PointCloud2)
 xyz32 = ma.create_cloud_xyz32(ma.header_from("v", 1, Header), np.ones((3, 3)))
-fields = [ma.point_field("x", 0, ma.FLOAT32, msg_cls=PointCloud2), ma.point_field("y", 4, ma.FLOAT32, msg_cls=PointCloud2),
+fields = [ma.point_field("x", 0, ma.FLOAT32, msg_cls=PointCloud2),
+          ma.point_field("y", 4, ma.FLOAT32, msg_cls=PointCloud2),
           ma.point_field("z", 8, ma.FLOAT32, msg_cls=PointCloud2)]
 generic = ma.create_cloud(ma.header_from("v", 1, Header), fields, [(1.0, 2.0, 3.0)])
 odom = ma.odometry_from_T(T, stamp_ns=3, frame_id="o", child_frame_id="c", msg_cls=Odometry,

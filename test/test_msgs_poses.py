@@ -138,7 +138,8 @@ def test_non_unit_quaternion_is_normalized_and_zero_or_nan_raises(flavour):
     pose.orientation.z, pose.orientation.w = 2.0, 2.0  # 90 deg about z, norm 2*sqrt(2)
     np.testing.assert_allclose(ma.T_from_pose(pose)[:3, :3], rotation_about([0, 0, 1], math.pi / 2), atol=1e-12)
     pose.orientation.z, pose.orientation.w = 0.0, 0.0
-    with pytest.raises(ma.PoseMessageError, match=r"pose.orientation=\(x, y, z, w\)=\(0.0, 0.0, 0.0, 0.0\) has zero norm"):
+    with pytest.raises(ma.PoseMessageError,
+                       match=r"pose.orientation=\(x, y, z, w\)=\(0.0, 0.0, 0.0, 0.0\) has zero norm"):
         ma.T_from_pose(pose)
     pose.orientation.w = math.nan
     with pytest.raises(ma.PoseMessageError, match="is not finite"):

@@ -25,7 +25,8 @@ from sensor_msgs.msg import PointCloud2, PointField
 MESSAGES_PER_EXAMPLE = 50
 EXAMPLES = 200
 NS = 1_000_000_000
-FLOATS = st.one_of(st.floats(-50, 50, allow_nan=False, width=32), st.sampled_from([math.nan, math.inf, -math.inf, 1e30]))
+FLOATS = st.one_of(st.floats(-50, 50, allow_nan=False, width=32), st.sampled_from([math.nan, math.inf, -math.inf,
+                                                                                   1e30]))
 
 
 def _stamp(msg, stamp_ns: int) -> None:
@@ -164,7 +165,8 @@ def test_fuzzed_ingestion_never_crashes_and_counts_every_drop(fuzz_node, batch):
         session_drops = node.session.transport_drops()
         core = node.session.core_counters()
         held = node.session.held_clouds
-    assert node.sent["cloud"] + node.sent["odom"] == core.frames_in + core.odom_in + sum(session_drops.values()) + held, \
+    accounted = core.frames_in + core.odom_in + sum(session_drops.values()) + held
+    assert node.sent["cloud"] + node.sent["odom"] == accounted, \
         (node.sent, core.frames_in, core.odom_in, session_drops, held)
     # and the core's own drops never exceed what it was given
     assert sum(core.drops.values()) - core.drops.get("transport_gap", 0) <= core.frames_in + core.odom_in
@@ -205,7 +207,8 @@ def test_fuzzed_messages_over_dds(tmp_path):
             driver.pace(0.02)
         assert driver.wait(lambda: int(driver.diagnostics().get("frames_in", -1)) == sent["cloud"]
                            and int(driver.diagnostics().get("odom_received", -1)) == sent["odom"]
-                           and driver.diagnostics().get("queue_depth_clouds") == "0", 30.0), (sent, driver.diagnostics())
+                           and driver.diagnostics().get("queue_depth_clouds") == "0",
+                           30.0), (sent, driver.diagnostics())
         assert "drops.worker_error" not in driver.diagnostics()
     finally:
         driver.close()

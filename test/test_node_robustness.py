@@ -3,7 +3,6 @@ parameters (descriptors, range checks, live backend switch) and use_sim_time wit
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from node_harness import Driver, cloud_xyz, odometry
 from pipeline_scene import make_capture
 from rcl_interfaces.srv import DescribeParameters, SetParameters

@@ -6,8 +6,7 @@ import pytest
 import torch
 
 from dsmnet_ros.geometry.chamfer import chamfer_distance, chamfer_naive
-from dsmnet_ros.geometry.knn import (KnnError, ball_query, ball_query_naive, knn_naive, knn_points,
-                                     knn_points_dense)
+from dsmnet_ros.geometry.knn import KnnError, ball_query, ball_query_naive, knn_naive, knn_points, knn_points_dense
 
 torch.set_num_threads(1)
 CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
@@ -68,4 +67,5 @@ def test_cuda_matches_cpu():
     cpu = knn_points(tb, ta, 5)
     gpu = knn_points(tb.cuda(), ta.cuda(), 5)
     np.testing.assert_array_equal(gpu.idx.cpu().numpy(), cpu.idx.numpy())
-    assert chamfer_distance(ta.cuda(), tb.cuda()).cd.item() == pytest.approx(chamfer_distance(ta, tb).cd.item(), rel=1e-4)
+    assert chamfer_distance(ta.cuda(), tb.cuda()).cd.item() == pytest.approx(chamfer_distance(ta, tb).cd.item(),
+                                                                             rel=1e-4)

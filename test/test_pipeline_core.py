@@ -28,8 +28,8 @@ def _feed(core: RefinerCore, cap, *, odom_first: bool = True, frame: str = "sens
         cloud = cap.clouds_sensor[i]
         if frame == "odom":
             cloud = transform_points(cap.T_odom_sensor[i], cloud.astype(np.float64)).astype(np.float32)
-        steps = [lambda: core.add_odometry(cap.stamps_ns[i], cap.T_odom_sensor[i]),
-                 lambda: core.add_cloud(cap.stamps_ns[i], cloud, frame=frame)]
+        steps = [lambda i=i: core.add_odometry(cap.stamps_ns[i], cap.T_odom_sensor[i]),
+                 lambda i=i, cloud=cloud: core.add_cloud(cap.stamps_ns[i], cloud, frame=frame)]
         for step in steps if odom_first else steps[::-1]:
             outputs += step()
     return outputs + core.flush()

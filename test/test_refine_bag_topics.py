@@ -9,8 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from dsmnet_ros.tools.refine_bag import (CLOUD_TYPE, ODOM_TYPE, RefineBagError, detect_topics,
-                                         is_ground_truth_topic)
+from dsmnet_ros.tools.refine_bag import CLOUD_TYPE, ODOM_TYPE, RefineBagError, detect_topics, is_ground_truth_topic
 
 
 @dataclass

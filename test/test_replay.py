@@ -168,7 +168,8 @@ def test_replay_ros1_bag_as_ros2_messages(tmp_path: Path) -> None:
         header=types["std_msgs/msg/Header"](seq=9, stamp=types["builtin_interfaces/msg/Time"](
             sec=ros2_msg.header.stamp.sec, nanosec=ros2_msg.header.stamp.nanosec), frame_id="velodyne"),
         height=1, width=20,
-        fields=[types["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")],
+        fields=[types["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=7, count=1) for i,
+                n in enumerate("xyz")],
         is_bigendian=False, point_step=12, row_step=240, data=ros2_msg.data, is_dense=True)
     with Ros1Writer(path) as writer:
         conn = writer.add_connection("/velodyne_points", CLOUD, typestore=ros1)

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from dsmnet_ros.geometry.se3 import (PoseError, exp_se3, interpolate, invert, orthonormalize, pose_error,
-                                     quat_to_R)
+from dsmnet_ros.geometry.se3 import PoseError, exp_se3, interpolate, invert, orthonormalize, pose_error, quat_to_R
 
 
 def test_orthonormalize_restores_so3_and_keeps_translation():

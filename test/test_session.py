@@ -14,8 +14,13 @@ from dsmnet_ros.config import RefinerConfig, apply_flat
 from dsmnet_ros.geometry.se3 import transform_points
 from dsmnet_ros.io.bags import default_typestore
 from dsmnet_ros.pipeline.core import RefinerCore
-from dsmnet_ros.pipeline.records import (CloudRecord, MalformedMessageError, OdometryRecord, cloud_record,
-                                         odometry_record)
+from dsmnet_ros.pipeline.records import (
+    CloudRecord,
+    MalformedMessageError,
+    OdometryRecord,
+    cloud_record,
+    odometry_record,
+)
 from dsmnet_ros.pipeline.session import NOTE, RefinerSession
 
 TS = default_typestore()

@@ -117,7 +117,7 @@ def _check_mcap(mcap_file, cap):
     n_points = 0
     with open(mcap_file, "rb") as fh:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
-        for schema, channel, message, decoded in reader.iter_decoded_messages():
+        for schema, channel, _message, decoded in reader.iter_decoded_messages():
             if channel.topic == "/gt/odom":
                 gt.append(_pose_of(decoded))
             elif channel.topic == "/points":

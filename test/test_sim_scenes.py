@@ -178,7 +178,8 @@ def test_cli_writes_corridor_and_loop_bags(tmp_path, capsys):
     with open_bag(out) as bag:
         assert {t: s.count for t, s in bag.topics.items()} == {"/points": 4, "/odom": 4, "/gt/odom": 4}
     meta = json.loads((tmp_path / "corridor_meta.json").read_text())
-    assert meta["kind"] == "corridor" and meta["seed"] == 3 and meta["scene"]["doors"] and len(meta["scene"]["doors"]) == 2
+    assert meta["kind"] == "corridor" and meta["seed"] == 3
+    assert meta["scene"]["doors"] and len(meta["scene"]["doors"]) == 2
     assert meta["odometry"]["noise_model"]["translation_sigma_m"] == 0.1
     out = tmp_path / "loop.mcap"
     assert main(["simulate", "loop", "--frames", "100", "--speed", "10", "--odometry", "gt+drift",

@@ -121,7 +121,8 @@ def test_noise_is_seeded_and_configurable():
 
 def test_windowed_scan_gives_the_same_hits():
     sensor = get_sensor("xt32").with_overrides(dropout_prob=0.0, range_sigma_m=0.0)
-    box = RayScene(trimesh.creation.box(extents=[0.5, 0.8, 0.6], transform=make_T(translation=np.array([3.0, 0.5, 0.0]))))
+    box = RayScene(trimesh.creation.box(extents=[0.5, 0.8, 0.6],
+                                        transform=make_T(translation=np.array([3.0, 0.5, 0.0]))))
     full = scan(box, sensor, np.eye(4), np.random.default_rng(0), windowed=False)
     windowed = scan(box, sensor, np.eye(4), np.random.default_rng(0), windowed=True)
     assert len(full) == len(windowed) > 100

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from geometry_msgs.msg import TransformStamped
 from node_harness import Driver, cloud_xyz, odometry
-from rclpy.duration import Duration
 from pipeline_scene import make_capture
+from rclpy.duration import Duration
 from ros_helpers import interrupt, start_refiner
 from scipy.spatial.transform import Rotation
 from tf2_msgs.msg import TFMessage

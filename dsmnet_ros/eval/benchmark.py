@@ -14,10 +14,10 @@ balm        ``balm``: our BALM-style plane bundle adjustment
 dsmnet      ``dsmnet``: the trained model (marked *pending* when it cannot be built)
 ==========  =====================================================================
 
-The reconstruction is the core's refined surface (``surface_points()``: each window's backend output), compared against the
-capture's dense ground-truth surface: F-score@1% (tau = 1% of the gt bounding-box diagonal),
-CD-L1 (mm) and CD-L2; the refined keyframe poses are compared with the ground-truth poses at the
-same stamps: mean E_R (deg) and E_t (mm). Time per window is the median of the core's
+The reconstruction is the core's refined surface (``surface_points()``: each window's backend
+output), compared against the capture's dense ground-truth surface: F-score@1% (tau = 1% of the
+gt bounding-box diagonal), CD-L1 (mm) and CD-L2; the refined keyframe poses are compared with the
+ground-truth poses at the same stamps: mean E_R (deg) and E_t (mm). Time per window is the median of the core's
 per-window processing time. A vehicle-scale sequence gives the KITTI-like table: ATE RMSE,
 RPE (delta 1 keyframe) and map F-score.
 
@@ -648,7 +648,8 @@ def object_table_markdown(results: BenchmarkResults) -> str:
 
 
 def per_object_table_markdown(results: BenchmarkResults) -> str:
-    lines = ["| object | seed | sensor | preprocessing | " + " | ".join(f"F {m}" for m in results.config.methods) + " |",
+    methods = " | ".join(f"F {m}" for m in results.config.methods)
+    lines = ["| object | seed | sensor | preprocessing | " + methods + " |",
              "|---|---|---|---|" + "---|" * len(results.config.methods)]
     keyed: dict[tuple[str, int, str, str], dict[str, Row]] = {}
     for row in results.object_rows:
@@ -733,7 +734,8 @@ def results_markdown(results: BenchmarkResults, command: str, chart_name: str | 
     if results.vehicle_rows:
         parts += ["## Vehicle-scale (KITTI-like, simulated)", "",
                   f"{cfg.vehicle_frames} frames of a {cfg.vehicle_sensor} on a simulated street, "
-                  f"{', '.join(cfg.vehicle_odometries)} odometry, keyframes every {cfg.vehicle_pipeline.keyframe_min_translation_m} m, "
+                  f"{', '.join(cfg.vehicle_odometries)} odometry, keyframes every "
+                  f"{cfg.vehicle_pipeline.keyframe_min_translation_m} m, "
                   f"window K={cfg.vehicle_pipeline.window_size}, map voxel {cfg.vehicle_pipeline.map_voxel_m} m. "
                   "ATE without alignment; RPE at a delta of 1 keyframe.", "",
                   vehicle_table_markdown(results), ""]

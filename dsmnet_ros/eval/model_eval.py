@@ -150,7 +150,8 @@ def evaluate_sampling(model: DSMNetInference, data: SamplingData, *, limit: int 
 
 
 def registration_table(summary: dict[str, Any]) -> str:
-    lines = ["| method | median E_R (deg) | mean E_R (deg) | median E_t (cm) | mean E_t (cm) | success (E_R<1deg, E_t<2cm) | median time (s) |",
+    lines = ["| method | median E_R (deg) | mean E_R (deg) | median E_t (cm) | mean E_t (cm) "
+             "| success (E_R<1deg, E_t<2cm) | median time (s) |",
              "|---|---|---|---|---|---|---|"]
     for name, s in summary.items():
         lines.append(f"| {name} | {s['E_R_deg_median']:.3f} | {s['E_R_deg_mean']:.3f} | {100 * s['E_t_m_median']:.2f} "
@@ -196,12 +197,14 @@ def evaluate_windows(model: DSMNetInference, *, n_windows: int = 3, object_name:
                      surface_metrics(out.points_world, cap.gt_surface).fscore))
     arr = np.asarray(rows)
     keys = ("E_R_deg_prior", "E_t_m_prior", "E_R_deg_dsmnet", "E_t_m_dsmnet", "fscore_raw_map", "fscore_dsmnet")
-    return {"per_window": [dict(zip(keys, map(float, r))) for r in arr], "mean": dict(zip(keys, map(float, arr.mean(0)))),
+    return {"per_window": [dict(zip(keys, map(float, r))) for r in arr],
+            "mean": dict(zip(keys, map(float, arr.mean(0)))),
             "object": object_name, "sensor": sensor, "seeds": [first_seed + w for w in range(n_windows)]}
 
 
 def windows_table(summary: dict[str, Any]) -> str:
-    lines = ["| window (seed) | prior E_R (deg) | prior E_t (cm) | DSMNet E_R (deg) | DSMNet E_t (cm) | F@1% raw map | F@1% DSMNet |",
+    lines = ["| window (seed) | prior E_R (deg) | prior E_t (cm) | DSMNet E_R (deg) | DSMNet E_t (cm) "
+             "| F@1% raw map | F@1% DSMNet |",
              "|---|---|---|---|---|---|---|"]
     for seed, r in zip(summary["seeds"], summary["per_window"] + []):
         lines.append(f"| {summary['object']} {seed} | {r['E_R_deg_prior']:.2f} | {100 * r['E_t_m_prior']:.1f} | "

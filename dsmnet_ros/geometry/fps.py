@@ -5,7 +5,8 @@ whose distance to the chosen set, times its weight, is largest):
 
 * :func:`farthest_point_sample` - the entry point. Unweighted CPU inputs use the compiled
   ``fpsample`` library (vanilla FPS below ``BUCKET_MIN_POINTS`` points; above, its bucket/k-d
-  line variant, 3-12x faster, which follows the same rule but may order near-ties differently); everything else (weights, CUDA tensors, batches) uses the vectorised torch
+  line variant, 3-12x faster, which follows the same rule but may order near-ties
+  differently); everything else (weights, CUDA tensors, batches) uses the vectorised torch
   loop :func:`fps_torch`, which runs on the inputs' device.
 * :func:`fps_naive` - a plain numpy reference used by the equivalence tests.
 

@@ -115,7 +115,6 @@ def ransac_rigid(source: torch.Tensor, target: torch.Tensor, *, weights: torch.T
             sample_indices = torch.multinomial(probs.cpu(), 3, replacement=False, generator=generator).to(probs.device)
         else:
             sample_indices = torch.multinomial(probs, 3, replacement=False, generator=generator)
-    H = sample_indices.shape[0]
     Ts = weighted_svd(source[sample_indices], target[sample_indices])  # (H, 4, 4)
     moved = source[None] @ Ts[:, :3, :3].transpose(1, 2) + Ts[:, None, :3, 3]  # (H, N, 3)
     resid = (moved - target[None]).norm(dim=-1)

@@ -17,9 +17,9 @@ means. The table is open addressing with linear probing over the int64 keys (Fib
 hashing), written as vectorised numpy: a batch of keys probes one slot per round, all keys at
 once, until each has found its key or an empty slot (``_probe``). So an insert of N points costs
 O(N log N) in the window alone (a sort of its N keys to reduce them first, then a few probing
-rounds), whatever the size of the map; the table doubles when it would be more than half full (a rehash of the keys, O(M), once
-per doubling). :meth:`~VoxelHashMap.remove` subtracts what an insert of the same points added and
-deletes voxels whose count reaches zero (tombstones, reused by later inserts). With
+rounds), whatever the size of the map; the table doubles when it would be more than half full
+(a rehash of the keys, O(M), once per doubling). :meth:`~VoxelHashMap.remove` subtracts what an
+insert of the same points added and deletes voxels whose count reaches zero (tombstones, reused by later inserts). With
 ``max_voxels``, the least recently touched voxels are evicted after each insert, ties broken by
 key (the larger keys go first): exactly the rule of the sort-based ``pipeline.map_fusion.VoxelMap``
 it replaces, whose API it keeps (``insert``, ``remove``, ``points``, ``counts``, ``clear``,

@@ -127,7 +127,8 @@ class BagMessage:
         return self._bag.to_cdr(self.rawdata, self.msgtype)
 
     def __repr__(self) -> str:
-        return f"BagMessage(topic={self.topic!r}, msgtype={self.msgtype!r}, stamp_ns={self.stamp_ns}, {len(self.rawdata)} B)"
+        return (f"BagMessage(topic={self.topic!r}, msgtype={self.msgtype!r}, stamp_ns={self.stamp_ns}, "
+                f"{len(self.rawdata)} B)")
 
 
 def _resolve_bag_path(path: str | os.PathLike[str]) -> Path:

@@ -21,8 +21,9 @@ class PCRConfig:
     gate starts at refine_max_distance in cycle iteration 1, at refine_max_distance_later after).
     hypothesis_margin: how much better (alignment score) RANSAC's refined model must be than the
     refined prior. max_correction_deg: refined corrections rotating more are discarded (the
-    prior is kept); raise it to 180 for global registration (the large-rotation evaluation). horizons: neighbourhood sizes k of the local encoder (one
-    cross-attention per horizon); n_centres/centre_k: the global set abstraction."""
+    prior is kept); raise it to 180 for global registration (the large-rotation evaluation).
+    horizons: neighbourhood sizes k of the local encoder (one cross-attention per horizon);
+    n_centres/centre_k: the global set abstraction."""
 
     n_points: int = 512
     feat_dim: int = 32

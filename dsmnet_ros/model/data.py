@@ -37,7 +37,8 @@ def fixed_size(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarr
     return np.concatenate([unique, unique[extra]])[rng.permutation(n)]
 
 
-def _load_npz(directory: str | os.PathLike[str], name: str, keys: tuple[str, ...]) -> tuple[dict[str, np.ndarray], dict]:
+def _load_npz(directory: str | os.PathLike[str], name: str, keys: tuple[str, ...]) -> tuple[dict[str, np.ndarray],
+                                                                                            dict]:
     path = Path(directory)
     npz = path / name if path.is_dir() else path
     if not npz.is_file():

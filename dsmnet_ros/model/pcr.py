@@ -276,7 +276,8 @@ class PCRNet(nn.Module):
             delta = weighted_svd(moved[None], target[nn_res.idx[:, 0]][None], w[None])[0]
             T = delta @ T
             fraction = float((weights * (dist < gate)).sum() / weights.sum().clamp_min(1e-12))
-            step = float((delta[:3, :3] - torch.eye(3, dtype=delta.dtype, device=delta.device)).abs().max()) + float(delta[:3, 3].abs().max())
+            step = float((delta[:3, :3] - torch.eye(3, dtype=delta.dtype,
+                                                    device=delta.device)).abs().max()) + float(delta[:3, 3].abs().max())
             if step < 1e-4 and it >= n // 2:
                 break
         return T, fraction

@@ -218,7 +218,8 @@ def train(*, registration_dir: str | Path, sampling_dir: str | Path, out_path: s
             for group in optimizer.param_groups:
                 group["lr"] = lr
             module = "pcr" if step % 2 == 0 else "pcs"
-            terms = pcr_step(model, reg_data, rng, settings) if module == "pcr" else pcs_step(model, samp_data, rng, settings)
+            terms = pcr_step(model, reg_data, rng, settings) if module == "pcr" else pcs_step(model, samp_data, rng,
+                                                                                              settings)
             optimizer.zero_grad(set_to_none=True)
             terms["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -233,7 +234,8 @@ def train(*, registration_dir: str | Path, sampling_dir: str | Path, out_path: s
                 _save_checkpoint(ckpt_path, model, optimizer, step, rng,
                                  elapsed_before + time.perf_counter() - t_start, settings)
                 if log is not None:
-                    log(f"step {step}/{settings.steps} {elapsed / 60:.1f} min pcr={last.get('pcr')} pcs={last.get('pcs')}")
+                    log(f"step {step}/{settings.steps} {elapsed / 60:.1f} min pcr={last.get('pcr')} "
+                        f"pcs={last.get('pcs')}")
     elapsed_total = elapsed_before + time.perf_counter() - t_start
     _save_checkpoint(ckpt_path, model, optimizer, step, rng, elapsed_total, settings)
     plot_curves(csv_path, log_dir / "loss_curves.png")

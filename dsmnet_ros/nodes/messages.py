@@ -12,9 +12,17 @@ from typing import Any
 import numpy as np
 
 from dsmnet_ros.geometry.se3 import xyz_quat_from_T
-from msgs_adapters import (T_from_odometry, create_cloud_xyz32, header_from, path_from_poses,
-                           pose_stamped_from_T, read_point_times, read_xyz, set_header_stamp,
-                           stamp_ns_from_header)
+from msgs_adapters import (
+    T_from_odometry,
+    create_cloud_xyz32,
+    header_from,
+    path_from_poses,
+    pose_stamped_from_T,
+    read_point_times,
+    read_xyz,
+    set_header_stamp,
+    stamp_ns_from_header,
+)
 
 __all__ = ["read_xyz", "read_point_times", "stamp_ns_from_header", "set_header_stamp",
            "T_from_odometry", "fill_pose", "path_message", "cloud_message", "PathCache"]

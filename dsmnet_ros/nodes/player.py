@@ -188,8 +188,8 @@ class BagPlayer:
         for topic, why in self.stats.skipped_topics.items():
             self.log(f"replay: skipping {topic}: {why}")
         if not self.publishers:
-            raise ReplayError(f"bag {str(bag.path)!r}: none of the selected topics can be published "
-                              f"({'; '.join(f'{t}: {w}' for t, w in self.stats.skipped_topics.items()) or 'no topics'})")
+            why = "; ".join(f"{t}: {w}" for t, w in self.stats.skipped_topics.items()) or "no topics"
+            raise ReplayError(f"bag {str(bag.path)!r}: none of the selected topics can be published ({why})")
         self.clock_publisher = None
         if options.clock_hz is not None:
             from rclpy.qos import QoSProfile, ReliabilityPolicy

@@ -14,7 +14,8 @@ atomically) and ``~/reset``. Parameters mirror :class:`dsmnet_ros.config.Refiner
 dotted names (``ros2 param list`` shows them with descriptions and ranges); see docs/NODE.md.
 
 Threading: the subscription callbacks only convert and enqueue into bounded drop-oldest queues
-(:mod:`dsmnet_ros.nodes.queues`); one worker thread drives :class:`RefinerCore` and publishes its
+(:mod:`dsmnet_ros.nodes.queues`); one worker thread drives the :class:`RefinerSession` (frame rule,
+deskew policy, drops: the same object refine-bag drives) and publishes its
 results; timers and services run in their own callback groups on a MultiThreadedExecutor and
 read a snapshot the worker publishes after each message, so they never wait for a window being
 refined.
@@ -26,7 +27,6 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,8 @@ import numpy as np
 import rclpy
 import rclpy.utilities
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from nav_msgs.msg import Odometry, Path as PathMsg
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock
@@ -43,8 +44,8 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
@@ -55,10 +56,9 @@ from dsmnet_ros.io.atomic import remove_temporaries
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
 from dsmnet_ros.nodes import messages
-from dsmnet_ros.nodes.tf import MapOdomBroadcaster, subscribe_static
-from dsmnet_ros.nodes.parameters import (check_parameter_overrides, config_from_parameters,
-                                         declare_config_parameters)
+from dsmnet_ros.nodes.parameters import check_parameter_overrides, config_from_parameters, declare_config_parameters
 from dsmnet_ros.nodes.queues import InputQueues, QueueItem
+from dsmnet_ros.nodes.tf import MapOdomBroadcaster, subscribe_static
 from dsmnet_ros.pipeline.backend import make_backend
 from dsmnet_ros.pipeline.core import WindowOutput
 from dsmnet_ros.pipeline.records import MalformedMessageError, cloud_record, odometry_record

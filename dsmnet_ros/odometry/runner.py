@@ -51,9 +51,11 @@ class OdometryConfig:
 
     def __post_init__(self) -> None:
         if self.voxel_m <= 0 or self.max_correspondence_m <= 0 or self.kiss_voxel_m <= 0:
-            raise ConfigError(f"voxel_m={self.voxel_m} and max_correspondence_m={self.max_correspondence_m} must be > 0")
+            raise ConfigError(f"voxel_m={self.voxel_m} and max_correspondence_m={self.max_correspondence_m} "
+                              "must be > 0")
         if self.num_neighbors < 3 or self.source_num_neighbors < 3:
-            raise ConfigError(f"num_neighbors={self.num_neighbors} and source_num_neighbors={self.source_num_neighbors} must be >= 3")
+            raise ConfigError(f"num_neighbors={self.num_neighbors} and "
+                              f"source_num_neighbors={self.source_num_neighbors} must be >= 3")
         if self.map_frames < 1 or self.max_iterations < 1:
             raise ConfigError(f"map_frames={self.map_frames} and max_iterations={self.max_iterations} must be >= 1")
         if not 0 <= self.min_range_m < self.max_range_m:
@@ -176,7 +178,8 @@ def _plausible(T: np.ndarray, prediction: np.ndarray, config: OdometryConfig) ->
         return False
     correction = invert(prediction) @ T
     angle = np.degrees(np.arccos(np.clip((np.trace(correction[:3, :3]) - 1) / 2, -1.0, 1.0)))
-    return bool(angle <= config.max_correction_deg and np.linalg.norm(correction[:3, 3]) <= 3 * config.max_correspondence_m)
+    shift_m = np.linalg.norm(correction[:3, 3])
+    return bool(angle <= config.max_correction_deg and shift_m <= 3 * config.max_correspondence_m)
 
 
 def _run_kiss(frames: list[np.ndarray], stamps: np.ndarray, config: OdometryConfig, progress) -> np.ndarray:

@@ -1,6 +1,8 @@
-"""The refiner core: the one ROS-free entry point of the node and of the offline tools.
+"""The refiner core behind :class:`~dsmnet_ros.pipeline.session.RefinerSession` (which the node,
+refine-bag and the benchmark drive: it adds the frame rule, the deskew policy and the
+transports' drops to this).
 
-Usage (the node's worker thread and ``dsmnet refine-bag`` do exactly this)::
+Usage (what the session does for every record)::
 
     from dsmnet_ros.config import RefinerConfig, load_config
     from dsmnet_ros.pipeline.core import RefinerCore
@@ -57,14 +59,14 @@ import numpy as np
 
 from dsmnet_ros.config import RefinerConfig
 from dsmnet_ros.geometry.se3 import invert, orthonormalize, transform_points
+from dsmnet_ros.pipeline import stream_time
 from dsmnet_ros.pipeline.backend import Backend, Window, make_backend
 from dsmnet_ros.pipeline.graph import GraphStats, PoseGraph
 from dsmnet_ros.pipeline.information import align, prepare_target
 from dsmnet_ros.pipeline.keyframe_map import KeyframeMap, make_voxel_map
-from dsmnet_ros.pipeline.loops import LoopDetector
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
+from dsmnet_ros.pipeline.loops import LoopDetector
 from dsmnet_ros.pipeline.profiles import ProfileChoice, ProfileHook
-from dsmnet_ros.pipeline import stream_time
 from dsmnet_ros.pipeline.stream_time import StreamClock
 from dsmnet_ros.pipeline.sync import OdometryBuffer
 from dsmnet_ros.pipeline.window import SlidingWindow
@@ -565,6 +567,7 @@ class RefinerCore:
             after = align(keyframes[j].points_sensor, T_refined[j], target_refined,
                           max_distance_m=g.registration_max_distance_m, point_sigma_m=g.registration_point_sigma_m,
                           effective_points=g.registration_effective_points)
+            before = None
             if g.gate:
                 same_target = np.allclose(T_refined[:j], priors[:j], rtol=0.0, atol=1e-9)
                 target_prior = target_refined if same_target else prepare_target(_union(priors[:j], clouds))
@@ -586,6 +589,18 @@ class RefinerCore:
             T_rel = invert(T_refined[j - 1]) @ T_refined[j]
             if np.allclose(T_rel, invert(priors[j - 1]) @ priors[j], rtol=0.0, atol=1e-9):
                 continue  # the backend kept this keyframe's prior step (a rejected registration)
+            if before is not None and g.gate_support_sigma > 0:
+                # a correction far outside the odometry's noise must be one the scan prefers
+                z = self.graph.odometry_discrepancy(keyframes[j - 1].index, keyframes[j].index, T_rel,
+                                                    after.information)
+                if z > g.gate_support_sigma and not after.residual_m <= g.gate_support_gain * before.residual_m:
+                    rejected += 1
+                    self.counters.gate_rejected += 1
+                    self._event("gate", f"keyframe {keyframes[j].index}: registration {z:.1f} odometry "
+                                f"sigmas off, yet its residual ({after.residual_m * 1e3:.1f} mm) is not "
+                                f"below {g.gate_support_gain:g} x the prior's ({before.residual_m * 1e3:.1f} "
+                                f"mm); factor dropped")
+                    continue
             T_rel = self.graph.add_registration(keyframes[j - 1].index, keyframes[j].index, T_rel,
                                                 after.information)
             # start the new keyframe where its registration put it, relative to the window's

@@ -36,8 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from dsmnet_ros.config import (PROFILE_CHOICES, RefinerConfig, apply_flat, flatten, iter_leaves,
-                               ros_parameters_section)
+from dsmnet_ros.config import PROFILE_CHOICES, RefinerConfig, apply_flat, flatten, iter_leaves, ros_parameters_section
 from dsmnet_ros.errors import ConfigError, InputFileError
 from dsmnet_ros.geometry.se3 import invert, rotation_angle_deg
 

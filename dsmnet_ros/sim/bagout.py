@@ -22,7 +22,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-from msgs_adapters import create_cloud_structured, odometry_from_T
 
 from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.io.atomic import atomic_write_text
@@ -30,6 +29,7 @@ from dsmnet_ros.io.bags import BagWriter, default_typestore
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
 from dsmnet_ros.sim.capture import Capture
+from msgs_adapters import create_cloud_structured, odometry_from_T
 
 POINTS_TOPIC, ODOM_TOPIC, GT_ODOM_TOPIC = "/points", "/odom", "/gt/odom"
 SENSOR_FRAME, ODOM_FRAME, WORLD_FRAME = "lidar", "odom", "map"

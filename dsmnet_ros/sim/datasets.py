@@ -104,7 +104,8 @@ def overlap_ratio(source: np.ndarray, target: np.ndarray, tau: float) -> float:
 
 
 def random_transform(rng: np.random.Generator, max_angle_deg: float, max_translation_m: float) -> np.ndarray:
-    """(4, 4) rotation of uniform random axis and angle U(0, max), translation of random direction and norm U(0, max)."""
+    """(4, 4) rotation of uniform random axis and angle U(0, max), translation of random direction
+    and norm U(0, max)."""
     axis = rng.standard_normal(3)
     axis /= np.linalg.norm(axis)
     angle = np.radians(rng.uniform(0.0, max_angle_deg))

@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
-from msgs_adapters import XYZIRT_DTYPE
 
 from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.sim.sensors import SensorModel, get_sensor
+from msgs_adapters import XYZIRT_DTYPE
 
 
 def xyzirt_dtype() -> np.dtype:

@@ -17,7 +17,7 @@ import numpy as np
 import trimesh
 
 from dsmnet_ros.errors import ConfigError
-from dsmnet_ros.sim.objects import box_mesh, ellipsoid_mesh, rod_mesh
+from dsmnet_ros.sim.objects import box, ellipsoid, rod
 
 
 @dataclass
@@ -72,11 +72,11 @@ def _facade_relief(rng: np.random.Generator, at: RoadFrame, side: int, s: float,
     u = s + rng.uniform(0.3, 1.5)
     while u < s + width - 0.3:
         pxy, _ = at(u, side * (setback - 0.15))
-        parts.append((box_mesh([0.4, 0.3, height], [pxy[0], pxy[1], height / 2], yaw_deg=yaw), 0.5))
+        parts.append((box([0.4, 0.3, height], [pxy[0], pxy[1], height / 2], yaw_deg=yaw), 0.5))
         u += rng.uniform(2.5, 5.0)
     if rng.random() < 0.6:
         sxy, _ = at(s + width / 2, side * (setback - 0.4))
-        parts.append((box_mesh([width * rng.uniform(0.3, 0.8), 0.8, rng.uniform(2.5, 3.5)],
+        parts.append((box([width * rng.uniform(0.3, 0.8), 0.8, rng.uniform(2.5, 3.5)],
                            [sxy[0], sxy[1], 1.5], yaw_deg=yaw), 0.4))
 
 
@@ -91,7 +91,7 @@ def _line_street(rng: np.random.Generator, at: RoadFrame, side: int, length_m: f
             depth, height = rng.uniform(8.0, 15.0), rng.uniform(5.0, 20.0)
             setback = rng.uniform(8.0, 12.0)
             xy, yaw = at(s + width / 2, side * (setback + depth / 2))
-            parts.append((box_mesh([width, depth, height], [xy[0], xy[1], height / 2], yaw_deg=yaw), 0.6))
+            parts.append((box([width, depth, height], [xy[0], xy[1], height / 2], yaw_deg=yaw), 0.6))
             counts["buildings"] += 1
             _facade_relief(rng, at, side, s, width, setback, height, yaw, parts)
             s += width + rng.uniform(1.0, 6.0)
@@ -99,13 +99,13 @@ def _line_street(rng: np.random.Generator, at: RoadFrame, side: int, length_m: f
     while s < length_m:
         xy, yaw = at(s, side * rng.uniform(4.0, 5.0))
         L, W, H = rng.uniform(3.8, 4.8), rng.uniform(1.7, 1.9), rng.uniform(0.9, 1.1)
-        parts.append((box_mesh([L, W, H], [xy[0], xy[1], 0.35 + H / 2], yaw_deg=yaw), 0.8))
-        parts.append((box_mesh([L * 0.5, W * 0.9, 0.5], [xy[0], xy[1], 0.35 + H + 0.25], yaw_deg=yaw), 0.2))
+        parts.append((box([L, W, H], [xy[0], xy[1], 0.35 + H / 2], yaw_deg=yaw), 0.8))
+        parts.append((box([L * 0.5, W * 0.9, 0.5], [xy[0], xy[1], 0.35 + H + 0.25], yaw_deg=yaw), 0.2))
         for dx in (-L * 0.32, L * 0.32):
             for dy in (-W / 2, W / 2):
                 c = xy + np.array([np.cos(np.radians(yaw)) * dx - np.sin(np.radians(yaw)) * dy,
                                    np.sin(np.radians(yaw)) * dx + np.cos(np.radians(yaw)) * dy])
-                parts.append((box_mesh([0.65, 0.25, 0.65], [c[0], c[1], 0.33], yaw_deg=yaw), 0.1))
+                parts.append((box([0.65, 0.25, 0.65], [c[0], c[1], 0.33], yaw_deg=yaw), 0.1))
         counts["cars"] += 1
         s += rng.uniform(5.5, 14.0)
     s = rng.uniform(0.0, 8.0)
@@ -113,13 +113,13 @@ def _line_street(rng: np.random.Generator, at: RoadFrame, side: int, length_m: f
         xy, _ = at(s, side * rng.uniform(6.0, 7.0))
         if rng.random() < 0.5:
             h = rng.uniform(4.0, 8.0)
-            parts.append((rod_mesh([xy[0], xy[1], 0.0], [xy[0], xy[1], h], rng.uniform(0.06, 0.12), sections=10), 0.7))
+            parts.append((rod([xy[0], xy[1], 0.0], [xy[0], xy[1], h], rng.uniform(0.06, 0.12), sections=10), 0.7))
             counts["poles"] += 1
         else:
             trunk = rng.uniform(2.0, 3.5)
-            parts.append((rod_mesh([xy[0], xy[1], 0.0], [xy[0], xy[1], trunk], rng.uniform(0.12, 0.25), sections=10), 0.4))
+            parts.append((rod([xy[0], xy[1], 0.0], [xy[0], xy[1], trunk], rng.uniform(0.12, 0.25), sections=10), 0.4))
             r = rng.uniform(1.2, 2.5)
-            parts.append((ellipsoid_mesh([r, r, r * 1.2], [xy[0], xy[1], trunk + r], subdivisions=2), 0.3))
+            parts.append((ellipsoid([r, r, r * 1.2], [xy[0], xy[1], trunk + r], subdivisions=2), 0.3))
             counts["trees"] += 1
         s += rng.uniform(4.0, 12.0)
     s = rng.uniform(0.0, 5.0)
@@ -127,12 +127,13 @@ def _line_street(rng: np.random.Generator, at: RoadFrame, side: int, length_m: f
         xy, yaw = at(s, side * rng.uniform(5.8, 7.5))
         kind = rng.random()
         if kind < 0.4:
-            parts.append((rod_mesh([xy[0], xy[1], 0.0], [xy[0], xy[1], rng.uniform(0.6, 1.1)], 0.08, sections=8), 0.6))
+            parts.append((rod([xy[0], xy[1], 0.0], [xy[0], xy[1], rng.uniform(0.6, 1.1)], 0.08, sections=8), 0.6))
         elif kind < 0.7:
-            parts.append((box_mesh([0.6, 0.6, rng.uniform(0.9, 1.2)], [xy[0], xy[1], 0.5], yaw_deg=yaw + rng.uniform(-30, 30)), 0.5))
+            parts.append((box([0.6, 0.6, rng.uniform(0.9, 1.2)], [xy[0], xy[1], 0.5],
+                              yaw_deg=yaw + rng.uniform(-30, 30)), 0.5))
         else:
             L = rng.uniform(2.0, 6.0)
-            parts.append((box_mesh([L, 0.3, rng.uniform(0.5, 1.2)], [xy[0], xy[1], 0.4], yaw_deg=yaw), 0.4))
+            parts.append((box([L, 0.3, rng.uniform(0.5, 1.2)], [xy[0], xy[1], 0.4], yaw_deg=yaw), 0.4))
         counts["clutter"] += 1
         s += rng.uniform(3.0, 9.0)
 
@@ -273,7 +274,7 @@ def make_loop_scene(*, seed: int = 0, size_m: tuple[float, float] = (44.0, 32.0)
             x1 = x0 + widths[i]
             y0, y1 = -by + rng.uniform(0.0, 1.5), by - rng.uniform(0.0, 1.5)
             height = rng.uniform(5.0, 20.0)
-            parts.append((box_mesh([x1 - x0, y1 - y0, height], [(x0 + x1) / 2, (y0 + y1) / 2, height / 2]), 0.6))
+            parts.append((box([x1 - x0, y1 - y0, height], [(x0 + x1) / 2, (y0 + y1) / 2, height / 2]), 0.6))
             counts["buildings"] += 1
             faces = [((x0, y0), (1.0, 0.0), (0.0, -1.0)), ((x0, y1), (1.0, 0.0), (0.0, 1.0))]
             if i == 0:
@@ -285,7 +286,7 @@ def make_loop_scene(*, seed: int = 0, size_m: tuple[float, float] = (44.0, 32.0)
                 u = rng.uniform(0.3, 1.5)
                 while u < face_len - 0.3:
                     c = (px + dx * u + nx * 0.15, py + dy * u + ny * 0.15)
-                    parts.append((box_mesh([0.4, 0.3, height], [c[0], c[1], height / 2],
+                    parts.append((box([0.4, 0.3, height], [c[0], c[1], height / 2],
                                        yaw_deg=float(np.degrees(np.arctan2(dy, dx)))), 0.5))
                     u += rng.uniform(2.5, 5.0)
             x0 = x1 + (gaps[i] if i < n_buildings - 1 else 0.0)
@@ -335,8 +336,8 @@ def make_corridor_scene(*, seed: int = 0, length_m: float = 50.0, width_m: float
         raise ConfigError(f"n_doors={n_doors} must be in [0, {int(length_m / 3.0)}]")
     rng = np.random.default_rng([0xC0DD, int(seed)])
     wall = 0.4  # wall thickness, deeper than any recess
-    parts: _Parts = [(box_mesh([length_m, width_m + 2 * wall, 0.2], [length_m / 2, 0.0, -0.1]), 0.3),
-                     (box_mesh([length_m, width_m + 2 * wall, 0.2], [length_m / 2, 0.0, height_m + 0.1]), 0.5)]
+    parts: _Parts = [(box([length_m, width_m + 2 * wall, 0.2], [length_m / 2, 0.0, -0.1]), 0.3),
+                     (box([length_m, width_m + 2 * wall, 0.2], [length_m / 2, 0.0, height_m + 0.1]), 0.5)]
     doors = []
     stretch = (length_m - 4.0) / max(n_doors, 1)
     for i in range(n_doors):
@@ -350,15 +351,15 @@ def make_corridor_scene(*, seed: int = 0, length_m: float = 50.0, width_m: float
         x0 = 0.0
         for door in sorted((d for d in doors if d["side"] == side), key=lambda d: d["x_m"]):
             a, b = door["x_m"] - door["width_m"] / 2, door["x_m"] + door["width_m"] / 2
-            parts.append((box_mesh([a - x0, wall, height_m], [(x0 + a) / 2, y_wall, height_m / 2]), 0.6))
+            parts.append((box([a - x0, wall, height_m], [(x0 + a) / 2, y_wall, height_m / 2]), 0.6))
             lintel = height_m - door["height_m"]
-            parts.append((box_mesh([b - a, wall, lintel], [door["x_m"], y_wall, door["height_m"] + lintel / 2]), 0.6))
+            parts.append((box([b - a, wall, lintel], [door["x_m"], y_wall, door["height_m"] + lintel / 2]), 0.6))
             back = wall - door["depth_m"]  # the door leaf at the recess's back
-            parts.append((box_mesh([b - a, back, door["height_m"]],
+            parts.append((box([b - a, back, door["height_m"]],
                                [door["x_m"], side * (width_m / 2 + door["depth_m"] + back / 2), door["height_m"] / 2]),
                           0.4))
             x0 = b
-        parts.append((box_mesh([length_m - x0, wall, height_m], [(x0 + length_m) / 2, y_wall, height_m / 2]), 0.6))
+        parts.append((box([length_m - x0, wall, height_m], [(x0 + length_m) / 2, y_wall, height_m / 2]), 0.6))
     mesh, reflectivity = _assemble(parts)
     return CorridorScene(mesh=mesh, reflectivity=reflectivity, length_m=float(length_m), width_m=float(width_m),
                          height_m=float(height_m), doors=doors,

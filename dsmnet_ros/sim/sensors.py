@@ -132,7 +132,7 @@ class SensorModel:
             self._cache[key] = out
         return out
 
-    def with_overrides(self, **changes) -> "SensorModel":
+    def with_overrides(self, **changes) -> SensorModel:
         """A copy with some fields changed (e.g. ``range_sigma_m=0`` for a noise-free scan)."""
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:

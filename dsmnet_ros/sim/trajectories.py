@@ -134,7 +134,8 @@ def corridor_poses(*, n_frames: int, speed_mps: float, rate_hz: float = 10.0, st
         return amplitude * np.sin(2 * np.pi * t / rng.uniform(lo, hi) + rng.uniform(0, 2 * np.pi))
 
     yaw = np.arctan(dy_ds) + np.radians(sway(wobble_yaw_deg, 1.5, 4.0))
-    pitch, roll, heave = np.radians(sway(sway_deg, 1.0, 2.0)), np.radians(sway(sway_deg, 1.0, 2.0)), sway(0.01, 0.5, 1.0)
+    pitch, roll, heave = np.radians(sway(sway_deg, 1.0, 2.0)), np.radians(sway(sway_deg, 1.0,
+                                                                               2.0)), sway(0.01, 0.5, 1.0)
     return np.stack([make_T(Rotation.from_euler("zyx", [a, p, r]).as_matrix(),
                             np.array([start_x_m + si, yi, sensor_height_m + h]))
                      for si, yi, a, p, r, h in zip(s, y, yaw, pitch, roll, heave)])

@@ -16,7 +16,8 @@ from dsmnet_ros.errors import DsmnetError
 
 #: subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "simulate": ("dsmnet_ros.tools.simulate", "simulate LiDAR captures (HPMB protocol, vehicle scale) and training sets"),
+    "simulate": ("dsmnet_ros.tools.simulate",
+                 "simulate LiDAR captures (HPMB protocol, vehicle scale) and training sets"),
     "replay": ("dsmnet_ros.tools.replay", "publish a rosbag2 / MCAP / ROS 1 bag into ROS 2 topics"),
     "refine-bag": ("dsmnet_ros.tools.refine_bag", "refine a bag offline with the refiner pipeline"),
     "refine-bags": ("dsmnet_ros.tools.refine_bags", "refine many bags in parallel on Ray (local or a cluster)"),

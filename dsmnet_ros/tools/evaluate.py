@@ -38,10 +38,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from dsmnet_ros.eval.model_eval import (
+        evaluate_registration,
+        evaluate_sampling,
+        evaluate_windows,
+        registration_table,
+        sampling_table,
+        windows_table,
+    )
     from dsmnet_ros.io.atomic import atomic_write_text
     from dsmnet_ros.model.data import RegistrationData, SamplingData
-    from dsmnet_ros.eval.model_eval import (evaluate_registration, evaluate_sampling, evaluate_windows,
-                                             registration_table, sampling_table, windows_table)
     from dsmnet_ros.model.inference import DSMNetInference
     from dsmnet_ros.sim.splits import EVAL_SEEDS
 
@@ -93,8 +99,8 @@ def run(args: argparse.Namespace) -> int:
         model.model.config.pcr.max_correction_deg = default_max_correction
         summary = evaluate_windows(model, n_windows=args.windows, sensor=args.sensor)
         results["windows"] = summary
-        md += [f"### 5-frame HPMB windows (frame 0 anchor, priors of frames 1-4 perturbed by 1.5 deg / 4 cm "
-               f"per axis; mean over frames 1-4)", "", windows_table(summary), ""]
+        md += ["### 5-frame HPMB windows (frame 0 anchor, priors of frames 1-4 perturbed by 1.5 deg / 4 cm "
+               "per axis; mean over frames 1-4)", "", windows_table(summary), ""]
     text = "\n".join(md)
     print(text)
     if args.json:

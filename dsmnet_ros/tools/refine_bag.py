@@ -154,7 +154,8 @@ def _pick_topic(bag: BagReader, chosen: str | None, msgtype: str, option: str, *
     return taken
 
 
-def read_static_transforms(bag: BagReader, statics: StaticTransforms | None = None) -> tuple[StaticTransforms, list[str]]:
+def read_static_transforms(bag: BagReader, statics: StaticTransforms | None = None) -> tuple[StaticTransforms,
+                                                                                             list[str]]:
     """Every transform on the bag's ``/tf_static`` topics (tf2_msgs/TFMessage), read before the
     rest: static transforms hold for the whole bag, whenever they were recorded. Returns the
     transforms and a note per malformed one (skipped)."""

@@ -135,12 +135,11 @@ def ground_truth_ate(bag_path: Path, stamps_ns: np.ndarray, T_map_sensor: np.nda
     """ATE RMSE (m, no alignment) of the refined keyframe poses against the bag's ground-truth
     odometry (a topic under a ``gt``/``ground_truth`` namespace; of several the one with the most
     messages), interpolated at the keyframe stamps inside its span. ``(None, 0)``: no ground truth."""
-    from msgs_adapters import MsgsAdapterError, T_from_odometry, stamp_ns_from_header
-
     from dsmnet_ros.eval.metrics import ate_rmse
     from dsmnet_ros.geometry.se3 import interpolate
     from dsmnet_ros.io.bags import open_bag
     from dsmnet_ros.tools.refine_bag import ODOM_TYPE, is_ground_truth_topic
+    from msgs_adapters import MsgsAdapterError, T_from_odometry, stamp_ns_from_header
 
     with open_bag(bag_path) as bag:
         candidates = [t for t in bag.topics_of_type(ODOM_TYPE) if is_ground_truth_topic(t)]

@@ -20,8 +20,16 @@ from __future__ import annotations
 import argparse
 import sys
 
-from dsmnet_ros.nodes.player import (BagPlayer, Progress, ReplayError, ReplayOptions, ReplayStats, message_class,
-                                     parse_remaps, play_bag)
+from dsmnet_ros.nodes.player import (
+    BagPlayer,
+    Progress,
+    ReplayError,
+    ReplayOptions,
+    ReplayStats,
+    message_class,
+    parse_remaps,
+    play_bag,
+)
 
 __all__ = ["BagPlayer", "Progress", "ReplayError", "ReplayOptions", "ReplayStats", "add_arguments", "message_class",
            "options_from_args", "parse_remaps", "run"]

@@ -25,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="what", metavar="WHAT", required=True)
 
     hpmb = sub.add_parser("hpmb", help="an object at 2 m, rail of 18 groups x 5 cm, turntable 5 x 5 deg per group")
-    hpmb.add_argument("--object", default="quadruped", choices=OBJECT_NAMES, help="procedural object (default quadruped)")
+    hpmb.add_argument("--object", default="quadruped", choices=OBJECT_NAMES,
+                      help="procedural object (default quadruped)")
     hpmb.add_argument("--mesh", default=None, help="a PLY/OBJ/OFF/STL mesh file to scan instead of --object")
     hpmb.add_argument("--sensor", default="vlp16", choices=SENSOR_NAMES)
     hpmb.add_argument("--groups", type=int, default=18, help="rail groups (default 18)")
