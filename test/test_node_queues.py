@@ -34,3 +34,29 @@ def test_get_waits_for_a_producer_and_close_releases_it():
     queues.close()
     waiting.join(timeout=5.0)
     assert not waiting.is_alive() and got[-1] is None
+
+
+def test_shutdown_drain_merges_by_stamp_with_odometry_first():
+    """Under load odometry can trail the clouds on the wire; in the shutdown drain the queued
+    clouds must not wait behind it (they overflowed the core's wait: drops.pending_overflow)."""
+    queues = InputQueues(cloud_capacity=100, odom_capacity=100)
+    for i in range(5):  # every cloud arrived before any odometry
+        queues.put(QueueItem("cloud", ("cloud", i), stamp_ns=100 * i))
+    queues.put(QueueItem("command", "reset"))
+    for i in range(5):
+        queues.put(QueueItem("odom", ("odom", i), stamp_ns=100 * i))
+    queues.merge_by_stamp(max_skew_ns=1000)
+    order = []
+    while (item := queues.get(timeout_s=0.0)) is not None:
+        order.append(item.payload)
+    # by stamp, odometry first on a tie; the command goes once everything older than it has
+    assert order[:2] == [("odom", 0), ("cloud", 0)]
+    assert [p for p in order if p != "reset"] == [(k, i) for i in range(5) for k in ("odom", "cloud")]
+    assert order.index("reset") > order.index(("cloud", 4))
+
+    # heads further apart than the skew (a bag loop: the odometry restarted) keep arrival order
+    queues = InputQueues(cloud_capacity=10, odom_capacity=10)
+    queues.put(QueueItem("cloud", ("cloud", "late"), stamp_ns=50_000))
+    queues.put(QueueItem("odom", ("odom", "loop"), stamp_ns=0))
+    queues.merge_by_stamp(max_skew_ns=1000)
+    assert queues.get(timeout_s=0.0).payload == ("cloud", "late")

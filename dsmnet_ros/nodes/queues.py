@@ -53,7 +53,8 @@ class InputQueues:
     def merge_by_stamp(self, max_skew_ns: int) -> None:
         """From now on hand out clouds and odometry in stamp order (odometry first on a tie), as a
         bag is read, while their heads are at most ``max_skew_ns`` apart (further apart, e.g.
-        across a bag loop, arrival order holds). Commands keep their place in arrival order."""
+        across a bag loop, arrival order holds). A command goes when it is the oldest item by
+        arrival, so odometry that arrived after it may be handed out before it."""
         with self._cond:
             self._merge_skew_ns = int(max_skew_ns)
 
