@@ -332,3 +332,54 @@ def test_best_effort_publisher_against_the_reliable_default_is_named_with_the_fi
         proc.communicate()
     log = log_path.read_text(errors="replace")
     assert "-p input.reliability:=best_effort" in log and "(reliable)" in log, log
+
+
+def test_odometry_trailing_the_clouds_costs_no_cloud():
+    """In-process node: every cloud arrives before any odometry (more of them than the core may
+    hold waiting for odometry, sync.max_pending_clouds). The worker holds the rest back in its
+    queue until the odometry catches up, so nothing is dropped and the poses equal the core fed
+    in stamp order (under load, odometry trailing the clouds on the wire once cost 10 of 60)."""
+    import rclpy
+
+    from dsmnet_ros.nodes.refiner import RefinerNode
+
+    n = 30
+    flat = {"backend.name": "passthrough", "keyframes.min_translation_m": 0.05, "sync.max_pending_clouds": 10,
+            "input.cloud_queue_size": 100}
+    capture = make_capture(n, points_per_frame=500)
+    offline = RefinerCore(apply_flat(RefinerConfig(), flat).validate())
+    for i in range(n):
+        offline.add_odometry(capture.stamps_ns[i], capture.T_odom_sensor[i])
+        offline.add_cloud(capture.stamps_ns[i], capture.clouds_sensor[i])
+    offline.flush()
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    overrides = [Parameter(k, value=v) for k, v in flat.items()]
+    overrides += [Parameter("output.diagnostics_period_s", value=0.0), Parameter("map.publish_period_s", value=0.0)]
+    node = RefinerNode(context=context, namespace="trailing", parameter_overrides=overrides)
+    try:
+        for i in range(n):
+            node._on_points(cloud_xyz(capture.clouds_sensor[i], capture.stamps_ns[i]))
+        deadline = time.monotonic() + 10.0  # the worker takes clouds until the core's wait is full
+        while node.counters()["pending_clouds"] < 10 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)
+        assert node.counters()["pending_clouds"] == 10 and node.counters()["queue_depth_clouds"] == n - 10
+        for i in range(n):
+            node._on_odom(odometry(capture.T_odom_sensor[i], capture.stamps_ns[i]))
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and not (
+                node.counters()["odom_in"] == n and node.counters()["pending_clouds"] == 0):
+            time.sleep(0.01)
+        node.stop_worker()
+        node.finish()
+        counts = node.counters()
+        assert counts["frames_processed"] == n and counts["dropped"] == 0, counts["drops"]
+        stamps, poses = node._snapshot.stamps_ns, node._snapshot.T_map_sensor
+        want_stamps, want_poses = offline.trajectory()
+        np.testing.assert_array_equal(stamps, want_stamps)
+        assert np.abs(poses - want_poses).max() < 1e-6
+    finally:
+        node.stop_worker()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)

@@ -2,7 +2,9 @@
 
 Clouds and odometry have separate bounds (a cloud is ~100x an odometry message) but one arrival
 sequence: :meth:`InputQueues.get` hands items to the worker in the order the callbacks enqueued
-them, so the core sees the same interleaving as the wire. In the shutdown drain
+them, so the core sees the same interleaving as the wire, except that the worker holds clouds
+back (``get(hold_clouds=True)``) for a moment while the core already waits for odometry for as
+many clouds as it may (``sync.max_pending_clouds``). In the shutdown drain
 (:meth:`InputQueues.merge_by_stamp`) clouds and odometry are merged by stamp instead, odometry
 first on a tie: under load the odometry can trail the clouds on the wire, and the clouds queued
 behind it would otherwise overflow the core's wait for odometry (``pending_overflow``). No rclpy
@@ -71,12 +73,15 @@ class InputQueues:
             self._cond.notify()
             return dropped
 
-    def get(self, timeout_s: float) -> QueueItem | None:
-        """The oldest item over all kinds, waiting up to ``timeout_s``; None on timeout or close."""
+    def get(self, timeout_s: float, *, hold_clouds: bool = False) -> QueueItem | None:
+        """The oldest item over all kinds, waiting up to ``timeout_s``; None on timeout or close.
+
+        ``hold_clouds``: hand out only odometry and commands (the consumer cannot take another
+        cloud until odometry catches up); clouds stay queued, under their own bound."""
         with self._cond:
             deadline = time.monotonic() + timeout_s
             while not self._closed:
-                heads = [q[0] for q in self._queues.values() if q]
+                heads = [q[0] for kind, q in self._queues.items() if q and not (hold_clouds and kind == "cloud")]
                 if heads:
                     first = min(heads, key=lambda it: it.seq)
                     first = self._by_stamp(first)

@@ -68,6 +68,10 @@ from dsmnet_ros.pipeline.stream_time import StreamClock
 NODE_NAME = "refiner"
 #: window latencies kept for the p50/p95 in /diagnostics
 LATENCY_HISTORY = 200
+#: how long the worker holds clouds back in its queue while the core waits for odometry for
+#: ``sync.max_pending_clouds`` clouds already (under load odometry trails the clouds on the wire);
+#: after that the clouds go in and the core drops the oldest (drops.pending_overflow)
+ODOM_CATCH_UP_S = 2.0
 #: exit status when output.save_on_shutdown could not write its files
 EXIT_SAVE_FAILED = 1
 #: exit status for an invalid configuration or an unusable backend at start
@@ -147,6 +151,7 @@ class RefinerNode(Node):
         self._accepting_odom = True
         self._ignored_at_shutdown = 0
         self._worker_busy = False
+        self._holding_since: float | None = None  # clouds held back for odometry since (monotonic)
         self._handled = 0
         self._last_input_s = 0.0  # monotonic times for the stall check of /diagnostics
         self._last_handled_s = time.monotonic()
@@ -367,9 +372,21 @@ class RefinerNode(Node):
         self._queues.put(QueueItem("command", "config"))
 
     # ---- worker ------------------------------------------------------------------------------
+    def _hold_clouds(self) -> bool:
+        """Whether the next cloud should wait in the queue: the core already waits for odometry
+        for as many clouds as it may, and it has not waited longer than ODOM_CATCH_UP_S."""
+        full = self._snapshot.pending_clouds >= self.config.sync.max_pending_clouds
+        if not full:
+            self._holding_since = None
+            return False
+        now = time.monotonic()
+        if self._holding_since is None:
+            self._holding_since = now
+        return now - self._holding_since < ODOM_CATCH_UP_S
+
     def _work(self) -> None:
         while not self._stop.is_set():
-            item = self._queues.get(timeout_s=0.1)
+            item = self._queues.get(timeout_s=0.1, hold_clouds=self._hold_clouds())
             if item is None:
                 continue
             self._worker_busy = True
