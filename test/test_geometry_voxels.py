@@ -209,3 +209,29 @@ def test_hash_map_is_a_drop_in_for_the_sorted_voxel_map():
     assert len(old) == len(new) and old.evicted == new.evicted
     assert np.array_equal(old.counts(), new.counts())
     np.testing.assert_allclose(old.points(), new.points(), rtol=1e-6, atol=1e-6)
+
+
+def test_voxel_first_and_voxel_index_match_the_copies_they_replaced():
+    """voxel_first (MLS thinning) and voxel_index (DSMNet's frame downsampling) give exactly what
+    the per-module grids they replaced gave: the first point per voxel in input order, and every
+    point's voxel numbered lexicographically from a grid corner."""
+    from dsmnet_ros.geometry.voxels import voxel_first, voxel_index
+
+    rng = np.random.default_rng(7)
+    points = rng.uniform(-20.0, 20.0, size=(5000, 3))
+    for voxel in (0.05, 0.5, 3.0):
+        cells = np.floor(points / voxel).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        np.testing.assert_array_equal(voxel_first(points, voxel), np.sort(first))
+        corner = points.min(0) - 0.01
+        rel = np.floor((points - corner) / voxel).astype(np.int64)
+        dims = rel.max(0) + 1
+        _, inverse, counts = np.unique((rel[:, 0] * dims[1] + rel[:, 1]) * dims[2] + rel[:, 2],
+                                       return_inverse=True, return_counts=True)
+        got_inverse, got_counts = voxel_index(points, voxel, origin=corner)
+        np.testing.assert_array_equal(got_inverse, inverse.reshape(-1))
+        np.testing.assert_array_equal(got_counts, counts)
+    # 'first' keeps input order: the same voxel's later points are skipped, not the earlier
+    assert voxel_first(np.array([[0.5, 0, 0], [0.1, 0, 0], [2.0, 0, 0]]), 1.0).tolist() == [0, 2]
+    with pytest.raises(ConfigError, match="not finite"):
+        voxel_index(np.array([[0.0, 0.0, np.nan]]), 1.0)

@@ -22,6 +22,7 @@ import torch
 from dsmnet_ros.eval.metrics import surface_metrics
 from dsmnet_ros.geometry.fps import farthest_point_sample
 from dsmnet_ros.geometry.se3 import pose_error
+from dsmnet_ros.geometry.voxels import voxel_downsample
 from dsmnet_ros.model.cycle import CycleSettings, sample_surface
 from dsmnet_ros.model.data import RegistrationData, SamplingData
 from dsmnet_ros.model.inference import DSMNetInference
@@ -89,12 +90,10 @@ def _summarise(methods: dict[str, list[tuple[float, float]]], times: dict[str, l
 
 def voxel_downsample_to(points: np.ndarray, n_target: int) -> np.ndarray:
     """Voxel-grid centroids with the voxel size bisected so the count is close to n_target."""
+    points = np.asarray(points, dtype=np.float64)
+
     def grid(size: float) -> np.ndarray:
-        keys = np.floor(points / size).astype(np.int64)
-        _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-        sums = np.zeros((len(counts), 3))
-        np.add.at(sums, inverse.reshape(-1), points)
-        return sums / counts[:, None]
+        return voxel_downsample(points, size, reduce="centroid")
 
     extent = float(np.linalg.norm(points.max(0) - points.min(0))) or 1.0
     lo, hi = extent * 1e-4, extent

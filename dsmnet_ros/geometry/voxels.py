@@ -1,15 +1,22 @@
 """Voxel grids: integer voxel keys, downsampling, and a hash map of voxels whose insert cost does
-not grow with the map.
+not grow with the map. The one voxel module: the map, the keyframe and surface downsampling,
+the backends (MLS thinning), DSMNet's frame downsampling and the evaluation all use it.
 
 **Keys.** A point p falls in the voxel of integer coordinates ``floor(p / voxel_m)``. The three
 coordinates are packed into one non-negative int64, 21 bits per axis after an offset of 2^20
 (x in the high bits, then y, then z), so keys sort like (x, y, z) tuples. That covers +-2^20
 voxels from the origin (+-105 km at 0.1 m); points outside are discarded, and so are non-finite
-ones. :func:`voxel_keys` computes them, :func:`key_cells` unpacks them.
+ones. :func:`voxel_keys` computes them (optionally from a grid ``origin``: ``floor((p - origin)
+/ voxel_m)``), :func:`key_cells` unpacks them. Keys are computed in float64.
 
-**Downsampling.** :func:`voxel_downsample` keeps one point per voxel: ``reduce="centroid"``, the
-mean of the voxel's points, in key order; ``reduce="first"``, the voxel's first point in input
-order, in input order (so a cloud's scan order survives).
+**Semantics.** Three reductions, each deterministic:
+
+* *centroid* -- the mean of a voxel's points (float64 sums, in input order), voxels in key
+  order: :func:`voxel_downsample` (``reduce="centroid"``), :class:`VoxelHashMap`'s points;
+* *count* -- how many points fell in each voxel: :func:`voxel_index` (with every point's voxel,
+  for reductions of one's own), :meth:`VoxelHashMap.counts`;
+* *first* -- a voxel's first point in input order, voxels in input order (a cloud's scan order
+  survives): :func:`voxel_first` (indices), :func:`voxel_downsample` (``reduce="first"``).
 
 **VoxelHashMap.** The fused map. Each voxel holds the float64 sum of its points, an int64 count
 and the stamp of the last insertion that touched it; :meth:`~VoxelHashMap.points` reads out the
@@ -50,12 +57,14 @@ def _check_voxel(voxel_m: float, name: str = "voxel_m") -> float:
     return float(voxel_m)
 
 
-def voxel_keys(points: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray]:
+def voxel_keys(points: np.ndarray, voxel_m: float, *, origin: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     """Packed voxel keys of the points in range.
 
     Args:
         points: (N, 3) float array.
         voxel_m: voxel edge in metres (> 0).
+        origin: (3,) a corner of the grid (default: the coordinate origin).
 
     Returns:
         keys (M,) int64 and idx (M,) int64, the rows of ``points`` they belong to (M <= N: points
@@ -65,7 +74,10 @@ def voxel_keys(points: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarr
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ConfigError(f"points must be (N, 3), got {points.shape}")
-    scaled = np.floor(points.astype(np.float64, copy=False) / voxel_m)
+    coords = points.astype(np.float64, copy=False)
+    if origin is not None:
+        coords = coords - np.asarray(origin, dtype=np.float64)
+    scaled = np.floor(coords / voxel_m)
     if len(scaled) and scaled.min() >= -_OFFSET and scaled.max() <= _MASK - _OFFSET:  # NaN fails both
         idx = np.arange(len(points), dtype=np.int64)
     else:
@@ -95,15 +107,36 @@ def voxel_downsample(points: np.ndarray, voxel_m: float, reduce: str = "centroid
     points = np.asarray(points)
     if voxel_m <= 0 or len(points) == 0:
         return points
-    keys, idx = voxel_keys(points, voxel_m)
     if reduce == "first":
-        _, first = np.unique(keys, return_index=True)
-        return points[idx[np.sort(first)]]
+        return points[voxel_first(points, voxel_m)]
+    keys, idx = voxel_keys(points, voxel_m)
     unique, inverse = np.unique(keys, return_inverse=True)
     inside = points[idx].astype(np.float64, copy=False)
     counts = np.bincount(inverse, minlength=len(unique)).astype(np.float64)
     means = np.stack([np.bincount(inverse, weights=inside[:, d], minlength=len(unique)) for d in range(3)], axis=1)
     return (means / counts[:, None]).astype(points.dtype)
+
+
+def voxel_first(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Indices (M,) int64 of the first point (input order) of each occupied voxel, in input order
+    (points out of range or not finite are in no voxel)."""
+    keys, idx = voxel_keys(points, voxel_m)
+    _, first = np.unique(keys, return_index=True)
+    return idx[np.sort(first)]
+
+
+def voxel_index(points: np.ndarray, voxel_m: float, *, origin: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Every point's voxel: ``inverse`` (N,) int64 into the occupied voxels, numbered in key order
+    (lexicographic in the integer cell (x, y, z)), and ``counts`` (V,) int64 points per voxel.
+
+    Every point must be finite and in range (ConfigError otherwise): each gets a voxel."""
+    keys, idx = voxel_keys(points, voxel_m, origin=origin)
+    if len(idx) != len(points):
+        raise ConfigError(f"voxel_index: {len(points) - len(idx)} of {len(points)} points are not finite or "
+                          f"beyond +-2^20 voxels of {voxel_m} m")
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    return inverse.reshape(-1).astype(np.int64), counts.astype(np.int64)
 
 
 def _reduce(points: np.ndarray, voxel_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from dsmnet_ros.errors import ConfigError, DsmnetError
+from dsmnet_ros.geometry.voxels import voxel_index
 from dsmnet_ros.model.cycle import CycleSettings, run_cycle
 from dsmnet_ros.model.network import DSMNet
 from dsmnet_ros.model.weights import load_weights, resolve_device
@@ -86,17 +87,13 @@ def voxel_centroids(points: np.ndarray, max_points: int, voxel_m: float, origin:
     corner = points.min(0) if origin is None else np.minimum(np.asarray(origin, dtype=np.float64), points.min(0))
     edge = float(voxel_m)
     while True:
-        cells = np.floor((points - corner) / edge).astype(np.int64)
-        dims = cells.max(0) + 1
-        keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-        _, voxel_of_point, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        voxel_of_point, counts = voxel_index(points, edge, origin=corner)
         if len(counts) <= max_points:
             break
         # a surface fills voxels about as 1 / edge^2: jump near the fitting edge, then creep up
         # (a bolder secant step overshoots: the count falls faster as voxels grow past the
         # point spacing)
         edge *= max(1.05, 0.98 * float(np.sqrt(len(counts) / max_points)))
-    voxel_of_point = voxel_of_point.reshape(-1).astype(np.int64)
     sums = np.empty((len(counts), 3))
     for axis in range(3):
         sums[:, axis] = np.bincount(voxel_of_point, weights=points[:, axis], minlength=len(counts))

@@ -1,40 +1,19 @@
-"""Voxel grids: per-cloud downsampling and the bounded, voxel-fused global map.
+"""Even subsampling, and the sort-based voxel map kept as the reference of the hash map.
 
-Voxels are indexed by ``floor(p / voxel_size)`` packed into one int64 (21 bits per axis, so
-+-2^20 voxels from the origin: +-105 km at 0.1 m); points outside that range are discarded.
-Everything here is deterministic (sorted keys, no hashing order, no random numbers).
+The voxels themselves (keys, centroid downsampling) are :mod:`dsmnet_ros.geometry.voxels`';
+``voxel_downsample`` and ``voxel_keys`` are re-exported here for the modules that import them
+from this place. :class:`VoxelMap` is the sort-based map that
+:class:`~dsmnet_ros.geometry.voxels.VoxelHashMap` replaced in the refiner: same keys, same
+centroids, same eviction rule; ``test_geometry_voxels.py`` and ``bench_voxel_map.py`` compare
+the two. Everything here is deterministic (sorted keys, no hashing order, no random numbers).
 """
 from __future__ import annotations
 
 import numpy as np
 
-_BITS = 21
-_OFFSET = 1 << (_BITS - 1)
-_MASK = (1 << _BITS) - 1
+from dsmnet_ros.geometry.voxels import voxel_downsample, voxel_keys
 
-
-def voxel_keys(points: np.ndarray, voxel_size_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) points -> (int64 keys (M,), indices (M,) of the points that are in range)."""
-    cells = np.floor(np.asarray(points, dtype=np.float64) / voxel_size_m).astype(np.int64) + _OFFSET
-    inside = np.all((cells >= 0) & (cells <= _MASK), axis=1)
-    idx = np.nonzero(inside)[0]
-    cells = cells[idx]
-    keys = (cells[:, 0] << (2 * _BITS)) | (cells[:, 1] << _BITS) | cells[:, 2]
-    return keys, idx
-
-
-def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """Centroid of the points in each voxel: (N, 3) -> (M, 3), same float dtype, voxel-key order.
-
-    ``voxel_size_m <= 0`` returns the points unchanged.
-    """
-    if voxel_size_m <= 0 or len(points) == 0:
-        return points
-    keys, idx = voxel_keys(points, voxel_size_m)
-    unique, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(unique), 3), dtype=np.float64)
-    np.add.at(sums, inverse, points[idx].astype(np.float64))
-    return (sums / counts[:, None]).astype(points.dtype)
+__all__ = ["VoxelMap", "even_subsample", "voxel_downsample", "voxel_keys"]
 
 
 def even_subsample(points: np.ndarray, max_points: int) -> np.ndarray:

@@ -290,7 +290,7 @@ class RefinerSession:
         c = self._core.counters_copy()
         unchanged = previous is not None and (c.keyframes, c.windows, c.resets) == (
             previous.counters.keyframes, previous.counters.windows, previous.counters.resets)
-        if unchanged:
+        if unchanged and previous is not None:
             stamps, poses = previous.stamps_ns, previous.T_map_sensor
         else:
             stamps, poses = self._core.trajectory()

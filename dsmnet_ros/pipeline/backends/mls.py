@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.geometry.se3 import transform_points
+from dsmnet_ros.geometry.voxels import voxel_first
 from dsmnet_ros.pipeline.backend import Backend, Window, WindowResult, register_backend
 
 
@@ -149,10 +150,9 @@ def mls_project(points: np.ndarray, options: MlsOptions | None = None) -> tuple[
 
 
 def voxel_thin(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Indices (M,) of one point per occupied voxel of edge ``voxel_size`` (the first seen)."""
-    keys = np.floor(points / voxel_size).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
-    return np.sort(first)
+    """Indices (M,) of one point per occupied voxel of edge ``voxel_size`` (the first seen):
+    :func:`~dsmnet_ros.geometry.voxels.voxel_first`."""
+    return voxel_first(points, voxel_size)
 
 
 @register_backend
