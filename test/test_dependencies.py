@@ -10,7 +10,7 @@ from xml.etree import ElementTree
 from conftest import REPO
 
 #: requirements that only build or test the package (no package.xml exec_depend)
-BUILD_OR_TEST = {"colcon-common-extensions", "setuptools", "pytest", "hypothesis", "ruff"}
+BUILD_OR_TEST = {"colcon-common-extensions", "setuptools", "pytest", "hypothesis", "ruff", "mypy"}
 #: the ROS interface-generation wheels build tf2_msgs at set-up (package.xml: tf2_msgs)
 ROS_BUILD_WHEELS = {"ament-cmake", "ament-package", "ament-cmake-include-directories", "ament-cmake-ros",
                     "ament-cmake-gtest", "ament-cmake-gmock", "ament-cmake-pytest", "python-cmake-module",

@@ -113,7 +113,7 @@ def farthest_point_sample(points: torch.Tensor | np.ndarray, n_samples: int, *,
         (S,) or (B, S) int64 indices of the same kind (numpy/torch, device) as ``points``.
     """
     is_numpy = isinstance(points, np.ndarray)
-    pts = torch.from_numpy(np.ascontiguousarray(points)) if is_numpy else points
+    pts = torch.from_numpy(np.ascontiguousarray(points)) if isinstance(points, np.ndarray) else points
     single = pts.dim() == 2
     if single:
         pts = pts[None]

@@ -144,6 +144,8 @@ def ransac_naive(source: np.ndarray, target: np.ndarray, sample_indices: np.ndar
         score = float((inl * w).sum())
         if score > best_score:
             best_T, best_score, best_inl = T, score, inl
+    if best_T is None or best_inl is None:
+        raise RigidEstimationError("ransac_naive: no minimal sets given")
     if best_inl.sum() >= 3:
         best_T = _kabsch_np(source[best_inl], target[best_inl], w[best_inl])
     return best_T

@@ -374,7 +374,7 @@ class VoxelHashMap:
         home = self._home(keys)
         pending, pos, wanted = np.arange(len(keys)), home, keys
         track_tombs = claim and self._tombs > 0
-        first_tomb = np.full(len(keys), -1, dtype=np.int64) if track_tombs else None
+        first_tomb = np.full(len(keys) if track_tombs else 0, -1, dtype=np.int64)  # used only when tracking
         while len(pending):
             seen = table[pos]
             hit = seen == wanted

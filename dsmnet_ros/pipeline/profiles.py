@@ -348,9 +348,9 @@ class ProfileHook:
                     self._events.append(("profile", f"profile auto -> {name}: {reason}"))
             for warning in settings_warnings(new_config or config, self._stats):
                 self._events.append(("settings", warning))
-        warning = self._rate.observe(T_odom_sensor, keyframes_so_far, new_config or config)
-        if warning:
-            self._events.append(("settings", warning))
+        rate_warning = self._rate.observe(T_odom_sensor, keyframes_so_far, new_config or config)
+        if rate_warning:
+            self._events.append(("settings", rate_warning))
         return new_config
 
     def drain_events(self) -> list[tuple[str, str]]:
