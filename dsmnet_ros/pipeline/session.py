@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import collections
 import threading
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -52,7 +52,7 @@ from dsmnet_ros.pipeline.graph import GraphStats
 from dsmnet_ros.pipeline.profiles import ProfileChoice
 from dsmnet_ros.pipeline.records import CloudRecord, OdometryRecord
 
-#: event kinds of :meth:`RefinerSession.drain_events` that are one-time notes, not warnings
+#: the event kind of :meth:`RefinerSession.drain_events` for one-time notes (not warnings)
 NOTE = "note"
 
 
@@ -316,7 +316,3 @@ class RefinerSession:
         for note in self._frames.drain_notes():
             self._event(NOTE, note)
 
-
-def with_times_error(record: CloudRecord, error: str) -> CloudRecord:
-    """``record`` with an unusable time field (tests and tools that build records by hand)."""
-    return replace(record, point_times_s=None, times_error=str(error))
