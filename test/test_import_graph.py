@@ -165,16 +165,11 @@ def test_rclpy_only_under_nodes():
     assert not _violations(rule), "\n".join(_violations(rule))
 
 
-#: private imports still waiting for their owner's edit (allowed, not required): eval/suite.py is
-#: being changed by another branch; it should import benchmark.eval_capture
-PENDING = {("dsmnet_ros.eval.suite", "dsmnet_ros.eval.benchmark", "_adapt")}
-
-
 def test_no_private_cross_module_imports():
     bad = []
     for name in sorted(MODULES):
         for module, imported, line in imports_of(name):
             if imported and imported.startswith("_") and not imported.startswith("__") and module != name \
-                    and module.startswith(("dsmnet_ros", "msgs_adapters")) and (name, module, imported) not in PENDING:
+                    and module.startswith(("dsmnet_ros", "msgs_adapters")):
                 bad.append(f"{MODULES[name].relative_to(REPO)}:{line}: from {module} import {imported}")
     assert not bad, "private names imported across modules:\n" + "\n".join(bad)

@@ -197,7 +197,7 @@ def test_benchmark_settings_come_from_the_profile_files():
 def test_benchmark_auto_equals_the_hand_set_settings_on_an_hpmb_capture(hpmb, method):
     from dsmnet_ros.eval import benchmark as bench
 
-    capture = bench._adapt(hpmb, "chair#10000/vlp16")
+    capture = bench.eval_capture(hpmb, "chair#10000/vlp16")
     backend = bench.METHOD_BACKENDS[method]
     hand = bench.run_method(capture, method, bench.OBJECT_OPTIONS[backend], bench.PipelineSettings(), "object")
     auto = bench.run_method(capture, method, {}, None, "auto")

@@ -277,10 +277,6 @@ def eval_capture(capture: Any, name: str) -> EvalCapture:
     )
 
 
-#: the old private name (eval/suite.py still imports it; use :func:`eval_capture`)
-_adapt = eval_capture
-
-
 # ---- one method on one capture -------------------------------------------------------------------
 def backend_available(method: str, options: dict[str, Any] | None = None) -> tuple[bool, str]:
     """Whether the method's backend can be built and refine a tiny window here.

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from dsmnet_ros.errors import ConfigError
-from dsmnet_ros.eval.benchmark import EvalCapture, _adapt
+from dsmnet_ros.eval.benchmark import EvalCapture, eval_capture
 from dsmnet_ros.eval.metrics import ate_rmse, default_tau, pose_errors
 from dsmnet_ros.geometry.se3 import transform_points
 from dsmnet_ros.pipeline.map_fusion import voxel_downsample
@@ -99,7 +99,7 @@ def simulate_scene(scene: str, seed: int, split: str, odometry: str) -> tuple[Ev
         label = f"street#{seed}"
     else:
         raise ConfigError(f"scene {scene!r} is unknown (choose from {', '.join(SCENES)})")
-    return _adapt(cap, f"{label}/{odometry}"), dict(cap.metadata)
+    return eval_capture(cap, f"{label}/{odometry}"), dict(cap.metadata)
 
 
 def suite_config(scene: str, backend: str, overrides: dict[str, Any] | None = None):
@@ -146,19 +146,22 @@ def raw_fscore(capture: EvalCapture, stamps_ns: np.ndarray, T_world_sensor: np.n
 
 def run_case(capture: EvalCapture, scene: str, backend: str, *, seed: int, odometry: str,
              overrides: dict[str, Any] | None = None) -> SuiteRow:
-    """Drive the refiner core over one capture (as ``refine-bag`` does) and score it."""
-    from dsmnet_ros.pipeline.core import RefinerCore
+    """Drive a refiner session over one capture (as ``refine-bag`` and the benchmark do: odometry
+    first, then the cloud, in the sensor frame) and score it."""
+    from dsmnet_ros.pipeline.records import CloudRecord, OdometryRecord
+    from dsmnet_ros.pipeline.session import RefinerSession
 
     row = SuiteRow(case=capture.name, scene=scene, odometry=odometry, backend=backend, seed=seed)
     t0 = time.perf_counter()
-    core = RefinerCore(suite_config(scene, backend, overrides))
+    session = RefinerSession(suite_config(scene, backend, overrides))
     outputs = []
     for k, stamp in enumerate(capture.stamps_ns):
-        outputs += core.add_odometry(int(stamp), capture.T_world_sensor_odom[k])
-        outputs += core.add_cloud(int(stamp), capture.points_sensor[k])
-    outputs += core.flush()
+        outputs += session.add_odometry(OdometryRecord(int(stamp), capture.T_world_sensor_odom[k],
+                                                       frame_id="odom", child_frame_id="sensor"))
+        outputs += session.add_cloud(CloudRecord(int(stamp), capture.points_sensor[k], frame_id="sensor"))
+    outputs += session.flush()
     row.wall_s = time.perf_counter() - t0
-    stamps, T_out = core.trajectory()
+    stamps, T_out = session.trajectory()
     index = {int(s): i for i, s in enumerate(capture.stamps_ns)}
     idx = np.array([index[int(s)] for s in stamps], dtype=np.int64)
     row.keyframes = len(idx)
@@ -173,7 +176,7 @@ def run_case(capture: EvalCapture, scene: str, backend: str, *, seed: int, odome
     voxel = tau / 4.0
     row.f_raw_in = raw_fscore(capture, stamps, prior, tau, voxel)
     row.f_raw_out = raw_fscore(capture, stamps, T_out, tau, voxel)
-    map_points = core.map_points()
+    map_points = session.map_points()
     if len(map_points):
         row.f_map = fscore_within(map_points, capture.gt_points, tau)
     if scene == "loop":
@@ -181,7 +184,7 @@ def run_case(capture: EvalCapture, scene: str, backend: str, *, seed: int, odome
         rel_gt = np.linalg.inv(gt[0]) @ gt[-1]
         row.end_to_start_in_m = float(np.linalg.norm((np.linalg.inv(prior[0]) @ prior[-1] - rel_gt)[:3, 3]))
         row.end_to_start_out_m = float(np.linalg.norm((np.linalg.inv(T_out[0]) @ T_out[-1] - rel_gt)[:3, 3]))
-    c = core.counters
+    c = session.counters()
     row.loops, row.loops_rejected, row.gate_rejected = c.loop_closures, c.loops_rejected, c.gate_rejected
     times = [o.process_s for o in outputs]
     row.window_p50_s = float(np.median(times)) if times else float("nan")
