@@ -43,7 +43,7 @@ def _noisy_odometry(capture: bench.EvalCapture, odometry: str) -> np.ndarray:
 def test_run_benchmark_scores_every_method_and_writes_tables(tmp_path):
     config = bench.BenchmarkConfig(objects=["sphere"], seeds=[10_000], sensors=["vlp16"], odometries=["gicp"],
                                    methods=["none", "mls", "balm", "dsmnet"], vehicle=False)
-    config.pipeline.map_voxel_m = 0.004
+    config.pipeline.map.voxel_size_m = 0.004
     results = bench.run_benchmark(config, capture_loader=_sphere_capture, odometry_runner=_noisy_odometry)
     rows = {r.method: r for r in results.object_rows}
     assert set(rows) == {"none", "mls", "balm", "dsmnet"}

@@ -181,16 +181,38 @@ def test_a_still_sensor_does_not_warn_about_keyframes():
 
 # ---- the benchmark reads the same files -----------------------------------------------------------
 def test_benchmark_settings_come_from_the_profile_files():
+    from dsmnet_ros.config import to_flat
     from dsmnet_ros.eval import benchmark as bench
 
+    backends = ["passthrough", "gicp", "mls", "balm"]
     for scale, options in (("object", bench.OBJECT_OPTIONS), ("vehicle", bench.VEHICLE_OPTIONS)):
         from_file = profiles.backend_options(scale)
         for backend in ("passthrough", "mls", "balm"):
             assert options[backend] == from_file[backend]
-        settings = bench.PipelineSettings.from_profile(scale)
-        assert settings.map_voxel_m == profiles.load_profile(scale)["map.voxel_size_m"]
-    assert bench.PipelineSettings() == bench.PipelineSettings.from_profile("object")
-    assert bench.BenchmarkConfig().vehicle_pipeline == bench.PipelineSettings.from_profile("vehicle")
+        # the benchmark's config of the scale holds every value of the profile file ...
+        settings = to_flat(bench.scale_config(scale), backends=backends)
+        for key, value in profiles.load_profile(scale).items():
+            assert settings[key] == value, key
+        # ... and the built-in default elsewhere
+        defaults = to_flat(RefinerConfig(), backends=backends)
+        assert {k for k in defaults if settings[k] != defaults[k]} - {"profile"} <= set(profiles.load_profile(scale))
+    config = bench.BenchmarkConfig()
+    assert to_flat(config.pipeline, backends=backends) == to_flat(bench.scale_config("object"), backends=backends)
+    assert config.vehicle_pipeline.map.voxel_size_m == profiles.load_profile("vehicle")["map.voxel_size_m"]
+    assert config.options("vehicle")["balm"] == bench.VEHICLE_OPTIONS["balm"]
+
+
+def test_benchmark_hand_set_settings_are_used_as_given():
+    """A hand-set value equal to the built-in default still beats the profile's (the core's
+    profile counts it as set by the user)."""
+    from dsmnet_ros.eval import benchmark as bench
+
+    settings = bench.scale_config("object")
+    settings.map.voxel_size_m = RefinerConfig().map.voxel_size_m  # 0.1, the profile says 0.004
+    config = bench.refiner_config("none", {}, settings, "object")
+    assert profiles.apply_profile(config, "object").map.voxel_size_m == 0.1
+    auto = bench.refiner_config("none", {}, None, "object")
+    assert profiles.apply_profile(auto, "object").map.voxel_size_m == 0.004
 
 
 @pytest.mark.parametrize("method", ["none", "mls"])
@@ -199,7 +221,7 @@ def test_benchmark_auto_equals_the_hand_set_settings_on_an_hpmb_capture(hpmb, me
 
     capture = bench.eval_capture(hpmb, "chair#10000/vlp16")
     backend = bench.METHOD_BACKENDS[method]
-    hand = bench.run_method(capture, method, bench.OBJECT_OPTIONS[backend], bench.PipelineSettings(), "object")
+    hand = bench.run_method(capture, method, bench.OBJECT_OPTIONS[backend], bench.scale_config("object"), "object")
     auto = bench.run_method(capture, method, {}, None, "auto")
     assert auto.profile == "object"
     np.testing.assert_allclose(auto.T_world_sensor, hand.T_world_sensor)

@@ -25,6 +25,7 @@ Everything is seeded: the same config gives the same figures (times aside).
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import platform
@@ -35,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from dsmnet_ros.config import RefinerConfig, iter_leaves
 from dsmnet_ros.errors import ConfigError, DsmnetError
 from dsmnet_ros.eval.metrics import ate_rmse, fscore, pose_errors, rpe, surface_metrics
 
@@ -51,11 +53,21 @@ CLASSICAL: tuple[str, ...] = ("none", "mls", "balm")
 PROFILE_MODES: tuple[str, ...] = ("scale", "auto", "object", "vehicle")
 
 
-def _scale_options(profile: str) -> dict[str, dict[str, Any]]:
-    """Backend options of every method at one scale: those of config/profiles/<profile>.yaml."""
-    from dsmnet_ros.pipeline.profiles import backend_options
+def scale_config(scale: str) -> RefinerConfig:
+    """The refiner config of one scale ('object' or 'vehicle'): the built-in defaults
+    (:class:`~dsmnet_ros.config.RefinerConfig`) with config/profiles/<scale>.yaml applied, its
+    backend options included, and ``profile`` set to ``scale``. The benchmark's hand-set mode
+    runs every method with it (its backend and that backend's options aside)."""
+    from dsmnet_ros.pipeline.profiles import apply_profile
 
-    options = backend_options(profile)
+    config = RefinerConfig()
+    config.profile = scale
+    return apply_profile(config, scale)
+
+
+def _scale_options(scale: str) -> dict[str, dict[str, Any]]:
+    """Backend options of every method at one scale: those of config/profiles/<scale>.yaml."""
+    options = scale_config(scale).backend.options
     return {backend: dict(options.get(backend, {})) for backend in METHOD_BACKENDS.values()}
 
 
@@ -88,45 +100,6 @@ class EvalCapture:
     T_world_sensor_odom: np.ndarray
     T_world_sensor_gt: np.ndarray
     gt_points: np.ndarray
-
-
-def _profile_value(profile: str, key: str) -> Any:
-    from dsmnet_ros.pipeline.profiles import load_profile
-
-    return load_profile(profile)[key]
-
-
-#: PipelineSettings field -> the config key it sets (the profile files hold the values)
-_SETTING_KEYS: dict[str, str] = {
-    "window_size": "window.size", "window_stride": "window.stride",
-    "keyframe_min_translation_m": "keyframes.min_translation_m",
-    "keyframe_min_rotation_deg": "keyframes.min_rotation_deg", "keyframe_voxel_m": "keyframes.voxel_size_m",
-    "keyframe_max_points": "keyframes.max_points", "map_voxel_m": "map.voxel_size_m",
-    "max_range_m": "input.max_range_m"}
-
-
-@dataclass
-class PipelineSettings:
-    """How the refiner core is configured for a capture (same for every method); the defaults
-    are config/profiles/object.yaml's, :meth:`from_profile` reads any profile.
-
-    Every frame becomes a keyframe at object scale (the rail and turntable steps are the
-    keyframes), clouds are kept at full resolution and the map voxel is finer than tau.
-    """
-
-    window_size: int = _profile_value("object", "window.size")
-    window_stride: int = _profile_value("object", "window.stride")
-    keyframe_min_translation_m: float = _profile_value("object", "keyframes.min_translation_m")
-    keyframe_min_rotation_deg: float = _profile_value("object", "keyframes.min_rotation_deg")
-    keyframe_voxel_m: float = _profile_value("object", "keyframes.voxel_size_m")
-    keyframe_max_points: int = _profile_value("object", "keyframes.max_points")
-    map_voxel_m: float = _profile_value("object", "map.voxel_size_m")
-    max_range_m: float = _profile_value("object", "input.max_range_m")
-
-    @classmethod
-    def from_profile(cls, profile: str) -> PipelineSettings:
-        """The settings of config/profiles/<profile>.yaml."""
-        return cls(**{name: _profile_value(profile, key) for name, key in _SETTING_KEYS.items()})
 
 
 @dataclass
@@ -178,7 +151,8 @@ class BenchmarkConfig:
     odometries: list[str] = field(default_factory=lambda: list(ODOMETRIES))
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     n_groups: int = 18
-    pipeline: PipelineSettings = field(default_factory=PipelineSettings)
+    #: the refiner config of the object tables (hand-set mode): config/profiles/object.yaml
+    pipeline: RefinerConfig = field(default_factory=lambda: scale_config("object"))
     vehicle: bool = True
     vehicle_frames: int = 60
     vehicle_sensor: str = "hdl64"
@@ -190,11 +164,19 @@ class BenchmarkConfig:
     #: one of PROFILE_MODES: 'scale' (the hand-set settings) or a profile given to the core
     profile: str = "scale"
 
+    #: the refiner config of the vehicle table (hand-set mode): config/profiles/vehicle.yaml
+    vehicle_pipeline: RefinerConfig = field(default_factory=lambda: scale_config("vehicle"))
+
+    def settings(self, scale: str) -> RefinerConfig:
+        """The refiner config of ``scale`` ('object' or 'vehicle') in the hand-set mode."""
+        return self.pipeline if scale == "object" else self.vehicle_pipeline
+
     def options(self, scale: str) -> dict[str, dict[str, Any]]:
-        """Backend options for ``scale`` ('object' or 'vehicle') with the overrides applied."""
-        base = OBJECT_OPTIONS if scale == "object" else VEHICLE_OPTIONS
-        return {name: {**opts, **self.backend_overrides.get(name, {})} for name, opts in base.items()}
-    vehicle_pipeline: PipelineSettings = field(default_factory=lambda: PipelineSettings.from_profile("vehicle"))
+        """Backend options for ``scale`` ('object' or 'vehicle'): those of :meth:`settings`, with
+        the overrides applied."""
+        base = self.settings(scale).backend.options
+        return {name: {**dict(base.get(name, {})), **self.backend_overrides.get(name, {})}
+                for name in METHOD_BACKENDS.values()}
 
     def validate(self) -> BenchmarkConfig:
         if self.profile not in PROFILE_MODES:
@@ -297,36 +279,30 @@ def backend_available(method: str, options: dict[str, Any] | None = None) -> tup
     return True, ""
 
 
-def refiner_config(method: str, options: dict[str, Any], settings: PipelineSettings | None,
-                   profile: str = "object"):
+def refiner_config(method: str, options: dict[str, Any], settings: RefinerConfig | None,
+                   profile: str = "object") -> RefinerConfig:
     """The RefinerConfig the benchmark drives the core with (one per method and scale).
 
-    With ``settings`` (the hand-set mode) every setting is set explicitly and ``profile`` names
-    the scale's profile (the same file, so it changes nothing else); with ``settings=None`` only
-    the backend and ``options`` are set and the core applies ``profile`` ('auto' chooses).
+    With ``settings`` (the hand-set mode: :func:`scale_config`) every leaf of ``settings`` is
+    used as given (marked as set by the user, so the core's ``profile`` changes none of them) and
+    ``profile`` names the scale's profile; with ``settings=None`` only the backend and
+    ``options`` are set and the core applies ``profile`` ('auto' chooses). Either way the backend
+    is ``method``'s with exactly ``options``.
     """
-    from dsmnet_ros.config import RefinerConfig
+    from dsmnet_ros.pipeline.profiles import mark_user_set
 
-    config = RefinerConfig()
+    config = RefinerConfig() if settings is None else copy.deepcopy(settings)
     config.profile = profile
     config.backend.name = METHOD_BACKENDS[method]
     config.backend.options = {config.backend.name: dict(options)}
     # offline: every frame waits for its odometry, nothing is dropped for lag
     config.sync.max_pending_clouds = max(config.sync.max_pending_clouds, 1000)
-    if settings is None:
-        return config.validate()
-    config.window.size = settings.window_size
-    config.window.stride = settings.window_stride
-    config.keyframes.min_translation_m = settings.keyframe_min_translation_m
-    config.keyframes.min_rotation_deg = settings.keyframe_min_rotation_deg
-    config.keyframes.voxel_size_m = settings.keyframe_voxel_m
-    config.keyframes.max_points = settings.keyframe_max_points
-    config.map.voxel_size_m = settings.map_voxel_m
-    config.input.max_range_m = settings.max_range_m
+    if settings is not None:
+        mark_user_set(config, [name for name, _, _ in iter_leaves(config) if name != "profile"])
     return config.validate()
 
 
-def run_method(capture: EvalCapture, method: str, options: dict[str, Any], settings: PipelineSettings | None,
+def run_method(capture: EvalCapture, method: str, options: dict[str, Any], settings: RefinerConfig | None,
                profile: str = "object") -> MethodRun:
     """Drive the refiner core over the capture in stamp order (odometry first, then the cloud);
     ``settings``/``profile`` as in :func:`refiner_config`."""
@@ -433,8 +409,7 @@ def _run_methods(config: BenchmarkConfig, pending: dict[str, str], capture: Eval
                  fixed_tau_m: float | None = None) -> list[Row]:
     """Every configured method on one capture: one Row each (``row_key``: object, seed, sensor, odometry)."""
     if config.profile == "scale":  # the hand-set settings of the scale's profile
-        options, profile = config.options(scale), scale
-        settings = config.pipeline if scale == "object" else config.vehicle_pipeline
+        options, profile, settings = config.options(scale), scale, config.settings(scale)
     else:  # what the core makes of the profile, as a user's run: only the overrides are set
         options, profile, settings = ({name: dict(config.backend_overrides.get(name, {}))
                                        for name in METHOD_BACKENDS.values()}, config.profile, None)
@@ -702,8 +677,8 @@ def results_markdown(results: BenchmarkResults, command: str, chart_name: str | 
         "",
         f"Objects {', '.join(cfg.objects)} with held-out seeds {', '.join(map(str, cfg.seeds))}; "
         f"{cfg.n_groups} rail groups x 5 turntable steps; sensors {', '.join(cfg.sensors)}; "
-        f"window K={cfg.pipeline.window_size}, stride {cfg.pipeline.window_stride}; map voxel "
-        f"{cfg.pipeline.map_voxel_m * 1000:.0f} mm. Means over objects (n = objects x seeds).",
+        f"window K={cfg.pipeline.window.size}, stride {cfg.pipeline.window.stride}; map voxel "
+        f"{cfg.pipeline.map.voxel_size_m * 1000:.0f} mm. Means over objects (n = objects x seeds).",
         "",
         ("Settings: config/profiles/object.yaml (object tables) and vehicle.yaml (vehicle table), "
          "set explicitly." if cfg.profile == "scale" else
@@ -731,8 +706,8 @@ def results_markdown(results: BenchmarkResults, command: str, chart_name: str | 
         parts += ["## Vehicle-scale (KITTI-like, simulated)", "",
                   f"{cfg.vehicle_frames} frames of a {cfg.vehicle_sensor} on a simulated street, "
                   f"{', '.join(cfg.vehicle_odometries)} odometry, keyframes every "
-                  f"{cfg.vehicle_pipeline.keyframe_min_translation_m} m, "
-                  f"window K={cfg.vehicle_pipeline.window_size}, map voxel {cfg.vehicle_pipeline.map_voxel_m} m. "
+                  f"{cfg.vehicle_pipeline.keyframes.min_translation_m} m, "
+                  f"window K={cfg.vehicle_pipeline.window.size}, map voxel {cfg.vehicle_pipeline.map.voxel_size_m} m. "
                   "ATE without alignment; RPE at a delta of 1 keyframe.", "",
                   vehicle_table_markdown(results), ""]
     return "\n".join(parts)
