@@ -73,6 +73,7 @@ refiner:
       loop_submap_keyframes: 5
       loop_max_correspondence_m: 0.1
       loop_downsampling_m: 0.01
+      loop_coarse_min_path_m: 2.0
       loop_inlier_distance_m: 0.01
       loop_min_inlier_ratio: 0.6
       loop_effective_points: 50.0
@@ -82,3 +83,4 @@ refiner:
       anchor_deg_per_m: 0.2
       refuse_translation_m: 0.002
       refuse_rotation_deg: 0.1
+      refuse_max_keyframes: 12

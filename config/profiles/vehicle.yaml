@@ -61,6 +61,7 @@ refiner:
       loop_submap_keyframes: 5
       loop_max_correspondence_m: 2.0
       loop_downsampling_m: 0.25
+      loop_coarse_min_path_m: 30.0
       loop_inlier_distance_m: 0.2
       loop_min_inlier_ratio: 0.6
       anchor_sigma_m: 0.05
@@ -69,4 +70,5 @@ refiner:
       anchor_deg_per_m: 0.1
       refuse_translation_m: 0.02
       refuse_rotation_deg: 0.2
+      refuse_max_keyframes: 12
       loop_effective_points: 200.0

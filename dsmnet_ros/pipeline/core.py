@@ -174,6 +174,7 @@ class RefinerCore:
                                refuse_translation_m=c.graph.refuse_translation_m,
                                refuse_rotation_deg=c.graph.refuse_rotation_deg)
         self.graph = PoseGraph(c.graph)
+        self._fused_upto = 0  # keyframes 0.._fused_upto-1 are in the map
         self.loops = LoopDetector(c.graph)
         # the backends' window surfaces (PCS, MLS, or the window union), fused as they come: the
         # surface output, beside the raw keyframe map
@@ -287,7 +288,18 @@ class RefinerCore:
         keyframes = self.window.flush()
         if keyframes is not None:
             outputs.append(self._run_window(keyframes))
+        self.settle_map()
         return outputs
+
+    def settle_map(self) -> None:
+        """Re-fuse every refined keyframe that moved (the per-window budget,
+        ``graph.refuse_max_keyframes``, may have left some for later): the map then matches the
+        optimised poses exactly. ``flush`` does this; so does a save of the map."""
+        if self._fused_upto == 0:
+            return
+        before = self.map.refused
+        self.map.update(self.graph.estimates(), upto=self._fused_upto)
+        self.counters.refused_keyframes += self.map.refused - before
 
     # ---- outputs -----------------------------------------------------------------------------
     @property
@@ -525,7 +537,8 @@ class RefinerCore:
             self._close_loops(keyframes[n_fixed:])
         estimates = self.graph.estimates()
         before = self.map.refused
-        self.map.update(estimates, upto=keyframes[-1].index + 1)
+        self._fused_upto = keyframes[-1].index + 1
+        self.map.update(estimates, upto=self._fused_upto, max_refuse=self.config.graph.refuse_max_keyframes)
         self.counters.refused_keyframes += self.map.refused - before
         stats = self.graph.stats  # this window's factors, added to the counters (which survive resets)
         self.counters.registration_factors += stats.registration_factors - stats_before[0]
@@ -589,25 +602,63 @@ class RefinerCore:
             T_rel = invert(T_refined[j - 1]) @ T_refined[j]
             if np.allclose(T_rel, invert(priors[j - 1]) @ priors[j], rtol=0.0, atol=1e-9):
                 continue  # the backend kept this keyframe's prior step (a rejected registration)
+            information = after.information
             if before is not None and g.gate_support_sigma > 0:
-                # a correction far outside the odometry's noise must be one the scan prefers
-                z = self.graph.odometry_discrepancy(keyframes[j - 1].index, keyframes[j].index, T_rel,
-                                                    after.information)
-                if z > g.gate_support_sigma and not after.residual_m <= g.gate_support_gain * before.residual_m:
+                information = self._supported_information(keyframes, j, T_refined, T_rel, target_refined,
+                                                          after, information)
+                if information is None:
                     rejected += 1
                     self.counters.gate_rejected += 1
-                    self._event("gate", f"keyframe {keyframes[j].index}: registration {z:.1f} odometry "
-                                f"sigmas off, yet its residual ({after.residual_m * 1e3:.1f} mm) is not "
-                                f"below {g.gate_support_gain:g} x the prior's ({before.residual_m * 1e3:.1f} "
-                                f"mm); factor dropped")
                     continue
             T_rel = self.graph.add_registration(keyframes[j - 1].index, keyframes[j].index, T_rel,
-                                                after.information)
+                                                information)
             # start the new keyframe where its registration put it, relative to the window's
             # keyframe before it as the graph has it
             self.graph.set_initial(keyframes[j].index, self.graph.estimate(keyframes[j - 1].index) @ T_rel)
             accepted += 1
         return {"accepted": accepted, "rejected": rejected}
+
+    def _supported_information(self, keyframes: list[Keyframe], j: int, T_refined: np.ndarray,
+                               T_rel: np.ndarray, target, after, information: np.ndarray) -> np.ndarray | None:
+        """Keep only the directions of a registration the scan supports (``graph.gate_support_*``).
+
+        Along each eigen-direction of the registration's information where the refined step is
+        more than ``gate_support_sigma`` odometry sigmas from the odometry's step, the refined
+        pose must fit the window better than the same pose moved back to the odometry's value in
+        that direction: its residual below ``gate_support_gain`` x the alternative's. Otherwise
+        the direction's information is dropped and the odometry keeps it, e.g. a corridor scan
+        that slid back onto its own beam rings along the axis (door recesses made the axis look
+        measured) while fixing a real rotation error. None when no direction is left."""
+        g = self.config.graph
+        i_kf, j_kf = keyframes[j - 1].index, keyframes[j].index
+        sig = self.graph.odometry_sigmas_of(j_kf)
+        if sig is None:
+            return information
+        xi = self.graph.step_tangent(i_kf, j_kf, T_rel)  # measured step, in the odometry step's tangent
+        info = 0.5 * (information + information.T)
+        w, V = np.linalg.eigh(info)
+        informed = w > 1e-6 * max(float(w.max()), 1e-12)
+        kept = int(informed.sum())
+        for k in np.argsort(w):  # weakest directions first: where a wrong basin hides
+            if not informed[k]:
+                continue
+            e = V[:, k]
+            along = float(e @ xi)
+            sigma_e = 1.0 / np.sqrt(float(e @ (e / sig ** 2)))
+            if abs(along) / sigma_e <= g.gate_support_sigma:
+                continue
+            T_alt = self.graph.step_from_tangent(i_kf, j_kf, xi - along * e)
+            alt = align(keyframes[j].points_sensor, T_refined[j - 1] @ T_alt, target,
+                        max_distance_m=g.registration_max_distance_m, point_sigma_m=1.0, effective_points=1.0)
+            if after.residual_m <= g.gate_support_gain * alt.residual_m:
+                continue
+            info = info - w[k] * np.outer(e, e)
+            kept -= 1
+            self._event("gate", f"keyframe {j_kf}: a registration direction {abs(along) / sigma_e:.1f} "
+                        f"odometry sigmas off the odometry, yet its residual ({after.residual_m * 1e3:.1f} mm) "
+                        f"is not below {g.gate_support_gain:g} x that at the odometry's value "
+                        f"({alt.residual_m * 1e3:.1f} mm); the odometry keeps that direction")
+        return None if kept <= 0 else info
 
     def _close_loops(self, new_keyframes: list[Keyframe]) -> None:
         """Try a loop closure for each newly refined keyframe; update the graph when one holds."""

@@ -109,10 +109,12 @@ def clamp_information(information: np.ndarray, config: GraphConfig) -> np.ndarra
     min_trans = 1.0 / config.registration_degenerate_sigma_m ** 2
     # ... and so is one far weaker than the best direction of its kind (a scale-free test: the
     # eigenvalue ratio, as in LOAM-style degeneracy detection)
-    ratio = config.registration_degenerate_ratio
+    # (rotations are compared by their own ratio, off by default: their information scales with
+    # the squared lever arm, so a well-measured roll in a long corridor is 1-3% of its yaw)
     best_rot = w[is_rot].max() if is_rot.any() else 0.0
     best_trans = w[~is_rot].max() if (~is_rot).any() else 0.0
-    floor = np.where(is_rot, np.maximum(min_rot, ratio * best_rot), np.maximum(min_trans, ratio * best_trans))
+    floor = np.where(is_rot, np.maximum(min_rot, config.registration_degenerate_ratio_rot * best_rot),
+                     np.maximum(min_trans, config.registration_degenerate_ratio * best_trans))
     # "no information" is 1e-8 of the strongest direction, not 0: gtsam factors the matrix
     # (Cholesky), and a condition number beyond ~1e12 turns the noise model into rounding noise
     tiny = 1e-8 * max(float(w.max()), 1e-12)
@@ -177,6 +179,7 @@ class PoseGraph:
         self._estimates: list[np.ndarray] = []  # (4, 4) per keyframe: latest estimate/prediction
         self._T_odom: list[np.ndarray] = []
         self._cov: list[np.ndarray | None] = []
+        self._odom_sigmas: list[np.ndarray | None] = []  # (6,) sigmas of the odometry factor into each keyframe
         self._pending_loops: list[LoopFactor] = []
         self._n_factors = 0  # factors handed to iSAM2 so far (indices for removal)
         self._path_m = 0.0  # odometry path length so far
@@ -216,6 +219,7 @@ class PoseGraph:
         gtsam = _gtsam()
         T_odom_sensor = np.asarray(T_odom_sensor, dtype=np.float64)
         index = len(self._estimates)
+        sig = None
         if index == 0:
             T_init = T_odom_sensor.copy()
             sig = np.array([np.radians(self.config.prior_sigma_deg)] * 3 + [self.config.prior_sigma_m] * 3)
@@ -251,6 +255,7 @@ class PoseGraph:
         self._estimates.append(orthonormalize(T_init))
         self._T_odom.append(T_odom_sensor.copy())
         self._cov.append(None if covariance is None else np.asarray(covariance, dtype=np.float64).reshape(6, 6))
+        self._odom_sigmas.append(None if index == 0 else np.asarray(sig, dtype=np.float64))
         self.stats.keyframes += 1
         return index
 
@@ -357,6 +362,23 @@ class PoseGraph:
         self._values.update(k, pose3(T_map_sensor))
         self._estimates[index] = orthonormalize(np.asarray(T_map_sensor, dtype=np.float64))
         return True
+
+    def odometry_sigmas_of(self, index: int) -> np.ndarray | None:
+        """(6,) sigmas (rotation first) of the odometry factor into keyframe ``index``."""
+        return None if self._odom_sigmas[index] is None else self._odom_sigmas[index].copy()
+
+    def step_tangent(self, i: int, j: int, T_i_j: np.ndarray) -> np.ndarray:
+        """``log(T_odom_i_j^-1 T_i_j)``: a relative pose as a (6,) tangent vector (rotation
+        first) at the odometry's step from ``i`` to ``j``."""
+        gtsam = _gtsam()
+        T_odom_i_j = invert(self._T_odom[i]) @ self._T_odom[j]
+        return np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_odom_i_j) @ np.asarray(T_i_j, dtype=np.float64))),
+                          dtype=np.float64).reshape(6)
+
+    def step_from_tangent(self, i: int, j: int, xi: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`step_tangent`."""
+        gtsam = _gtsam()
+        return invert(self._T_odom[i]) @ self._T_odom[j] @ matrix(gtsam.Pose3.Expmap(np.asarray(xi, dtype=np.float64)))
 
     def add_registration(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> np.ndarray:
         """A robust between(x_i, x_j) factor from a backend's refined relative pose; returns the

@@ -58,6 +58,7 @@ class KeyframeMap:
         self._fused_T = np.zeros((0, 4, 4))
         self._is_fused = np.zeros(0, dtype=bool)
         self.refused = 0  # keyframes re-fused after their pose moved (since the last clear)
+        self.pending_refuse = 0  # moved keyframes the last update left for later (max_refuse)
         self.version = 0  # changes with every change of the voxels
 
     def clear(self) -> None:
@@ -66,6 +67,7 @@ class KeyframeMap:
         self._fused_T = np.zeros((0, 4, 4))
         self._is_fused = np.zeros(0, dtype=bool)
         self.refused = 0
+        self.pending_refuse = 0
         self.version += 1
 
     def __len__(self) -> int:
@@ -88,9 +90,11 @@ class KeyframeMap:
     def cloud(self, index: int) -> np.ndarray:
         return self._clouds[index]
 
-    def update(self, T_map_sensor: np.ndarray, upto: int | None = None) -> int:
+    def update(self, T_map_sensor: np.ndarray, upto: int | None = None, max_refuse: int = 0) -> int:
         """Bring the map in line with poses (N, 4, 4) of keyframes ``0..upto-1`` (default: all
-        stored); returns how many keyframes were fused or re-fused."""
+        stored); returns how many keyframes were fused or re-fused. New keyframes are always
+        fused; of the moved ones at most ``max_refuse`` (0: all), the most moved first, are
+        re-fused now (:attr:`pending_refuse` says how many wait for a later update)."""
         n = len(self._clouds) if upto is None else min(int(upto), len(self._clouds))
         if n == 0:
             return 0
@@ -104,8 +108,18 @@ class KeyframeMap:
             R_rel = np.einsum("nji,njk->nik", T_old[:, :3, :3], T_new_all[idx, :3, :3])
             moved_m = np.linalg.norm(T_new_all[idx, :3, 3] - T_old[:, :3, 3], axis=1)
             cos = np.clip((np.trace(R_rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-            moved = (moved_m > self.refuse_translation_m) | (np.degrees(np.arccos(cos)) > self.refuse_rotation_deg)
-            todo += idx[moved].tolist()
+            moved_deg = np.degrees(np.arccos(cos))
+            moved = (moved_m > self.refuse_translation_m) | (moved_deg > self.refuse_rotation_deg)
+            candidates = idx[moved]
+            self.pending_refuse = 0
+            if max_refuse > 0 and len(candidates) > max_refuse:
+                # the most moved first, in units of the thresholds
+                score = np.maximum(moved_m[moved] / max(self.refuse_translation_m, 1e-12),
+                                   moved_deg[moved] / max(self.refuse_rotation_deg, 1e-12))
+                keep = np.argsort(-score, kind="stable")[:max_refuse]
+                self.pending_refuse = len(candidates) - max_refuse
+                candidates = candidates[keep]
+            todo += candidates.tolist()
         for i in sorted(todo):
             if self._is_fused[i]:
                 self.voxels.remove(transform_points(self._fused_T[i], self._clouds[i]))

@@ -4,9 +4,10 @@ A keyframe ``q`` is a candidate against an older keyframe ``c`` when, under the 
 estimates, ``c`` lies within ``graph.loop_radius_m`` of ``q``, at least
 ``graph.loop_min_gap_keyframes`` keyframes and ``graph.loop_min_path_m`` metres of path earlier
 (LIO-SAM's distance + time-gap rule). ``q``'s cloud is registered (small_gicp GICP) against the
-union of ``graph.loop_submap_keyframes`` stored keyframes centred on ``c``. A prior that is far
-off (drift) gets a coarse stage: the registration is started from several yaw and translation
-offsets around the estimate and the best-fitting result is kept. The result is verified (the
+union of ``graph.loop_submap_keyframes`` stored keyframes centred on ``c``. A prior that may be far
+off (a revisit at least ``graph.loop_coarse_min_path_m`` of path later) gets a coarse stage: the
+registration is started from several yaw offsets around the estimate and the best-fitting
+result is kept; a local loop is registered once, from the prior. The result is verified (the
 fraction of ``q``'s points within ``graph.loop_inlier_distance_m`` of the submap, and a GICP that
 converged) before it becomes a robust factor ``between(x_c, x_q)``; the graph removes it again
 if the optimised poses disagree with it (:class:`~dsmnet_ros.pipeline.graph.PoseGraph`).
@@ -91,7 +92,8 @@ class LoopDetector:
         source = clouds(query).astype(np.float64)
         if len(submap) < 20 or len(source) < 20:
             return None
-        result = self._register(submap, source, estimates[query])
+        coarse = self._path_m[query] - self._path_m[old] >= c.loop_coarse_min_path_m
+        result = self._register(submap, source, estimates[query], coarse=coarse)
         if result is None:
             return None
         T_map_query, inlier_ratio, residual, information = result
@@ -99,7 +101,7 @@ class LoopDetector:
         T_old_new = invert(estimates[old]) @ T_map_query
         return LoopCandidate(old, query, T_old_new, information, inlier_ratio, residual)
 
-    def _register(self, target_world: np.ndarray, source: np.ndarray, T_init: np.ndarray):
+    def _register(self, target_world: np.ndarray, source: np.ndarray, T_init: np.ndarray, *, coarse: bool = True):
         c = self.config
         if len(target_world) < NORMAL_NEIGHBOURS + 1:
             return None  # prepare_target would give None: no loop
@@ -110,7 +112,7 @@ class LoopDetector:
         target_gicp = gicp_prep.prepare(target_world, c.loop_downsampling_m)
         source_gicp = gicp_prep.prepare(source, c.loop_downsampling_m)
         centre = transform_points(T_init, source).mean(axis=0)
-        for yaw in COARSE_YAWS_DEG:
+        for yaw in (COARSE_YAWS_DEG if coarse else COARSE_YAWS_DEG[:1]):
             # rotate the prior about the scan's centre, so a yaw hypothesis does not also shift it
             R = make_T(_rz(np.radians(yaw)))
             shift = make_T(translation=centre) @ R @ make_T(translation=-centre)
