@@ -47,6 +47,7 @@ refiner:
       output_dir: "dsmnet_output"
       save_on_shutdown: false
       publish_tf: true
+      publish_surface: true
       diagnostics_period_s: 1.0
       log_throttle_s: 5.0
       shutdown_drain_s: 10.0

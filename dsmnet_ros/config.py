@@ -131,6 +131,7 @@ class OutputConfig:
     output_dir: str = _leaf("dsmnet_output", "directory of ~/save_map and save_on_shutdown files")
     save_on_shutdown: bool = _leaf(False, "write map.ply and trajectory.tum when the node stops")
     publish_tf: bool = _leaf(True, "broadcast map->odom on /tf at every odometry message", read_only=True)
+    publish_surface: bool = _leaf(True, "publish ~/surface (the backends' fused window surfaces) with ~/map")
     diagnostics_period_s: float = _leaf(1.0, "period of /diagnostics (0 disables)", lo=0.0, hi=3600.0,
                                         read_only=True)
     log_throttle_s: float = _leaf(5.0, "minimum seconds between two warnings of one kind", lo=0.0, hi=3600.0)

@@ -106,6 +106,46 @@ def small_config(**flat) -> RefinerConfig:
     return config.validate()
 
 
+def test_refine_bag_writes_the_surface_ply_beside_the_map(tmp_path: Path) -> None:
+    """refine-bag's surface.ply (issue 17): a valid PLY with points, the core's surface (the MLS
+    backend's window outputs, fused), not the raw map."""
+    import torch
+
+    torch.set_num_threads(1)
+    from dsmnet_ros.pipeline.core import RefinerCore
+
+    bag_path = tmp_path / "drive.mcap"
+    data = write_drive_bag(bag_path, frames=10)
+    out = tmp_path / "refined.mcap"
+    rc = cli.main(["refine-bag", str(bag_path), "--out", str(out), "--set", "window.size=4",
+                   "--set", "window.stride=2", "--backend", "mls", "-q"])
+    assert rc == 0
+    surface_path, map_path = tmp_path / "refined_surface.ply", tmp_path / "refined_map.ply"
+    assert surface_path.read_bytes().startswith(b"ply\n")
+    surface, raw_map = read_ply(surface_path), read_ply(map_path)
+    assert len(surface["points"]) > 100 and np.isfinite(surface["points"]).all()
+    assert "count" in surface and surface["count"].min() >= 1
+    assert not list(tmp_path.glob("*partial*"))
+
+    core = RefinerCore(small_config(**{"backend.name": "mls"}))
+    events = [(int(s), 0, k) for k, s in enumerate(data["odom_stamps"])] + \
+             [(int(s) + 1_000_000, 1, k) for k, s in enumerate(data["cloud_stamps"])]
+    for _, kind, k in sorted(events):
+        if kind == 0:
+            core.add_odometry(int(data["odom_stamps"][k]), data["odom"][k])
+        else:
+            core.add_cloud(int(data["cloud_stamps"][k]), data["clouds"][k])
+    core.flush()
+    assert core.counters.windows >= 2
+    ref = core.surface_points()
+    assert surface["points"].shape == ref.shape
+    np.testing.assert_allclose(surface["points"], ref, atol=1e-6)
+    # a second output, not a copy of the map: MLS moved the points (or the sets differ in size)
+    same_size = len(surface["points"]) == len(raw_map["points"])
+    assert not (same_size and np.allclose(np.sort(surface["points"], axis=0), np.sort(raw_map["points"], axis=0),
+                                          atol=1e-4))
+
+
 def test_refine_bag_outputs_match_the_core_fed_directly(tmp_path: Path) -> None:
     import torch
 

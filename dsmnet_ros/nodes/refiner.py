@@ -4,13 +4,15 @@ Inputs (remappable): ``points`` (sensor_msgs/PointCloud2, sensor or odom frame) 
 (nav_msgs/Odometry), sensor-data QoS with configurable reliability.
 
 Outputs: ``~/cloud`` (refined window cloud, map frame), ``~/map`` (voxel-fused global map,
-transient-local, every ``map.publish_period_s``), ``~/odometry`` (every input odometry message
+transient-local, every ``map.publish_period_s``), ``~/surface`` (the backends' fused window
+surfaces: DSMNet's PCS samples, MLS points; same QoS and period, sent only when it changed;
+``output.publish_surface``), ``~/odometry`` (every input odometry message
 with ``T_map_odom`` applied, at the input rate), ``~/path`` (refined keyframe poses),
 ``/diagnostics``, and ``map -> odom`` on ``/tf`` at every odometry message; sensor extrinsics come
 from ``/tf_static`` (:mod:`dsmnet_ros.nodes.tf`, the frame rule in :mod:`dsmnet_ros.pipeline.frames`).
 
-Services (std_srvs/Trigger): ``~/save_map`` (map.ply + trajectory.tum into ``output.output_dir``,
-atomically) and ``~/reset``. Parameters mirror :class:`dsmnet_ros.config.RefinerConfig` with
+Services (std_srvs/Trigger): ``~/save_map`` (map.ply + surface.ply + trajectory.tum into
+``output.output_dir``, atomically) and ``~/reset``. Parameters mirror :class:`dsmnet_ros.config.RefinerConfig` with
 dotted names (``ros2 param list`` shows them with descriptions and ranges); see docs/NODE.md.
 
 Threading: the subscription callbacks only convert and enqueue into bounded drop-oldest queues
@@ -135,6 +137,7 @@ class RefinerNode(Node):
         self._snapshot: SessionSnapshot = self.session.snapshot(None)
         self._map_message: tuple[tuple[int, int, int], Any] | None = None  # (version, PointCloud2)
         self._map_wanted = False  # the map timer found the worker busy: the worker reads it out
+        self._surface_sent: tuple[int, int, int] | None = None  # version of the last ~/surface sent
         self._path_cache = messages.PathCache()
         self._pending_config: RefinerConfig | None = None
         self._throttle = _Throttle(self.config.output.log_throttle_s)
@@ -183,6 +186,7 @@ class RefinerNode(Node):
 
         self.pub_cloud = self.create_publisher(PointCloud2, "~/cloud", 10)
         self.pub_map = self.create_publisher(PointCloud2, "~/map", qos_map)
+        self.pub_surface = self.create_publisher(PointCloud2, "~/surface", qos_map)
         self.pub_odom = self.create_publisher(Odometry, "~/odometry", 50)
         self.pub_path = self.create_publisher(PathMsg, "~/path", 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -450,8 +454,18 @@ class RefinerNode(Node):
 
     def _read_map(self) -> MapView:
         """The map read out, again only if it changed since the last read (call with the core
-        lock held): O(voxels log voxels) when it did, O(1) when not."""
+        lock held): O(voxels log voxels) when it did, O(1) when not; the surface likewise, when
+        ``output.publish_surface``."""
+        if self.config.output.publish_surface:
+            self.session.surface_view()
         return self.session.map_view()
+
+    def _surface_stale(self) -> bool:
+        """~/surface is published and its last read-out is older than the snapshot's surface."""
+        if not self.config.output.publish_surface:
+            return False
+        readout = self.session.last_surface_view
+        return readout is None or readout.version != self._snapshot.surface_version
 
     # ---- timers ------------------------------------------------------------------------------
     def _publish_map(self) -> None:
@@ -463,7 +477,8 @@ class RefinerNode(Node):
                 self._read_map()
             finally:
                 self._core_lock.release()
-        elif (readout := self.session.last_map_view) is None or readout.version != self._snapshot.map_version:
+        elif ((readout := self.session.last_map_view) is None or readout.version != self._snapshot.map_version
+              or self._surface_stale()):
             self._map_wanted = True
             return
         self._send_map()
@@ -483,6 +498,16 @@ class RefinerNode(Node):
             msg = cached[1]
             messages.set_header_stamp(msg.header, int(stamp_ns))
         self.pub_map.publish(msg)
+        self._send_surface(stamp_ns)
+
+    def _send_surface(self, stamp_ns: int) -> None:
+        """~/surface with the map, but only when its read-out changed since it was last sent."""
+        surface = self.session.last_surface_view
+        if not self.config.output.publish_surface or surface is None or surface.version == self._surface_sent:
+            return
+        self.pub_surface.publish(messages.cloud_message(PointCloud2, Header, self.config.frames.map_frame,
+                                                        stamp_ns, surface.points))
+        self._surface_sent = surface.version
 
     def counters(self) -> dict[str, Any]:
         """Merged core + node counters (what /diagnostics reports)."""
@@ -587,45 +612,50 @@ class RefinerNode(Node):
             return f"unavailable ({type(err).__name__}: {err})"
 
     # ---- services ----------------------------------------------------------------------------
-    def save(self, directory: str | None = None) -> tuple[Path, Path]:
-        """Write map.ply and trajectory.tum (atomically) into ``directory`` / output.output_dir."""
+    def save(self, directory: str | None = None) -> tuple[Path, Path, Path]:
+        """Write map.ply, surface.ply and trajectory.tum (each atomically) into ``directory`` /
+        output.output_dir; returns (map, trajectory, surface) paths."""
         out_dir = Path(directory or self.config.output.output_dir).expanduser()
-        snapshot, readout = self._map_for_save()
+        snapshot, readout, surface = self._map_for_save()
         ply = write_ply(out_dir / "map.ply", readout.points, count=readout.counts)
+        surface_ply = write_ply(out_dir / "surface.ply", surface.points, count=surface.counts)
         tum = write_tum(out_dir / "trajectory.tum", snapshot.stamps_ns, snapshot.T_map_sensor)
-        return ply, tum
+        return ply, tum, surface_ply
 
-    def _map_for_save(self) -> tuple[SessionSnapshot, MapView]:
-        """The snapshot and a map read-out for a save, without waiting for a window: with the
-        core free, the map as of the snapshot; while a window is being refined, the last read-out
-        (the map as ~/map last published it, at most one publish period older than the
-        trajectory) unless the snapshot's map was empty or never read out."""
+    def _map_for_save(self) -> tuple[SessionSnapshot, MapView, MapView]:
+        """The snapshot, a map read-out and a surface read-out for a save, without waiting for a
+        window: with the core free, both as of the snapshot; while a window is being refined, the
+        last read-outs (as ~/map and ~/surface last published them, at most one publish period
+        older than the trajectory) unless the snapshot's map was empty or never read out."""
         if self._core_lock.acquire(blocking=False):
             try:
-                return self._snapshot, self._read_map()
+                return self._snapshot, self._read_map(), self.session.surface_view()
             finally:
                 self._core_lock.release()
-        snapshot, readout = self._snapshot, self.session.last_map_view
-        if readout is not None and readout.version == snapshot.map_version:
-            return snapshot, readout
-        if snapshot.map_voxels == 0:
-            empty = np.zeros((0, 3), dtype=np.float32)
-            return snapshot, MapView(snapshot.map_version, empty, np.zeros(0, dtype=np.uint32))
-        if readout is not None:
-            return snapshot, readout
-        with self._core_lock:  # the map was never read out: once, for this save
-            return self._snapshot, self._read_map()
+        snapshot, readout, surface = self._snapshot, self.session.last_map_view, self.session.last_surface_view
+        empty = np.zeros((0, 3), dtype=np.float32)
+        if surface is None and snapshot.map_voxels == 0:
+            surface = MapView(snapshot.surface_version, empty, np.zeros(0, dtype=np.uint32))
+        if surface is not None:
+            if readout is not None and readout.version == snapshot.map_version:
+                return snapshot, readout, surface
+            if snapshot.map_voxels == 0:
+                return snapshot, MapView(snapshot.map_version, empty, np.zeros(0, dtype=np.uint32)), surface
+            if readout is not None:
+                return snapshot, readout, surface
+        with self._core_lock:  # the map or the surface was never read out: once, for this save
+            return self._snapshot, self._read_map(), self.session.surface_view()
 
     def _on_save_map(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         try:
-            ply, tum = self.save()
+            ply, tum, surface = self.save()
         except (OSError, DsmnetError) as err:
             response.success = False
             response.message = f"save failed: {err}"
             self.get_logger().error(response.message)
             return response
         response.success = True
-        response.message = f"wrote {ply} and {tum}"
+        response.message = f"wrote {ply}, {surface} and {tum}"
         self.get_logger().info(response.message)
         return response
 
@@ -691,9 +721,9 @@ class RefinerNode(Node):
             self._snapshot = self.session.snapshot(None)
         if self.config.output.save_on_shutdown:
             try:
-                ply, tum = self.save()
+                ply, tum, surface = self.save()
                 drops = ", ".join(f"{k} {v}" for k, v in sorted(self.counters()["drops"].items()) if v)
-                self.get_logger().info(f"save_on_shutdown: wrote {ply} and {tum} "
+                self.get_logger().info(f"save_on_shutdown: wrote {ply}, {surface} and {tum} "
                                        f"({len(self._snapshot.stamps_ns)} poses; drops: {drops or 'none'})")
             except (OSError, DsmnetError) as err:
                 self.get_logger().error(f"save_on_shutdown failed: {err}")

@@ -14,7 +14,9 @@ inside. In one place the session owns:
   :class:`~dsmnet_ros.pipeline.core.Counters`, and one event stream (:meth:`drain_events`);
 * the odometry correction (:meth:`correct`, :attr:`SessionSnapshot.T_map_odom`);
 * the outputs: trajectory, the map as one read-out (:meth:`map_view`, re-read only when it
-  changed), and a cheap :class:`SessionSnapshot` for other threads.
+  changed), the backends' surface likewise (:meth:`surface_view`: the second output, PCS/MLS
+  samples; the map stays the raw keyframes under the optimised poses), and a cheap
+  :class:`SessionSnapshot` for other threads.
 
 Usage::
 
@@ -31,10 +33,12 @@ Usage::
     outputs = session.flush()
     stamps_ns, T_map_sensor = session.trajectory()
     view = session.map_view()                                         # points, counts, version
+    surface = session.surface_view()                                  # the same, of the surface
 
 Threads: ``add_*``, ``flush``, ``reset``, ``set_config``, ``snapshot`` and ``map_view`` belong to
-one thread (the node's worker). :meth:`drop`, :meth:`add_static_transform`, :meth:`counters` with
-a snapshot, and :attr:`last_map_view` may be called from any thread.
+one thread (the node's worker), and so does ``surface_view``. :meth:`drop`,
+:meth:`add_static_transform`, :meth:`counters` with a snapshot, :attr:`last_map_view` and
+:attr:`last_surface_view` may be called from any thread.
 """
 from __future__ import annotations
 
@@ -73,7 +77,8 @@ class SessionSnapshot:
 
     ``counters``: the core's counters at that moment (merge the transports' live drops with
     :meth:`RefinerSession.counters`). ``stamps_ns`` (N,) int64 and ``T_map_sensor`` (N, 4, 4)
-    float64: the trajectory. ``map_voxels``: size of the map. ``map_version``: see :class:`MapView`.
+    float64: the trajectory. ``map_voxels``: size of the map. ``map_version``: see :class:`MapView`;
+    ``surface_version``: the same for :meth:`RefinerSession.surface_view`.
     """
 
     counters: Counters
@@ -83,6 +88,7 @@ class SessionSnapshot:
     stamps_ns: np.ndarray
     T_map_sensor: np.ndarray
     T_map_odom: np.ndarray
+    surface_version: tuple[int, int, int] = (0, 0, 0)
 
     def correct(self, T_odom_sensor: np.ndarray) -> np.ndarray:
         """An odometry pose moved into the map frame with this snapshot's correction."""
@@ -107,6 +113,7 @@ class RefinerSession:
         self._bad_point_times = 0
         self._events: collections.deque[tuple[str, str]] = collections.deque(maxlen=1000)
         self._map_view: MapView | None = None
+        self._surface_view: MapView | None = None
 
     # ---- configuration ---------------------------------------------------------------------------
     @property
@@ -242,6 +249,28 @@ class RefinerSession:
         """The newest :meth:`map_view` read-out (any thread; None before the first)."""
         return self._map_view
 
+    @property
+    def surface_version(self) -> tuple[int, int, int]:
+        """Changes whenever the surface may have: a reset, a new surface object, a window
+        (every window inserts its backend output)."""
+        return (self._core.counters.resets, id(self._core.surface), self._core.counters.windows)
+
+    def surface_view(self) -> MapView:
+        """The surface (:meth:`surface_points`, with the points fused per voxel) read out, again
+        only when it changed (:attr:`surface_version`). Owner thread."""
+        version = self.surface_version
+        view = self._surface_view
+        if view is None or view.version != version:
+            voxels = self._core.surface.read()
+            view = MapView(version, voxels.points, voxels.counts.astype(np.uint32))
+            self._surface_view = view
+        return view
+
+    @property
+    def last_surface_view(self) -> MapView | None:
+        """The newest :meth:`surface_view` read-out (any thread; None before the first)."""
+        return self._surface_view
+
     def counters(self, snapshot: SessionSnapshot | None = None) -> Counters:
         """Core counters (live, owner thread; or those of ``snapshot``, any thread) merged with the
         transports' live drops."""
@@ -295,7 +324,7 @@ class RefinerSession:
         else:
             stamps, poses = self._core.trajectory()
         return SessionSnapshot(c, self.pending_clouds, self._core.map_size(), self.map_version, stamps, poses,
-                               self._core.T_map_odom)
+                               self._core.T_map_odom, self.surface_version)
 
     def drain_events(self) -> list[tuple[str, str]]:
         """(kind, message) since the last call: the core's drops, resets and warnings, then the

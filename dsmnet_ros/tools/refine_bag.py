@@ -18,6 +18,9 @@ Outputs (each complete or absent; nothing is left behind when the run fails or i
   ``odometry`` (every input odometry pose moved into the map frame) and ``map`` (the final
   voxel-fused map, once); with ``--copy-input`` the input topics too;
 * ``--map`` -- the map as binary PLY (x, y, z, count per voxel), as the node's ``~/save_map``;
+* ``--surface`` -- the surface (the backends' fused window surfaces: DSMNet's PCS samples, MLS
+  points; the node's ``~/surface``) as binary PLY of the same layout, as ``~/save_map``'s
+  ``surface.ply``;
 * ``--trajectory`` -- the refined keyframe poses ``T_map_sensor`` in TUM format.
 
 Topic detection (:func:`detect_topics`): topics under a ground-truth namespace (a ``gt`` or
@@ -78,6 +81,7 @@ class RefineSummary:
     keyframes: int = 0
     windows: int = 0
     map_points: int = 0
+    surface_points: int = 0
     drops: dict[str, int] = field(default_factory=dict)
     #: the pose graph: registration factors kept, refused by the quality gate, loop closures
     #: kept and removed again, keyframes re-fused into the map after they moved
@@ -181,10 +185,19 @@ def session_for_bag(config: RefinerConfig, bag: BagReader) -> tuple[RefinerSessi
     return session, notes
 
 
+def _stem(out_path: Path) -> str:
+    return out_path.name[: -len(".mcap")] if out_path.name.endswith(".mcap") else out_path.name
+
+
 def default_side_paths(out_path: Path) -> tuple[Path, Path]:
     """Default map PLY and TUM paths beside OUT: ``<stem>_map.ply``, ``<stem>_trajectory.tum``."""
-    stem = out_path.name[: -len(".mcap")] if out_path.name.endswith(".mcap") else out_path.name
+    stem = _stem(out_path)
     return out_path.with_name(f"{stem}_map.ply"), out_path.with_name(f"{stem}_trajectory.tum")
+
+
+def default_surface_path(out_path: Path) -> Path:
+    """Default surface PLY path beside OUT: ``<stem>_surface.ply``."""
+    return out_path.with_name(f"{_stem(out_path)}_surface.ply")
 
 
 class _OutputTopics:
@@ -236,8 +249,9 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                odom_topic: str | None = None, map_path: str | os.PathLike[str] | None = None,
                trajectory_path: str | os.PathLike[str] | None = None, namespace: str = "/refiner",
                copy_input: bool = False, overwrite: bool = False, progress: bool = False,
-               strict_topics: bool = False) -> RefineSummary:
-    """Refine the bag at ``in_path`` and write OUT, the PLY map and the TUM trajectory.
+               strict_topics: bool = False, surface_path: str | os.PathLike[str] | None = None) -> RefineSummary:
+    """Refine the bag at ``in_path`` and write OUT, the PLY map, the PLY surface and the TUM
+    trajectory.
 
     ``config``: the refiner configuration (default :class:`RefinerConfig`, i.e. what the node
     uses without a params file); its ``profile`` is applied by the core. ``strict_topics``: see
@@ -251,9 +265,10 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
     default_map, default_traj = default_side_paths(out_path)
     map_path = Path(map_path) if map_path is not None else default_map
     trajectory_path = Path(trajectory_path) if trajectory_path is not None else default_traj
-    outputs = [out_path, map_path, trajectory_path]
-    if len({p.resolve() for p in outputs}) != 3:
-        raise RefineBagError(f"--out, --map and --trajectory must be three different paths, got "
+    surface_path = Path(surface_path) if surface_path is not None else default_surface_path(out_path)
+    outputs = [out_path, map_path, trajectory_path, surface_path]
+    if len({p.resolve() for p in outputs}) != len(outputs):
+        raise RefineBagError(f"--out, --map, --trajectory and --surface must be four different paths, got "
                              f"{', '.join(map(str, outputs))}")
     if in_path.resolve() in {p.resolve() for p in outputs}:
         raise RefineBagError(f"an output path equals the input bag {str(in_path)!r}")
@@ -263,7 +278,7 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
             raise RefineBagError(f"output exists already: {', '.join(existing)} (pass --overwrite)")
     else:  # replace only what refine-bag itself writes, never a user's folder or file
         for path, kind, option in ((out_path, "bag", "--out"), (map_path, "ply", "--map"),
-                                   (trajectory_path, "tum", "--trajectory")):
+                                   (trajectory_path, "tum", "--trajectory"), (surface_path, "ply", "--surface")):
             check_replaceable(path, kind, option=option)
 
     written: list[Path] = []
@@ -318,9 +333,12 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                     raise RefineBagError(_why_nothing(bag, points_topic, odom_topic, summary, session))
                 final_stamp = int(stamps[-1]) if len(stamps) else last_record_ns
                 out.cloud(last_record_ns, final_stamp, view.points, topic=out.map_topic)
-                # the side files are written inside the bag's 'with', so a failure removes all three
+                # the side files are written inside the bag's 'with', so a failure removes them all
                 write_ply(map_path, view.points, count=view.counts)
                 written.append(map_path)
+                surface = session.surface_view()
+                write_ply(surface_path, surface.points, count=surface.counts)
+                written.append(surface_path)
                 write_tum(trajectory_path, stamps, poses)
                 written.append(trajectory_path)
         except BaseException:
@@ -332,6 +350,7 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
     summary.keyframes = counters.keyframes
     summary.windows = counters.windows
     summary.map_points = int(len(view.points))
+    summary.surface_points = int(len(surface.points))
     summary.drops = {k: v for k, v in counters.drops.items() if v}
     summary.graph = {"registration_factors": counters.registration_factors,
                      "gate_rejected": counters.gate_rejected, "loop_closures": counters.loop_closures,
@@ -420,6 +439,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", default=None, help="map PLY (default: <out>_map.ply beside OUT)")
     parser.add_argument("--trajectory", default=None,
                         help="refined keyframe trajectory, TUM (default: <out>_trajectory.tum)")
+    parser.add_argument("--surface", default=None,
+                        help="surface PLY: the backends' fused window surfaces (default: <out>_surface.ply)")
     parser.add_argument("--points-topic", default=None, help="PointCloud2 topic (auto-detected when unique)")
     parser.add_argument("--odom-topic", default=None,
                         help="nav_msgs/Odometry topic (default: detected; ground truth such as /gt/odom "
@@ -446,7 +467,8 @@ def run(args: argparse.Namespace) -> int:
         summary = refine_bag(args.bag, args.out, config=config, points_topic=args.points_topic,
                              odom_topic=args.odom_topic, map_path=args.map, trajectory_path=args.trajectory,
                              namespace=args.namespace, copy_input=args.copy_input, overwrite=args.overwrite,
-                             progress=not args.quiet, strict_topics=args.strict_topics)
+                             progress=not args.quiet, strict_topics=args.strict_topics,
+                             surface_path=args.surface)
     except OSError as err:
         raise InputFileError(f"cannot write outputs: {err}") from err
     drops = ", ".join(f"{k} {v}" for k, v in sorted(summary.drops.items())) or "none"
@@ -457,7 +479,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"refine-bag: warning: {warning}")
     print(f"refine-bag: {summary.clouds} clouds ({summary.points_topic}) + {summary.odometry} odometry "
           f"({summary.odom_topic}) -> {summary.keyframes} keyframes, {summary.windows} windows, "
-          f"map {summary.map_points} points in {summary.wall_s:.1f} s ({summary.frames_per_s:.1f} frames/s); "
+          f"map {summary.map_points} points, surface {summary.surface_points} points in {summary.wall_s:.1f} s "
+          f"({summary.frames_per_s:.1f} frames/s); "
           f"dropped by policy: {drops}")
     g = summary.graph
     if g:

@@ -5,7 +5,7 @@ Each bag that PATTERN matches (a glob, ``**`` recursive; rosbag2 directories, ``
 function (:func:`dsmnet_ros.tools.refine_bag.refine_bag`) with the same settings, in a Ray
 worker (:mod:`dsmnet_ros.eval.batch`). Per bag, in ``DIR/<bag stem>/``:
 
-* ``refined.mcap``, ``refined_map.ply``, ``refined_trajectory.tum``: refine-bag's three outputs
+* ``refined.mcap``, ``refined_map.ply``, ``refined_trajectory.tum``, ``refined_surface.ply``: refine-bag's outputs
   (byte for byte those of ``dsmnet refine-bag BAG --out DIR/<stem>/refined.mcap``; test);
 * ``done.json``, written atomically and last: the bag's figures, and the settings it was refined
   with. A re-run skips every bag whose marker is there with the same settings, and refines the
