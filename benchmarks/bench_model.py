@@ -31,6 +31,7 @@ from dsmnet_ros.geometry.se3 import exp_se3, invert
 from dsmnet_ros.io.atomic import atomic_write_text
 from dsmnet_ros.model.inference import DSMNetInference
 from dsmnet_ros.model.network import DSMNet
+from dsmnet_ros.model.options import DsmnetOptions
 from dsmnet_ros.model.weights import SHIPPED_WEIGHTS
 from dsmnet_ros.sim.objects import make_object
 
@@ -144,7 +145,7 @@ def main() -> int:
             model = DSMNetInference.from_weights(weights, iterations=1, num_threads=threads)
         else:
             torch.manual_seed(0)
-            model = DSMNetInference(DSMNet(), iterations=1, num_threads=threads)
+            model = DSMNetInference(DSMNet(), DsmnetOptions(iterations=1, num_threads=threads))
         model.refine(points, poses, n_fixed=1)  # warm-up
         runs = []
         for _ in range(args.runs):

@@ -1,13 +1,17 @@
 """One typed configuration tree for the refiner (node and offline tools alike).
 
-The tree is a set of dataclasses rooted at :class:`RefinerConfig`. Each leaf field carries its
-description and its admissible range (``metadata``), which the node turns into ROS
-``ParameterDescriptor``s. Names flatten to dotted ROS parameter names::
+The tree is a set of dataclasses rooted at :class:`RefinerConfig`. Each leaf field is made by
+:func:`dsmnet_ros.options.leaf` and carries its description and its admissible range
+(``metadata``): the one source of the validation, of the YAML/dotted-key loading and of the ROS
+``ParameterDescriptor``s the node declares (``nodes/parameters.py``). Names flatten to dotted ROS
+parameter names::
 
     keyframes.min_translation_m   window.size   backend.name   backend.gicp.max_iterations
 
-Backend options are the options dataclasses registered in :mod:`dsmnet_ros.pipeline.backend`;
-they live under ``backend.<name>.<field>``.
+The sections are the dataclass-valued fields of :class:`RefinerConfig` (:data:`SECTIONS`), found
+by walking it, so a new section or leaf needs no list edited. Backend options are the options
+dataclasses registered in :mod:`dsmnet_ros.pipeline.backend`, made of the same leaves; they live
+under ``backend.<name>.<field>``.
 
 YAML files may be plain nested mappings or the ROS 2 parameter-file form
 (``<node>: {ros__parameters: {...}}``), so ``config/refiner.yaml`` serves both
@@ -26,13 +30,10 @@ from pathlib import Path
 from typing import Any
 
 from dsmnet_ros.errors import ConfigError, InputFileError
+from dsmnet_ros.options import check_leaf, coerce, is_leaf, leaf
 
-
-def _leaf(default: Any, help: str, *, lo: float | None = None, hi: float | None = None,
-          choices: tuple[str, ...] | None = None, read_only: bool = False) -> Any:
-    """A config field with its description and range (``lo``/``hi`` inclusive)."""
-    meta = {"help": help, "lo": lo, "hi": hi, "choices": choices, "read_only": read_only}
-    return field(default=default, metadata=meta)
+#: the leaf maker of this module's sections (:func:`dsmnet_ros.options.leaf`)
+_leaf = leaf
 
 
 @dataclass
@@ -318,7 +319,7 @@ class RefinerConfig:
     def validate(self) -> RefinerConfig:
         """Check every leaf's type and range; raise ConfigError naming the first bad one."""
         for name, value, f in iter_leaves(self):
-            _check_leaf(name, value, f)
+            check_leaf(name, value, f)
         if self.window.stride > self.window.size:
             raise ConfigError(f"window.stride={self.window.stride} exceeds window.size={self.window.size}")
         from dsmnet_ros.pipeline.frames import parse_xyz_rpy  # no import cycle: frames is config-free
@@ -338,49 +339,25 @@ class RefinerConfig:
         return self
 
 
-_SECTIONS = ("frames", "input", "sync", "keyframes", "window", "map", "output", "graph")
-_PROFILE_FIELD = next(f for f in dataclasses.fields(RefinerConfig) if f.name == "profile")
+#: the sections: the dataclass-valued fields of RefinerConfig (``backend`` among them)
+SECTIONS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(RefinerConfig)
+                                  if not is_leaf(f) and dataclasses.is_dataclass(f.default_factory))
+#: top-level names of the tree: the sections and the top-level leaves (``profile``)
+TOP_LEVEL_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(RefinerConfig)
+                                         if is_leaf(f) or f.name in SECTIONS)
 
 
 def iter_leaves(config: RefinerConfig) -> list[tuple[str, Any, dataclasses.Field]]:
-    """(dotted name, value, dataclass field) of every non-backend-option leaf."""
+    """(dotted name, value, dataclass field) of every leaf but the backend options, in the tree's
+    order: each section's leaves (``backend.name`` included), then the top-level leaves."""
     out = []
-    for section in _SECTIONS:
-        sub = getattr(config, section)
-        for f in dataclasses.fields(sub):
-            out.append((f"{section}.{f.name}", getattr(sub, f.name), f))
-    backend_name = next(f for f in dataclasses.fields(BackendConfig) if f.name == "name")
-    out.append(("backend.name", config.backend.name, backend_name))
-    out.append(("profile", config.profile, _PROFILE_FIELD))
+    for f in dataclasses.fields(RefinerConfig):
+        value = getattr(config, f.name)
+        if f.name in SECTIONS:
+            out += [(f"{f.name}.{g.name}", getattr(value, g.name), g) for g in dataclasses.fields(value) if is_leaf(g)]
+        elif is_leaf(f):
+            out.append((f.name, value, f))
     return out
-
-
-def _check_leaf(name: str, value: Any, f: dataclasses.Field) -> None:
-    expected = type(f.default) if f.default is not dataclasses.MISSING else None
-    if expected is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    wrong_type = expected is not None and (
-        not isinstance(value, expected) or (expected in (int, float) and isinstance(value, bool)))
-    if wrong_type:
-        raise ConfigError(f"{name}={value!r} must be of type {expected.__name__}")
-    meta = f.metadata
-    if meta.get("choices") and value not in meta["choices"]:
-        raise ConfigError(f"{name}={value!r} must be one of {list(meta['choices'])}")
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        if value != value:  # NaN
-            raise ConfigError(f"{name}={value!r} is not a number")
-        if meta.get("lo") is not None and value < meta["lo"]:
-            raise ConfigError(f"{name}={value!r} is below its minimum {meta['lo']}")
-        if meta.get("hi") is not None and value > meta["hi"]:
-            raise ConfigError(f"{name}={value!r} is above its maximum {meta['hi']}")
-
-
-def _coerce(name: str, value: Any, f: dataclasses.Field) -> Any:
-    """YAML/ROS values to the field's type (ints are accepted for floats)."""
-    expected = type(f.default)
-    if expected is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    return value
 
 
 def config_from_dict(values: Mapping[str, Any]) -> RefinerConfig:
@@ -396,10 +373,11 @@ def apply_flat(config: RefinerConfig, flat: Mapping[str, Any]) -> RefinerConfig:
 
     Types are coerced (int -> float) but ranges are not checked: call validate() afterwards.
     """
+    top = {f.name: f for f in dataclasses.fields(RefinerConfig) if is_leaf(f)}
     for key, value in flat.items():
         parts = key.split(".")
-        if key == "profile":
-            config.profile = value
+        if key in top:
+            setattr(config, key, coerce(value, top[key]))
             continue
         if parts[0] == "backend" and len(parts) == 3:
             opts = config.backend.options.setdefault(parts[1], {})
@@ -408,13 +386,13 @@ def apply_flat(config: RefinerConfig, flat: Mapping[str, Any]) -> RefinerConfig:
                 config.backend.options[parts[1]] = opts
             opts[parts[2]] = value
             continue
-        if len(parts) != 2 or not (parts[0] in _SECTIONS or parts[0] == "backend"):
+        if len(parts) != 2 or parts[0] not in SECTIONS:
             raise ConfigError(f"unknown config key {key!r}")
         sub = getattr(config, parts[0])
-        fields = {f.name: f for f in dataclasses.fields(sub) if f.name != "options"}
+        fields = {f.name: f for f in dataclasses.fields(sub) if is_leaf(f)}
         if parts[1] not in fields:
             raise ConfigError(f"unknown config key {key!r}; {parts[0]} has {sorted(fields)}")
-        setattr(sub, parts[1], _coerce(key, value, fields[parts[1]]))
+        setattr(sub, parts[1], coerce(value, fields[parts[1]]))
     return config
 
 

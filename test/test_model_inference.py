@@ -82,7 +82,7 @@ def test_vehicle_scale_window_is_patched(tiny_weights):
     rng = np.random.default_rng(2)
     ground = np.column_stack([rng.uniform(-20, 20, 3000), rng.uniform(-20, 20, 3000), rng.normal(0, 0.02, 3000)])
     poses = np.repeat(np.eye(4)[None], 2, 0)
-    model = DSMNetInference.from_weights(tiny_weights, iterations=1, patch_extent=8.0)
+    model = DSMNetInference.from_weights(tiny_weights, iterations=1, patch_extent_m=8.0)
     out = model.refine([ground[:1500].astype(np.float32), ground[1500:].astype(np.float32)], poses,
                        n_fixed=1, n_output=2000)
     # several patches merged: output spans the whole ground, roughly the asked size, no duplicates

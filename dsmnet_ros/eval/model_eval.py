@@ -117,7 +117,7 @@ def evaluate_sampling(model: DSMNetInference, data: SamplingData, *, limit: int 
     rng = np.random.default_rng(seed)
     rows: dict[str, list[tuple[float, float, float, float, float]]] = {
         "input_union": [], "random": [], "voxel": [], "fps": [], "dsmnet": []}
-    settings = CycleSettings(iterations=1, patch_extent=model.patch_extent)
+    settings = CycleSettings(iterations=1, patch_extent=model.options.patch_extent_m)
     for i in range(n):
         union = _unique(data.input[i])
         gt = np.asarray(data.target[i], dtype=np.float64)

@@ -1,15 +1,19 @@
 """The inference API the pipeline calls: K frames + prior poses in, corrected poses and a refined
 surface (with per-point confidence and the weighting maps) out.
 
-    model = DSMNetInference.from_weights()            # shipped weights, CPU, T = 2
+    model = DSMNetInference.from_weights()            # shipped weights, CPU, T = 2, 1 thread
+    model = DSMNetInference.from_weights(options=DsmnetOptions(iterations=1))   # or field=value
     out = model.refine(points_sensor, T_world_sensor, n_fixed=1)
     out.T_world_sensor, out.points_world, out.confidence, out.maps, out.timings_s
 
-Object-level windows run as one patch; windows whose union spans more than ``patch_extent``
+Its settings are the ``dsmnet`` backend's options, :class:`~dsmnet_ros.model.options.DsmnetOptions`
+(``backend.dsmnet.*``), taken as one object and validated by it; the field names below are its.
+
+Object-level windows run as one patch; windows whose union spans more than ``patch_extent_m``
 metres are sampled in spatial patches (see :func:`dsmnet_ros.model.cycle.sample_surface`), and
 PCR always runs on ``pcr.n_points`` points per frame.
 
-Vehicle-scale windows (union bounding-box diagonal above ``patch_extent``) are first voxel
+Vehicle-scale windows (union bounding-box diagonal above ``patch_extent_m``) are first voxel
 downsampled, frame by frame, to at most ``max_frame_points`` voxel centroids: PCR only ever reads
 ``pcr.n_points`` / ``pcr.refine_points`` points of a frame and the patched PCS output is about
 ``n_output`` points for the whole window, so the raw 30k-point scans only cost time (kNN trees,
@@ -31,17 +35,19 @@ Object-level windows never take this path, so their results are unchanged.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
-from dsmnet_ros.errors import ConfigError, DsmnetError
+from dsmnet_ros.errors import DsmnetError
 from dsmnet_ros.geometry.voxels import voxel_index
 from dsmnet_ros.model.cycle import CycleSettings, run_cycle
 from dsmnet_ros.model.network import DSMNet
+from dsmnet_ros.model.options import DsmnetOptions
 from dsmnet_ros.model.weights import load_weights, resolve_device
 
 
@@ -108,45 +114,37 @@ def voxel_centroids(points: np.ndarray, max_points: int, voxel_m: float, origin:
 
 
 class DSMNetInference:
-    """A loaded DSMNet in eval mode, ready to refine windows."""
+    """A loaded DSMNet in eval mode, ready to refine windows, configured by one
+    :class:`~dsmnet_ros.model.options.DsmnetOptions` (validated here; ``options.weights`` is
+    :meth:`from_weights`' business)."""
 
-    def __init__(self, model: DSMNet, *, device: str | torch.device = "cpu", iterations: int = 2,
-                 num_threads: int | None = None, patch_extent: float = 8.0, patch_batch: int = 8,
-                 seed: int = 0, max_frame_points: int = 2048, voxel_m: float = 0.1,
-                 vehicle_iterations: int | None = 1, patch_points: int | None = 512,
-                 meta: dict | None = None) -> None:
-        if int(iterations) < 1:
-            raise ConfigError(f"iterations must be >= 1, got {iterations}")
-        if num_threads is not None and int(num_threads) < 1:
-            raise ConfigError(f"num_threads must be >= 1, got {num_threads}")
-        if int(max_frame_points) < 16:
-            raise ConfigError(f"max_frame_points must be >= 16, got {max_frame_points}")
-        if vehicle_iterations is not None and int(vehicle_iterations) < 1:
-            raise ConfigError(f"vehicle_iterations must be >= 1 (or None), got {vehicle_iterations}")
-        if patch_points is not None and int(patch_points) < 32:
-            raise ConfigError(f"patch_points must be >= 32 (or None), got {patch_points}")
-        if not float(voxel_m) > 0:
-            raise ConfigError(f"voxel_m must be > 0, got {voxel_m}")
-        self.device = device if isinstance(device, torch.device) else resolve_device(device)
+    def __init__(self, model: DSMNet, options: DsmnetOptions | None = None, *,
+                 device: torch.device | None = None, meta: dict | None = None) -> None:
+        """``device``: the resolved device (default: ``options.device`` resolved)."""
+        self.options = options if options is not None else DsmnetOptions()
+        self.options.validate()
+        self.device = device if device is not None else resolve_device(self.options.device)
         self.model = model.to(self.device).eval()
-        self.iterations = int(iterations)
-        self.num_threads = num_threads
-        self.patch_extent = float(patch_extent)
-        self.patch_batch = int(patch_batch)
-        self.seed = int(seed)
-        self.max_frame_points = int(max_frame_points)
-        self.voxel_m = float(voxel_m)
-        self.vehicle_iterations = None if vehicle_iterations is None else int(vehicle_iterations)
-        self.patch_points = None if patch_points is None else int(patch_points)
         self.meta = meta or {}
 
+    @property
+    def iterations(self) -> int:
+        """T of object-level windows (``options.iterations``)."""
+        return self.options.iterations
+
     @classmethod
-    def from_weights(cls, path: str | os.PathLike[str] | None = None, *, device: str = "cpu",
-                     iterations: int = 2, num_threads: int | None = None, **kwargs) -> DSMNetInference:
-        """Load weights (None: the shipped ones) with ``weights_only=True`` on ``device``."""
-        dev = resolve_device(device)
-        model, meta = load_weights(path, device=dev)
-        return cls(model, device=dev, iterations=iterations, num_threads=num_threads, meta=meta, **kwargs)
+    def from_weights(cls, path: str | os.PathLike[str] | None = None, *, options: DsmnetOptions | None = None,
+                     **fields: Any) -> DSMNetInference:
+        """Load weights with ``weights_only=True`` on ``options.device``: ``path``, else
+        ``options.weights``, else the shipped ones. ``fields`` (DsmnetOptions field names, e.g.
+        ``iterations=1``) replace those of ``options`` (default: DsmnetOptions())."""
+        opts = options if options is not None else DsmnetOptions()
+        if fields:
+            opts = dataclasses.replace(opts, **fields)
+        opts.validate()
+        dev = resolve_device(opts.device)
+        model, meta = load_weights(path if path is not None else (opts.weights or None), device=dev)
+        return cls(model, opts, device=dev, meta=meta)
 
     def refine(self, points_sensor: list[np.ndarray], T_world_sensor: np.ndarray, *, n_fixed: int = 0,
                n_output: int | None = None) -> RefineOutput:
@@ -157,12 +155,15 @@ class DSMNetInference:
             T_world_sensor: (K, 4, 4) float64 prior poses.
             n_fixed: the first n_fixed frames are anchors (their poses are returned unchanged);
                 with 0, frame 0 is the anchor of the registration but still counts as free.
-            n_output: size of the refined surface (None: the model's pcs.n_output; for patched
-                windows the approximate total).
+            n_output: size of the refined surface (None: ``options.n_output``, whose 0 is the
+                model's pcs.n_output; for patched windows the approximate total).
         Returns:
             RefineOutput.
         """
         t_start = time.perf_counter()
+        opts = self.options
+        if n_output is None:
+            n_output = opts.n_output or None
         K = len(points_sensor)
         poses = np.asarray(T_world_sensor, dtype=np.float64)
         if K < 1 or poses.shape != (K, 4, 4):
@@ -192,13 +193,13 @@ class DSMNetInference:
         voxel_of_point: list[np.ndarray] | None = None
         lo = np.min([f.min(0) for f in frames_local], axis=0)
         hi = np.max([f.max(0) for f in frames_local], axis=0)
-        if float(np.linalg.norm(hi - lo)) > self.patch_extent:
+        if float(np.linalg.norm(hi - lo)) > opts.patch_extent_m:
             # one grid for the window (shared corner; the edge found for a frame is where the
             # next one's search starts), so the frames of a window have the same density
             voxel_of_point = []
-            edge = self.voxel_m
+            edge = opts.voxel_m
             for k, f in enumerate(frames_local):
-                frames_local[k], inverse, edge_k = voxel_centroids(f, self.max_frame_points, edge, origin=lo)
+                frames_local[k], inverse, edge_k = voxel_centroids(f, opts.max_frame_points, edge, origin=lo)
                 edge = max(edge, edge_k)
                 voxel_of_point.append(inverse)
         t_voxel = time.perf_counter() - t_voxel
@@ -207,20 +208,20 @@ class DSMNetInference:
         if voxel_of_point is not None:
             dense_t = [torch.from_numpy((f - origin).astype(np.float32)).to(self.device) for f in frames_world]
         previous_threads = torch.get_num_threads()
-        if self.num_threads is not None:
-            torch.set_num_threads(self.num_threads)
+        if opts.num_threads:
+            torch.set_num_threads(opts.num_threads)
         try:
-            generator = torch.Generator().manual_seed(self.seed)
-            iterations = self.iterations
-            if voxel_of_point is not None and self.vehicle_iterations is not None:
-                iterations = self.vehicle_iterations
-            settings = CycleSettings(iterations=iterations, n_output=n_output, patch_extent=self.patch_extent,
-                                     patch_batch=self.patch_batch, patch_points=self.patch_points)
+            generator = torch.Generator().manual_seed(opts.seed)
+            iterations = opts.iterations
+            if voxel_of_point is not None and opts.vehicle_iterations:
+                iterations = opts.vehicle_iterations
+            settings = CycleSettings(iterations=iterations, n_output=n_output, patch_extent=opts.patch_extent_m,
+                                     patch_batch=opts.patch_batch, patch_points=opts.patch_points or None)
             with torch.inference_mode():
                 out = run_cycle(self.model, frames_t, n_fixed=n_fixed, settings=settings, generator=generator,
                                 dense_frames_world=dense_t)
         finally:
-            if self.num_threads is not None:
+            if opts.num_threads:
                 torch.set_num_threads(previous_threads)
         C_local = out.corrections.cpu().numpy()
         # C acts in window-local coordinates x_l = x_w - origin: C_world = Sh C_local Sh^-1

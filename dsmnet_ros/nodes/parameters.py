@@ -1,9 +1,11 @@
 """ROS parameters mirroring :class:`dsmnet_ros.config.RefinerConfig` with dotted names.
 
 Every config leaf becomes one parameter declared with a ``ParameterDescriptor`` (description,
-read-only flag, integer/floating-point range). Backend options become
-``backend.<name>.<field>`` for every backend whose module imports. Values are validated by
-building a candidate config and calling its ``validate()``, the one place config checks live.
+read-only flag, integer/floating-point range), all read from the leaf's field
+(:mod:`dsmnet_ros.options`): nothing here names a section or an option. Backend options become
+``backend.<name>.<field>`` for every backend whose module imports, described and ranged by their
+options dataclass's fields the same way. Values are validated by building a candidate config and
+calling its ``validate()``, the one place config checks live.
 """
 from __future__ import annotations
 
@@ -13,27 +15,24 @@ from typing import Any
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.node import Node
 
-from dsmnet_ros.config import RefinerConfig, apply_flat, iter_leaves
+from dsmnet_ros.config import TOP_LEVEL_NAMES, RefinerConfig, apply_flat, iter_leaves
 from dsmnet_ros.errors import ConfigError
+from dsmnet_ros.options import describe, is_leaf, ros_range
 from dsmnet_ros.pipeline.backend import available_backends, backend_options_cls
 
 _TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
           float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
 
 
-def _descriptor(name: str, default: Any, meta: dict[str, Any]) -> ParameterDescriptor:
-    description = meta.get("help", "")
-    if meta.get("choices"):
-        description += f" (one of: {', '.join(meta['choices'])})"
+def _descriptor(name: str, default: Any, f: dataclasses.Field, description: str) -> ParameterDescriptor:
     desc = ParameterDescriptor(name=name, type=_TYPES[type(default)], description=description,
-                               read_only=bool(meta.get("read_only", False)))
-    lo, hi = meta.get("lo"), meta.get("hi")
-    if lo is not None and hi is not None:
-        if isinstance(default, bool):
-            pass
-        elif isinstance(default, int):
+                               read_only=bool(f.metadata.get("read_only", False)))
+    bounds = ros_range(f)
+    if bounds is not None:
+        lo, hi = bounds
+        if isinstance(default, int):
             desc.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
-        elif isinstance(default, float):
+        else:
             desc.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
     return desc
 
@@ -43,7 +42,7 @@ def parameter_specs(defaults: RefinerConfig) -> tuple[dict[str, tuple[Any, Param
     specs: dict[str, tuple[Any, ParameterDescriptor]] = {}
     notes: list[str] = []
     for name, value, f in iter_leaves(defaults):
-        specs[name] = (value, _descriptor(name, value, dict(f.metadata)))
+        specs[name] = (value, _descriptor(name, value, f, describe(f)))
     for backend in available_backends():
         try:
             options_cls = backend_options_cls(backend)
@@ -59,9 +58,10 @@ def parameter_specs(defaults: RefinerConfig) -> tuple[dict[str, tuple[Any, Param
             if type(value) not in _TYPES:
                 notes.append(f"{pname} ({type(value).__name__}) is not a scalar: not a ROS parameter")
                 continue
-            meta = {"help": f"option {f.name!r} of the {backend} backend "
-                            f"(see {options_cls.__module__}.{options_cls.__name__})"}
-            specs[pname] = (value, _descriptor(pname, value, meta))
+            # a custom backend's plain field has no description of its own
+            what = describe(f) if is_leaf(f) else f"option {f.name!r}"
+            description = f"{backend} backend: {what} (see {options_cls.__module__}.{options_cls.__name__})"
+            specs[pname] = (value, _descriptor(pname, value, f, description))
     return specs, notes
 
 
@@ -99,8 +99,7 @@ def config_from_parameters(node: Node, overrides: dict[str, Any] | None = None) 
     """Build and validate a config from the node's parameters (plus not-yet-set ``overrides``)."""
     flat: dict[str, Any] = {}
     for name, param in node.get_parameters_by_prefix("").items():
-        if name.split(".")[0] in ("frames", "input", "sync", "keyframes", "window", "map", "output",
-                                  "graph", "backend", "profile"):
+        if name.split(".")[0] in TOP_LEVEL_NAMES:
             flat[name] = param.value
     flat.update(overrides or {})
     config = RefinerConfig()

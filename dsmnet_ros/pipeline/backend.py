@@ -5,13 +5,14 @@ Every refinement method (DSMNet, GICP, passthrough, MLS, BALM-style BA) implemen
 offline tools and the benchmark build backends only through :func:`make_backend`, so they all
 drive the same code.
 
-Each backend has a typed options dataclass (``options_cls``). Its fields are mirrored as ROS
-parameters ``backend.<name>.<field>`` and YAML keys, and validated by the dataclass's
-``validate()`` method when it has one.
+Each backend has a typed options dataclass (``options_cls``) whose fields are
+:func:`dsmnet_ros.options.leaf` fields (description, range) on a :class:`dsmnet_ros.options.Options`
+base: from those fields alone come the ROS parameters ``backend.<name>.<field>`` (with their
+descriptions and ranges), the YAML keys and the validation (``validate()``). Inference code that
+a backend wraps takes the options object itself (``DSMNetInference(model, DsmnetOptions)``).
 """
 from __future__ import annotations
 
-import dataclasses
 import importlib
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
@@ -21,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from dsmnet_ros.errors import ConfigError
+from dsmnet_ros.options import build as build_options
 
 
 @dataclass
@@ -137,18 +139,9 @@ def backend_options_cls(name: str) -> type:
 
 
 def make_options(name: str, values: Mapping[str, Any] | None = None) -> Any:
-    """Build and validate the options dataclass of backend ``name`` from a mapping."""
-    cls = backend_options_cls(name)
-    values = dict(values or {})
-    known = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else set()
-    unknown = set(values) - known
-    if unknown:
-        raise ConfigError(f"backend.{name}: unknown option(s) {sorted(unknown)}; known: {sorted(known)}")
-    options = cls(**values)
-    validate = getattr(options, "validate", None)
-    if callable(validate):
-        validate()
-    return options
+    """Build and validate the options dataclass of backend ``name`` from a mapping (values
+    coerced to the fields' types; unknown keys raise ConfigError)."""
+    return build_options(backend_options_cls(name), values, f"backend.{name}")
 
 
 def make_backend(name: str, options: Any = None) -> Backend:

@@ -34,68 +34,36 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.geometry.se3 import make_T, transform_points
+from dsmnet_ros.options import Options, leaf
 from dsmnet_ros.pipeline.backend import Backend, Window, WindowResult, register_backend
 
 
 @dataclass
-class BalmOptions:
-    """Options of the BALM-style backend (ROS parameters ``backend.balm.<field>``).
+class BalmOptions(Options):
+    """Options of the BALM-style backend (ROS parameters ``backend.balm.<field>``)."""
 
-    Attributes:
-        voxel_size: edge of the root voxels in metres.
-        max_depth: how many times a non-planar voxel may be split into 8 children.
-        min_points_per_voxel: fewer points and a voxel is not a feature.
-        planarity_ratio: a voxel is planar when lambda_min / lambda_mid is below this.
-        max_points_per_frame: frames are randomly subsampled to this many points for the BA.
-        max_iterations: LM iterations per association.
-        outer_iterations: re-associations (voxelise again with the refined poses).
-        initial_damping: initial LM damping factor (relative to diag(H)).
-        plane_sigma_m: expected point-to-plane noise; plane residuals are divided by it.
-        prior_sigma_m: translation prior: how far (1 sigma) a pose may move from its prior.
-        prior_sigma_deg: rotation prior, the same in degrees.
-        max_step_m: an LM step translating any pose farther than this is shrunk.
-        max_step_deg: an LM step rotating any pose more than this is shrunk.
-        seed: seed of the subsampling.
-    """
+    prefix = "backend.balm"
 
-    voxel_size: float = 0.5
-    max_depth: int = 2
-    min_points_per_voxel: int = 10
-    planarity_ratio: float = 0.04
-    max_points_per_frame: int = 4000
-    max_iterations: int = 15
-    outer_iterations: int = 2
-    initial_damping: float = 1e-3
-    plane_sigma_m: float = 0.02
-    prior_sigma_m: float = 0.05
-    prior_sigma_deg: float = 2.0
-    max_step_m: float = 0.05
-    max_step_deg: float = 2.0
-    seed: int = 0
-
-    def validate(self) -> None:
-        if not (np.isfinite(self.voxel_size) and self.voxel_size > 0):
-            raise ConfigError(f"backend.balm.voxel_size must be > 0 m, got {self.voxel_size}")
-        if not 0 <= self.max_depth <= 6:
-            raise ConfigError(f"backend.balm.max_depth must be in [0, 6], got {self.max_depth}")
-        if self.min_points_per_voxel < 4:
-            raise ConfigError(f"backend.balm.min_points_per_voxel must be >= 4, got {self.min_points_per_voxel}")
-        if not (0 < self.planarity_ratio <= 1):
-            raise ConfigError(f"backend.balm.planarity_ratio must be in (0, 1], got {self.planarity_ratio}")
-        if self.max_points_per_frame < 10:
-            raise ConfigError(f"backend.balm.max_points_per_frame must be >= 10, got {self.max_points_per_frame}")
-        if self.max_iterations < 1:
-            raise ConfigError(f"backend.balm.max_iterations must be >= 1, got {self.max_iterations}")
-        if self.outer_iterations < 1:
-            raise ConfigError(f"backend.balm.outer_iterations must be >= 1, got {self.outer_iterations}")
-        if not (np.isfinite(self.initial_damping) and self.initial_damping > 0):
-            raise ConfigError(f"backend.balm.initial_damping must be > 0, got {self.initial_damping}")
-        for name in ("plane_sigma_m", "prior_sigma_m", "prior_sigma_deg", "max_step_m", "max_step_deg"):
-            value = getattr(self, name)
-            if not (np.isfinite(value) and value > 0):
-                raise ConfigError(f"backend.balm.{name} must be > 0, got {value}")
+    voxel_size: float = leaf(0.5, "edge of the root voxels (m)", gt=0.0, finite=True)
+    max_depth: int = leaf(2, "how many times a non-planar voxel may be split into 8 children", lo=0, hi=6)
+    min_points_per_voxel: int = leaf(10, "fewer points and a voxel is not a feature", lo=4)
+    planarity_ratio: float = leaf(0.04, "a voxel is planar when lambda_min / lambda_mid is below this",
+                                  gt=0.0, hi=1.0)
+    max_points_per_frame: int = leaf(4000, "frames are randomly subsampled to this many points for the BA", lo=10)
+    max_iterations: int = leaf(15, "LM iterations per association", lo=1)
+    outer_iterations: int = leaf(2, "re-associations (voxelise again with the refined poses)", lo=1)
+    initial_damping: float = leaf(1e-3, "initial LM damping factor (relative to diag(H))", gt=0.0, finite=True)
+    plane_sigma_m: float = leaf(0.02, "expected point-to-plane noise; plane residuals are divided by it (m)",
+                                gt=0.0, finite=True)
+    prior_sigma_m: float = leaf(0.05, "translation prior: how far (1 sigma) a pose may move from its prior (m)",
+                                gt=0.0, finite=True)
+    prior_sigma_deg: float = leaf(2.0, "rotation prior, the same in degrees", gt=0.0, finite=True)
+    max_step_m: float = leaf(0.05, "an LM step translating any pose farther than this is shrunk (m)",
+                             gt=0.0, finite=True)
+    max_step_deg: float = leaf(2.0, "an LM step rotating any pose more than this is shrunk (deg)",
+                               gt=0.0, finite=True)
+    seed: int = leaf(0, "seed of the subsampling")
 
 
 @dataclass

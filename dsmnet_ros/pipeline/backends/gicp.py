@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.geometry.se3 import invert, pose_error, transform_points
+from dsmnet_ros.options import Options, leaf
 from dsmnet_ros.pipeline.backend import Backend, Window, WindowResult, register_backend
 from dsmnet_ros.pipeline.backends.passthrough import union_world
 
@@ -23,32 +23,20 @@ _TYPES = ("GICP", "VGICP", "ICP", "PLANE_ICP")
 
 
 @dataclass
-class GicpOptions:
+class GicpOptions(Options):
     """Options of the gicp backend (small_gicp.align arguments, lengths in metres)."""
 
-    registration_type: str = "GICP"
-    downsampling_m: float = 0.25
-    max_correspondence_m: float = 1.0
-    max_iterations: int = 20
-    num_threads: int = 1
-    max_correction_m: float = 1.0
-    max_correction_deg: float = 10.0
-    output_voxel_m: float = 0.05
+    prefix = "backend.gicp"
 
-    def validate(self) -> None:
-        if self.registration_type not in _TYPES:
-            raise ConfigError(f"backend.gicp.registration_type={self.registration_type!r} "
-                              f"must be one of {list(_TYPES)}")
-        for name in ("downsampling_m", "max_correspondence_m", "max_correction_m", "max_correction_deg"):
-            value = getattr(self, name)
-            if not value > 0:
-                raise ConfigError(f"backend.gicp.{name}={value} must be > 0")
-        if self.output_voxel_m < 0:
-            raise ConfigError(f"backend.gicp.output_voxel_m={self.output_voxel_m} must be >= 0")
-        if not 1 <= self.max_iterations <= 1000:
-            raise ConfigError(f"backend.gicp.max_iterations={self.max_iterations} must be in [1, 1000]")
-        if not 1 <= self.num_threads <= 64:
-            raise ConfigError(f"backend.gicp.num_threads={self.num_threads} must be in [1, 64]")
+    registration_type: str = leaf("GICP", "small_gicp registration type", choices=_TYPES)
+    downsampling_m: float = leaf(0.25, "voxel downsampling of source and target (m)", gt=0.0)
+    max_correspondence_m: float = leaf(1.0, "correspondence distance (m)", gt=0.0)
+    max_iterations: int = leaf(20, "GICP iterations", lo=1, hi=1000)
+    num_threads: int = leaf(1, "small_gicp threads", lo=1, hi=64)
+    max_correction_m: float = leaf(1.0, "a registration that moves the pose farther than this (m) is "
+                                   "rejected and the prior kept", gt=0.0)
+    max_correction_deg: float = leaf(10.0, "... or turns it more than this (deg)", gt=0.0)
+    output_voxel_m: float = leaf(0.05, "voxel size of the window surface (0 keeps every point)", lo=0.0)
 
 
 @register_backend

@@ -28,47 +28,29 @@ from scipy.spatial import cKDTree
 from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.geometry.se3 import transform_points
 from dsmnet_ros.geometry.voxels import voxel_first
+from dsmnet_ros.options import Options, leaf
 from dsmnet_ros.pipeline.backend import Backend, Window, WindowResult, register_backend
 
 
 @dataclass
-class MlsOptions:
-    """Options of the MLS backend (ROS parameters ``backend.mls.<field>``).
+class MlsOptions(Options):
+    """Options of the MLS backend (ROS parameters ``backend.mls.<field>``)."""
 
-    Attributes:
-        search_radius: neighbourhood radius in metres.
-        polynomial_order: 0 (plane), 1 or 2 (quadric height field).
-        gauss_scale: Gaussian weight width as a fraction of ``search_radius``.
-        min_neighbors: fewer neighbours than this and a point is left where it is.
-        max_neighbors: neighbourhoods are capped at this many nearest points.
-        voxel_size: if > 0, the projected points are thinned to one point per voxel (metres).
-        chunk_size: points per vectorised batch (bounds memory).
-    """
+    prefix = "backend.mls"
 
-    search_radius: float = 0.06
-    polynomial_order: int = 2
-    gauss_scale: float = 1.0
-    min_neighbors: int = 4
-    max_neighbors: int = 40
-    voxel_size: float = 0.0
-    chunk_size: int = 8192
+    search_radius: float = leaf(0.06, "neighbourhood radius (m)", gt=0.0, finite=True)
+    polynomial_order: int = leaf(2, "0 (plane), 1 or 2 (quadric height field)", lo=0, hi=2)
+    gauss_scale: float = leaf(1.0, "Gaussian weight width as a fraction of search_radius", gt=0.0, finite=True)
+    min_neighbors: int = leaf(4, "fewer neighbours than this and a point is left where it is", lo=3)
+    max_neighbors: int = leaf(40, "neighbourhoods are capped at this many nearest points (>= min_neighbors)")
+    voxel_size: float = leaf(0.0, "if > 0, the projected points are thinned to one point per voxel (m)",
+                             lo=0.0, finite=True)
+    chunk_size: int = leaf(8192, "points per vectorised batch (bounds memory)", lo=1)
 
-    def validate(self) -> None:
-        if not (np.isfinite(self.search_radius) and self.search_radius > 0):
-            raise ConfigError(f"backend.mls.search_radius must be > 0 m, got {self.search_radius}")
-        if self.polynomial_order not in (0, 1, 2):
-            raise ConfigError(f"backend.mls.polynomial_order must be 0, 1 or 2, got {self.polynomial_order}")
-        if not (np.isfinite(self.gauss_scale) and self.gauss_scale > 0):
-            raise ConfigError(f"backend.mls.gauss_scale must be > 0, got {self.gauss_scale}")
-        if self.min_neighbors < 3:
-            raise ConfigError(f"backend.mls.min_neighbors must be >= 3, got {self.min_neighbors}")
+    def check(self) -> None:
         if self.max_neighbors < self.min_neighbors:
-            raise ConfigError(
-                f"backend.mls.max_neighbors ({self.max_neighbors}) must be >= min_neighbors ({self.min_neighbors})")
-        if not (np.isfinite(self.voxel_size) and self.voxel_size >= 0):
-            raise ConfigError(f"backend.mls.voxel_size must be >= 0 m, got {self.voxel_size}")
-        if self.chunk_size < 1:
-            raise ConfigError(f"backend.mls.chunk_size must be >= 1, got {self.chunk_size}")
+            raise ConfigError(f"{self.prefix}.max_neighbors ({self.max_neighbors}) must be >= "
+                              f"min_neighbors ({self.min_neighbors})")
 
 
 def _n_coefficients(order: int) -> int:

@@ -5,25 +5,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dsmnet_ros.errors import ConfigError
 from dsmnet_ros.geometry.se3 import transform_points
+from dsmnet_ros.options import Options, leaf
 from dsmnet_ros.pipeline.backend import Backend, Window, WindowResult, register_backend
 from dsmnet_ros.pipeline.map_fusion import voxel_downsample
 
 
 @dataclass
-class PassthroughOptions:
-    """Options of the passthrough backend.
+class PassthroughOptions(Options):
+    """Options of the passthrough backend."""
 
-    Attributes:
-        voxel_size_m: voxel size of the window cloud (0 keeps every point).
-    """
+    prefix = "backend.passthrough"
 
-    voxel_size_m: float = 0.05
-
-    def validate(self) -> None:
-        if not 0.0 <= self.voxel_size_m <= 10.0:
-            raise ConfigError(f"backend.passthrough.voxel_size_m={self.voxel_size_m} must be in [0, 10]")
+    voxel_size_m: float = leaf(0.05, "voxel size of the window cloud (0 keeps every point)", lo=0.0, hi=10.0)
 
 
 def union_world(window: Window, T_world_sensor: np.ndarray, voxel_size_m: float) -> np.ndarray:
