@@ -212,6 +212,9 @@ class GraphConfig:
         0.0, "... the same test for rotation directions (0: off). Rotations differ by their lever "
         "arms: in a corridor, roll (the cross-section) is pinned 50-100x less than yaw (the walls' "
         "length) and still to ~0.2 deg, so a ratio test there throws away a measured roll", lo=0.0, hi=1.0)
+    registration_max_points: int = _leaf(
+        2500, "a keyframe's points used (evenly subsampled) for its registration information and "
+        "the gate's residuals", lo=50, hi=1_000_000)
     registration_max_distance_m: float = _leaf(
         0.5, "correspondence distance of the registration Hessian and of the consistency gate",
         lo=1e-4, hi=100.0)
@@ -223,7 +226,6 @@ class GraphConfig:
                        "refined pose fits the other keyframes worse (point-to-plane) than its prior")
     gate_margin: float = _leaf(1.0, "the gate accepts a refined pose whose residual is below "
                                "margin x the prior's", lo=0.1, hi=10.0)
-    loop_closure: bool = _leaf(True, "search, verify and add loop-closure factors")
     gate_support_sigma: float = _leaf(
         5.0, "along each direction of its information, a registration step more than this many "
         "odometry sigmas from the odometry's must be supported by the scan: see "
@@ -233,6 +235,7 @@ class GraphConfig:
         "value in that direction, or the direction's information is dropped (the odometry keeps "
         "it): a large correction the scan does not prefer is a registration in a wrong basin (a "
         "16-beam corridor scan that slid back onto its own rings), not a drift", lo=0.0, hi=1.0)
+    loop_closure: bool = _leaf(True, "search, verify and add loop-closure factors")
     loop_radius_m: float = _leaf(10.0, "a keyframe within this distance of an old one is a loop candidate",
                                  lo=0.0, hi=1000.0)
     loop_min_gap_keyframes: int = _leaf(6, "... at least this many keyframes older", lo=1, hi=1_000_000)
@@ -244,11 +247,11 @@ class GraphConfig:
     loop_max_correspondence_m: float = _leaf(2.0, "GICP correspondence distance of loop registration",
                                              lo=1e-4, hi=100.0)
     loop_downsampling_m: float = _leaf(0.25, "GICP downsampling of loop registration", lo=0.0, hi=10.0)
-    loop_inlier_distance_m: float = _leaf(0.2, "a verified loop has its points within this distance "
     loop_coarse_min_path_m: float = _leaf(
         30.0, "the coarse stage (yaw offsets) is tried only for a candidate at least this much path "
         "older: a true revisit, whose prior may have drifted; a local loop a few metres back has "
         "not, and its registration is tried once from the prior", lo=0.0, hi=1e6)
+    loop_inlier_distance_m: float = _leaf(0.2, "a verified loop has its points within this distance "
                                           "of the submap ...", lo=1e-5, hi=100.0)
     loop_min_inlier_ratio: float = _leaf(0.6, "... for at least this fraction of them", lo=0.0, hi=1.0)
     loop_effective_points: float = _leaf(200.0, "independent correspondences a verified loop "
@@ -262,12 +265,12 @@ class GraphConfig:
     refuse_translation_m: float = _leaf(0.02, "a keyframe whose optimised pose moved this far since it "
                                         "was fused is re-fused into the map", lo=0.0, hi=100.0)
     refuse_rotation_deg: float = _leaf(0.2, "... or turned this much (deg)", lo=0.0, hi=180.0)
-
     refuse_max_keyframes: int = _leaf(
         12, "at most this many moved keyframes are re-fused per window, the most moved first (0: "
         "all): a loop closure that moves the whole trajectory straightens the map over the next "
         "windows instead of stalling one; the end of input (refine-bag, save_map) re-fuses the rest",
         lo=0, hi=1_000_000)
+
 
 #: values of the top-level ``profile`` leaf (config/profiles/<name>.yaml, 'auto' chooses one)
 PROFILE_CHOICES = ("auto", "object", "vehicle")
