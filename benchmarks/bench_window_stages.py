@@ -94,13 +94,11 @@ def run_backend(backend: str, drive, frames: int, timer: StageTimer, extra: dict
     config = RefinerConfig()
     config.profile = "vehicle"
     config.backend.name = backend
-    for key, value in extra.items():
-        section, leaf = key.rsplit(".", 1)
-        obj = config
-        for part in section.split("."):
-            obj = getattr(obj, part)
-        setattr(obj, leaf, type(getattr(obj, leaf))(value))
-    core = RefinerCore(config)
+    if extra:  # dotted keys as refine-bag --set takes them (backend options included)
+        from dsmnet_ros.config import apply_flat
+
+        apply_flat(config, {key: _parse_value(value) for key, value in extra.items()})
+    core = RefinerCore(config.validate())
     D = drive.lap_motion()
     items = []  # per cloud: (service s, produced a window, stage seconds)
     for k in range(frames):
@@ -236,5 +234,16 @@ def main() -> int:
     return 0
 
 
+def _parse_value(text: str):
+    """'3' -> 3, '0.35' -> 0.35, 'true' -> True, anything else the string."""
+    import json
+
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
 if __name__ == "__main__":
     sys.exit(main())
+

@@ -83,15 +83,16 @@ refiner:
       registration_degenerate_sigma_m: 0.02
       registration_degenerate_sigma_deg: 1.0
       registration_degenerate_ratio: 0.05
-      registration_max_distance_m: 0.5
       registration_degenerate_ratio_rot: 0.0
+      registration_max_points: 2500
+      registration_max_distance_m: 0.5
       registration_kernel: "cauchy"
       registration_kernel_k: 3.0
       gate: true
       gate_margin: 1.0
-      loop_closure: true
       gate_support_sigma: 5.0
       gate_support_gain: 0.9
+      loop_closure: true
       loop_radius_m: 10.0
       loop_min_gap_keyframes: 6
       loop_min_path_m: 3.0
@@ -99,8 +100,8 @@ refiner:
       loop_submap_keyframes: 5
       loop_max_correspondence_m: 2.0
       loop_downsampling_m: 0.25
-      loop_inlier_distance_m: 0.2
       loop_coarse_min_path_m: 30.0
+      loop_inlier_distance_m: 0.2
       loop_min_inlier_ratio: 0.6
       loop_effective_points: 200.0
       loop_max_chi2: 30.0
@@ -109,8 +110,8 @@ refiner:
       extra_iterations: 1
       refuse_translation_m: 0.02
       refuse_rotation_deg: 0.2
-    backend:
       refuse_max_keyframes: 12
+    backend:
       # gicp by default. dsmnet (the trained model in dsmnet_ros/model/weights) is opt-in:
       # with the shipped weights it makes maps worse than the raw odometry on our benchmark
       # (docs/RESULTS.md). Others: passthrough, mls, balm. Every backend's options are ROS

@@ -72,3 +72,4 @@ refiner:
       refuse_rotation_deg: 0.2
       refuse_max_keyframes: 12
       loop_effective_points: 200.0
+      gate_support_sigma: 5.0

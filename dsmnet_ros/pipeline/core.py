@@ -579,7 +579,7 @@ class RefinerCore:
                 continue
             after = align(keyframes[j].points_sensor, T_refined[j], target_refined,
                           max_distance_m=g.registration_max_distance_m, point_sigma_m=g.registration_point_sigma_m,
-                          effective_points=g.registration_effective_points)
+                          effective_points=g.registration_effective_points, max_points=g.registration_max_points)
             before = None
             if g.gate:
                 same_target = np.allclose(T_refined[:j], priors[:j], rtol=0.0, atol=1e-9)
@@ -587,7 +587,7 @@ class RefinerCore:
                 if target_prior is not None:
                     before = align(keyframes[j].points_sensor, priors[j], target_prior,
                                    max_distance_m=g.registration_max_distance_m, point_sigma_m=1.0,
-                                   effective_points=1.0)
+                                   effective_points=1.0, max_points=g.registration_max_points)
                     worse = (after.residual_m > g.gate_margin * before.residual_m + 1e-9
                              or after.inlier_ratio + 0.05 < before.inlier_ratio)
                     if worse:
@@ -649,7 +649,8 @@ class RefinerCore:
                 continue
             T_alt = self.graph.step_from_tangent(i_kf, j_kf, xi - along * e)
             alt = align(keyframes[j].points_sensor, T_refined[j - 1] @ T_alt, target,
-                        max_distance_m=g.registration_max_distance_m, point_sigma_m=1.0, effective_points=1.0)
+                        max_distance_m=g.registration_max_distance_m, point_sigma_m=1.0, effective_points=1.0,
+                        max_points=g.registration_max_points)
             if after.residual_m <= g.gate_support_gain * alt.residual_m:
                 continue
             info = info - w[k] * np.outer(e, e)
