@@ -180,3 +180,31 @@ def test_keyframe_map_refuses_moved_keyframes_and_fuses_each_once():
     a, b = kmap.points(), fresh.points()
     assert a.shape == b.shape
     np.testing.assert_allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=1e-5)
+
+
+def test_keyframe_map_refuse_budget_moves_the_most_moved_first_and_catches_up():
+    """With ``max_refuse`` = 2, a loop closure that moves 5 keyframes re-fuses the 2 that moved
+    most now, the rest at the next updates; then the map equals a fresh fusion at the new poses."""
+    rng = np.random.default_rng(4)
+    clouds = [rng.uniform(-1, 1, (400, 3)).astype(np.float32) for _ in range(6)]
+    kmap = KeyframeMap(0.05, 10**6, refuse_translation_m=0.01, refuse_rotation_deg=0.1)
+    for c in clouds:
+        kmap.add_keyframe(c)
+    poses = np.stack([exp_se3(np.array([0, 0, 0.1 * i, i * 0.5, 0, 0])) for i in range(6)])
+    kmap.update(poses, max_refuse=2)
+    assert kmap.pending_refuse == 0, "new keyframes are always fused, whatever the budget"
+    moved = poses.copy()
+    shifts = [0.0, 0.05, 0.30, 0.10, 0.40, 0.20]  # keyframe 4 moved most, then 2, then 5
+    for i, d in enumerate(shifts):
+        moved[i] = moved[i] @ exp_se3(np.array([0, 0, 0, d, 0, 0]))
+    assert kmap.update(moved, max_refuse=2) == 2 and kmap.pending_refuse == 3
+    assert np.allclose(kmap._fused_T[4], moved[4]) and np.allclose(kmap._fused_T[2], moved[2])
+    assert np.allclose(kmap._fused_T[5], poses[5]), "a less moved keyframe waits"
+    assert kmap.update(moved, max_refuse=2) == 2 and kmap.pending_refuse == 1
+    assert kmap.update(moved, max_refuse=2) == 1 and kmap.pending_refuse == 0
+    fresh = KeyframeMap(0.05, 10**6, refuse_translation_m=0.01, refuse_rotation_deg=0.1)
+    for c in clouds:
+        fresh.add_keyframe(c)
+    fresh.update(moved)
+    np.testing.assert_allclose(np.sort(kmap.points(), axis=0), np.sort(fresh.points(), axis=0), atol=1e-5)
+    assert kmap.counts().sum() == fresh.counts().sum()

@@ -629,6 +629,7 @@ class RefinerNode(Node):
         older than the trajectory) unless the snapshot's map was empty or never read out."""
         if self._core_lock.acquire(blocking=False):
             try:
+                self.session.settle_map()  # the map as the snapshot's poses have it, exactly
                 return self._snapshot, self._read_map(), self.session.surface_view()
             finally:
                 self._core_lock.release()

@@ -233,6 +233,12 @@ class RefinerSession:
         """Changes whenever the map does (resets, a new map object, new or re-fused voxels)."""
         return self._core.map_version()
 
+    def settle_map(self) -> None:
+        """Re-fuse every keyframe the per-window budget left at an old pose
+        (``graph.refuse_max_keyframes``), so the map matches the trajectory exactly; a save does
+        this first. Owner thread."""
+        self._core.settle_map()
+
     def map_view(self) -> MapView:
         """The map read out (points and counts in one pass), again only when it changed:
         O(voxels log voxels) when it did, O(1) when not. Owner thread."""
