@@ -126,6 +126,10 @@ def test_refine_bag_writes_the_surface_ply_beside_the_map(tmp_path: Path) -> Non
     assert len(surface["points"]) > 100 and np.isfinite(surface["points"]).all()
     assert "count" in surface and surface["count"].min() >= 1
     assert not list(tmp_path.glob("*partial*"))
+    with open_bag(out) as bag:  # the node's ~/surface, once, in the output bag too
+        (surface_record,) = list(bag.messages(topics=["/refiner/surface"]))
+        assert surface_record.message.header.frame_id == "map"
+        assert surface_record.message.width == len(surface["points"])
 
     core = RefinerCore(small_config(**{"backend.name": "mls"}))
     events = [(int(s), 0, k) for k, s in enumerate(data["odom_stamps"])] + \

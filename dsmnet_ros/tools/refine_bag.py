@@ -15,8 +15,9 @@ Outputs (each complete or absent; nothing is left behind when the run fails or i
 * ``OUT`` -- an MCAP (one ``.mcap`` file, or a rosbag2 directory if OUT has no ``.mcap`` suffix)
   with the node's output topics under ``--namespace`` (default ``/refiner``): ``cloud`` (each
   refined window cloud, map frame), ``path`` (refined keyframe poses after each window),
-  ``odometry`` (every input odometry pose moved into the map frame) and ``map`` (the final
-  voxel-fused map, once); with ``--copy-input`` the input topics too;
+  ``odometry`` (every input odometry pose moved into the map frame), ``map`` (the final
+  voxel-fused map, once) and ``surface`` (the final fused backend surfaces, once); with
+  ``--copy-input`` the input topics too;
 * ``--map`` -- the map as binary PLY (x, y, z, count per voxel), as the node's ``~/save_map``;
 * ``--surface`` -- the surface (the backends' fused window surfaces: DSMNet's PCS samples, MLS
   points; the node's ``~/surface``) as binary PLY of the same layout, as ``~/save_map``'s
@@ -211,8 +212,10 @@ class _OutputTopics:
         ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
         self.cloud_topic, self.path_topic = f"{ns}/cloud", f"{ns}/path"
         self.odom_topic, self.map_topic = f"{ns}/odometry", f"{ns}/map"
+        self.surface_topic = f"{ns}/surface"
         for topic, msgtype in ((self.cloud_topic, CLOUD_TYPE), (self.path_topic, PATH_TYPE),
-                               (self.odom_topic, ODOM_TYPE), (self.map_topic, CLOUD_TYPE)):
+                               (self.odom_topic, ODOM_TYPE), (self.map_topic, CLOUD_TYPE),
+                               (self.surface_topic, CLOUD_TYPE)):
             writer.add_topic(topic, msgtype)
 
     def cloud(self, record_ns: int, stamp_ns: int, points_map: np.ndarray, topic: str | None = None) -> None:
@@ -337,6 +340,7 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                 write_ply(map_path, view.points, count=view.counts)
                 written.append(map_path)
                 surface = session.surface_view()
+                out.cloud(last_record_ns, final_stamp, surface.points, topic=out.surface_topic)
                 write_ply(surface_path, surface.points, count=surface.counts)
                 written.append(surface_path)
                 write_tum(trajectory_path, stamps, poses)
