@@ -208,3 +208,51 @@ def test_keyframe_map_refuse_budget_moves_the_most_moved_first_and_catches_up():
     fresh.update(moved)
     np.testing.assert_allclose(np.sort(kmap.points(), axis=0), np.sort(fresh.points(), axis=0), atol=1e-5)
     assert kmap.counts().sum() == fresh.counts().sum()
+
+
+def _blocks_world(seed: int = 5) -> np.ndarray:
+    """A 60 m x 60 m yard: ground plus the walls of 14 random blocks (for loop registration)."""
+    rng = np.random.default_rng(seed)
+    parts = [np.column_stack([rng.uniform(-30, 30, 6000), rng.uniform(-30, 30, 6000), np.zeros(6000)])]
+    for _ in range(14):
+        cx, cy = rng.uniform(-25, 25, 2)
+        sx, sy, h = rng.uniform(1.0, 4.0), rng.uniform(1.0, 4.0), rng.uniform(2.0, 5.0)
+        n = 1500
+        t, z, side = rng.uniform(-1, 1, n), rng.uniform(0, h, n), rng.integers(0, 4, n)
+        x = np.where(side < 2, cx + np.where(side == 0, -sx, sx), cx + t * sx)
+        y = np.where(side < 2, cy + t * sy, cy + np.where(side == 2, -sy, sy))
+        parts.append(np.column_stack([x, y, z]))
+    return np.concatenate(parts)
+
+
+def test_a_drifted_revisit_is_tried_before_local_loops_and_closes():
+    """Around a 20 m square whose odometry ends 3.8 m from where it started (a yaw bias), the
+    return to the start must be tried as a loop although local candidates a few metres back are
+    nearer (seen on a drifting street loop: the revisit was never tried, and 8 m of end-to-start
+    error stayed), and it must verify."""
+    from dsmnet_ros.pipeline.loops import LoopDetector
+
+    world = _blocks_world()
+    gt = _square(n_side=10, side_m=20.0)  # 41 poses, the last at the start
+    odom = _drifted(gt, yaw_deg_per_step=0.4, scale=1.0)
+    clouds = []
+    for T in gt:
+        local = transform_points(invert(T), world)
+        clouds.append(local[np.linalg.norm(local[:, :2], axis=1) < 25.0].astype(np.float32))
+    config = GraphConfig(loop_every_keyframes=1, loop_min_gap_keyframes=1, loop_min_path_m=1.5,
+                         loop_coarse_min_path_m=30.0, loop_max_correspondence_m=2.0,
+                         loop_downsampling_m=0.25, loop_inlier_distance_m=0.2)
+    detector = LoopDetector(config)
+    for k in range(len(odom)):
+        detector.add_keyframe(odom[k - 1] if k else None, odom[k])
+    query = len(odom) - 1
+    assert np.linalg.norm(odom[query][:3, 3] - odom[0][:3, 3]) > 3.5, "the case needs a drifted return"
+    d_revisit = np.linalg.norm(odom[0][:3, 3] - odom[query][:3, 3])
+    assert np.linalg.norm(odom[query - 1][:3, 3] - odom[query][:3, 3]) < d_revisit, \
+        "a local candidate (the keyframe before) must be nearer than the revisit"
+    old = detector.candidate(query, odom)
+    assert old is not None and old <= 2, f"the revisit must come first, got keyframe {old}"
+    loop = detector.try_close(query, odom, lambda i: clouds[i])
+    assert loop is not None, "the drifted revisit did not verify"
+    T_true = invert(gt[loop.old]) @ gt[query]
+    assert np.linalg.norm(loop.T_old_new[:3, 3] - T_true[:3, 3]) < 0.2

@@ -66,6 +66,7 @@ refiner:
       registration_sigma_min_m: 0.0005
       registration_degenerate_sigma_m: 0.01
       registration_max_distance_m: 0.05
+      registration_max_points: 2500
       loop_radius_m: 0.8
       loop_min_gap_keyframes: 10
       loop_min_path_m: 1.0

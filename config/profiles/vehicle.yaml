@@ -54,13 +54,14 @@ refiner:
       registration_sigma_min_m: 0.002
       registration_degenerate_sigma_m: 0.02
       registration_max_distance_m: 0.5
+      registration_max_points: 1200
       loop_radius_m: 10.0
       loop_min_gap_keyframes: 6
       loop_min_path_m: 3.0
-      loop_every_keyframes: 2
+      loop_every_keyframes: 3
       loop_submap_keyframes: 5
       loop_max_correspondence_m: 2.0
-      loop_downsampling_m: 0.25
+      loop_downsampling_m: 0.35
       loop_coarse_min_path_m: 30.0
       loop_inlier_distance_m: 0.2
       loop_min_inlier_ratio: 0.6
@@ -68,7 +69,7 @@ refiner:
       anchor_per_m: 0.01
       anchor_sigma_deg: 0.5
       anchor_deg_per_m: 0.1
-      refuse_translation_m: 0.02
+      refuse_translation_m: 0.05
       refuse_rotation_deg: 0.2
       refuse_max_keyframes: 12
       loop_effective_points: 200.0

@@ -72,6 +72,14 @@ class LoopDetector:
             return None
         d = np.linalg.norm(estimates[: last_old + 1, :3, 3] - estimates[query, :3, 3], axis=1)
         d = np.where(old_ok, d, np.inf)
+        # a revisit (far back along the path) comes first: a local loop a few metres back is
+        # always nearer, and would otherwise keep the drifted return to an old place from ever
+        # being tried
+        revisit = (self._path_m[query] - path) >= c.loop_coarse_min_path_m
+        d_revisit = np.where(revisit, d, np.inf)
+        best = int(np.argmin(d_revisit))
+        if d_revisit[best] <= c.loop_radius_m:
+            return best
         best = int(np.argmin(d))
         if not d[best] <= c.loop_radius_m:
             return None
@@ -93,7 +101,13 @@ class LoopDetector:
         if len(submap) < 20 or len(source) < 20:
             return None
         coarse = self._path_m[query] - self._path_m[old] >= c.loop_coarse_min_path_m
-        result = self._register(submap, source, estimates[query], coarse=coarse)
+        # a revisit is also tried from the old keyframe's place (the query's estimated heading):
+        # after a drift of several metres, the vehicle is back where it was, not where the
+        # drifted estimate puts it
+        snap = estimates[query].copy()
+        snap[:3, 3] = estimates[old][:3, 3]
+        result = self._register(submap, source, estimates[query], coarse=coarse,
+                                alternative=snap if coarse else None)
         if result is None:
             return None
         T_map_query, inlier_ratio, residual, information = result
@@ -101,7 +115,8 @@ class LoopDetector:
         T_old_new = invert(estimates[old]) @ T_map_query
         return LoopCandidate(old, query, T_old_new, information, inlier_ratio, residual)
 
-    def _register(self, target_world: np.ndarray, source: np.ndarray, T_init: np.ndarray, *, coarse: bool = True):
+    def _register(self, target_world: np.ndarray, source: np.ndarray, T_init: np.ndarray, *, coarse: bool = True,
+                  alternative: np.ndarray | None = None):
         c = self.config
         if len(target_world) < NORMAL_NEIGHBOURS + 1:
             return None  # prepare_target would give None: no loop
@@ -111,12 +126,15 @@ class LoopDetector:
         # small_gicp.align rebuilt them on every try; same result, geometry.gicp_prep)
         target_gicp = gicp_prep.prepare(target_world, c.loop_downsampling_m)
         source_gicp = gicp_prep.prepare(source, c.loop_downsampling_m)
-        centre = transform_points(T_init, source).mean(axis=0)
-        for yaw in (COARSE_YAWS_DEG if coarse else COARSE_YAWS_DEG[:1]):
-            # rotate the prior about the scan's centre, so a yaw hypothesis does not also shift it
+        starts = [T_init] if alternative is None else [T_init, np.asarray(alternative, dtype=np.float64)]
+        hypotheses = [(yaw, start) for yaw in (COARSE_YAWS_DEG if coarse else COARSE_YAWS_DEG[:1])
+                      for start in starts]
+        for yaw, start in hypotheses:
+            # rotate the start about the scan's centre, so a yaw hypothesis does not also shift it
+            centre = transform_points(start, source).mean(axis=0)
             R = make_T(_rz(np.radians(yaw)))
             shift = make_T(translation=centre) @ R @ make_T(translation=-centre)
-            init = shift @ T_init
+            init = shift @ start
             res = gicp_prep.align(target_gicp, source_gicp, init, max_correspondence_m=c.loop_max_correspondence_m,
                                   max_iterations=30)
             if not res.converged:
@@ -132,7 +150,7 @@ class LoopDetector:
             if best is None or a.inlier_ratio > best[1]:
                 best = (T, a.inlier_ratio, a.residual_m, a.information)
             if a.inlier_ratio >= c.loop_min_inlier_ratio and yaw == 0.0:
-                break  # the prior itself verifies: no coarse search needed
+                break  # a start itself verifies: no coarse search needed
         if best is None or best[1] < c.loop_min_inlier_ratio:
             return None
         return best
