@@ -256,3 +256,40 @@ def test_a_drifted_revisit_is_tried_before_local_loops_and_closes():
     assert loop is not None, "the drifted revisit did not verify"
     T_true = invert(gt[loop.old]) @ gt[query]
     assert np.linalg.norm(loop.T_old_new[:3, 3] - T_true[:3, 3]) < 0.2
+
+
+def test_the_surface_follows_the_optimised_poses_after_a_loop_closure():
+    """Each window's backend surface hangs on its first keyframe: once a loop closure has moved
+    the early keyframes, the surface output equals the window surfaces fused afresh under the
+    final poses (not where they were placed when their windows ran)."""
+    from pipeline_scene import make_loop_capture
+
+    from dsmnet_ros.config import RefinerConfig, apply_flat
+    from dsmnet_ros.pipeline.core import RefinerCore
+
+    capture = make_loop_capture(90)
+    params = {"keyframes.min_translation_m": 0.3, "backend.name": "gicp", "profile": "vehicle",
+              "graph.refuse_translation_m": 0.001}
+    core = RefinerCore(apply_flat(RefinerConfig(), params).validate())
+    outputs = []
+    for i in range(len(capture.stamps_ns)):
+        outputs += core.add_odometry(capture.stamps_ns[i], capture.T_odom_sensor[i])
+        outputs += core.add_cloud(capture.stamps_ns[i], capture.clouds_sensor[i])
+    outputs += core.flush()
+    assert core.counters.loop_closures >= 1
+    stamps, final = core.trajectory()
+    index = {int(s): i for i, s in enumerate(stamps)}
+    moved = [np.linalg.norm(final[index[int(o.stamps_ns[0])]][:3, 3] - o.T_map_sensor[0][:3, 3]) for o in outputs]
+    assert max(moved) > 0.0015, "the case needs a window whose anchor moved (beyond 1 mm) after it ran"
+    assert core.surface.refused > 0, "surfaces whose keyframe moved must have been re-fused"
+    anchors = final[np.asarray(core._surface_anchors)]
+    fused = core.surface._fused_T[: core.surface.keyframes]
+    # every surface sits at its keyframe's final pose, up to the re-fusion threshold (1 mm)
+    assert np.abs(fused[:, :3, 3] - anchors[:, :3, 3]).max() <= 0.001 + 1e-9
+    fresh = KeyframeMap(core.surface.voxel_size_m, 10**7, refuse_translation_m=0.001, refuse_rotation_deg=0.2)
+    for i in range(core.surface.keyframes):
+        fresh.add_keyframe(core.surface.cloud(i))
+    fresh.update(fused)
+    got, want = core.surface_points(), fresh.points()
+    assert got.shape == want.shape
+    np.testing.assert_allclose(np.sort(got, axis=0), np.sort(want, axis=0), atol=1e-4)

@@ -63,7 +63,7 @@ from dsmnet_ros.pipeline import stream_time
 from dsmnet_ros.pipeline.backend import Backend, Window, make_backend
 from dsmnet_ros.pipeline.graph import GraphStats, PoseGraph
 from dsmnet_ros.pipeline.information import align, prepare_target
-from dsmnet_ros.pipeline.keyframe_map import KeyframeMap, make_voxel_map
+from dsmnet_ros.pipeline.keyframe_map import KeyframeMap
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
 from dsmnet_ros.pipeline.loops import LoopDetector
 from dsmnet_ros.pipeline.profiles import ProfileChoice, ProfileHook
@@ -176,9 +176,13 @@ class RefinerCore:
         self.graph = PoseGraph(c.graph)
         self._fused_upto = 0  # keyframes 0.._fused_upto-1 are in the map
         self.loops = LoopDetector(c.graph)
-        # the backends' window surfaces (PCS, MLS, or the window union), fused as they come: the
-        # surface output, beside the raw keyframe map
-        self.surface = make_voxel_map(c.map.voxel_size_m, c.map.max_voxels)
+        # the backends' window surfaces (PCS, MLS, or the window union): the surface output,
+        # beside the raw keyframe map. Each is stored in its window's first keyframe's frame and
+        # follows that keyframe's optimised pose, as the map's keyframes do
+        self.surface = KeyframeMap(c.map.voxel_size_m, c.map.max_voxels,
+                                   refuse_translation_m=c.graph.refuse_translation_m,
+                                   refuse_rotation_deg=c.graph.refuse_rotation_deg)
+        self._surface_anchors: list[int] = []  # per stored surface: the keyframe it hangs on
         self._odom_covariance: np.ndarray | None = None
         self._pending: collections.deque[_PendingCloud] = collections.deque()
         self._traj_stamps: list[int] = []
@@ -298,8 +302,11 @@ class RefinerCore:
         if self._fused_upto == 0:
             return
         before = self.map.refused
-        self.map.update(self.graph.estimates(), upto=self._fused_upto)
+        estimates = self.graph.estimates()
+        self.map.update(estimates, upto=self._fused_upto)
         self.counters.refused_keyframes += self.map.refused - before
+        if self._surface_anchors:
+            self.surface.update(estimates[np.asarray(self._surface_anchors)])
 
     # ---- outputs -----------------------------------------------------------------------------
     @property
@@ -325,8 +332,9 @@ class RefinerCore:
 
     def surface_points(self) -> np.ndarray:
         """(M, 3) float32 refined surface: every window's backend output (DSMNet's PCS samples,
-        MLS-projected points, or the window's union) voxel-fused in the map frame, placed by the
-        graph's pose of the window's first keyframe when the window ran."""
+        MLS-projected points, or the window's union) voxel-fused in the map frame, each carried
+        by the optimised pose of its window's first keyframe: a loop closure moves it with the
+        map (re-fused like the map's keyframes, within the same per-window budget)."""
         return self.surface.points()
 
     def map_counts(self) -> np.ndarray:
@@ -552,7 +560,10 @@ class RefinerCore:
         # the backend's window surface, carried rigidly onto the graph's pose of the window's anchor
         T_fix = T_map_sensor[0] @ invert(T_refined[0])
         points_map = transform_points(T_fix, points_map.astype(np.float64)).astype(np.float32)
-        self.surface.insert(points_map)
+        self.surface.add_keyframe(transform_points(invert(T_map_sensor[0]), points_map.astype(np.float64)))
+        self._surface_anchors.append(keyframes[0].index)
+        self.surface.update(estimates[np.asarray(self._surface_anchors)],
+                            max_refuse=self.config.graph.refuse_max_keyframes)
         self.counters.windows += 1
         info["graph_update_s"] = stats.last_update_s
         output = WindowOutput(
@@ -686,6 +697,14 @@ class RefinerCore:
     def map_size(self) -> int:
         """Voxels in the map, O(1)."""
         return len(self.map)
+
+    def surface_version(self) -> tuple[int, int, int]:
+        """(resets, id of the surface object, its version): changes whenever the surface does."""
+        return (self.counters.resets, id(self.surface), self.surface.version)
+
+    def surface_readout(self):
+        """The surface's voxels read in one pass (``.points``, ``.counts``)."""
+        return self.surface.voxels.read()
 
     def map_readout(self) -> tuple[np.ndarray, np.ndarray]:
         """The map's (M, 3) float32 points and (M,) counts, in voxel-key order, read in one pass."""

@@ -259,7 +259,7 @@ class RefinerSession:
     def surface_version(self) -> tuple[int, int, int]:
         """Changes whenever the surface may have: a reset, a new surface object, a window
         (every window inserts its backend output)."""
-        return (self._core.counters.resets, id(self._core.surface), self._core.counters.windows)
+        return self._core.surface_version()
 
     def surface_view(self) -> MapView:
         """The surface (:meth:`surface_points`, with the points fused per voxel) read out, again
@@ -267,7 +267,7 @@ class RefinerSession:
         version = self.surface_version
         view = self._surface_view
         if view is None or view.version != version:
-            voxels = self._core.surface.read()
+            voxels = self._core.surface_readout()
             view = MapView(version, voxels.points, voxels.counts.astype(np.uint32))
             self._surface_view = view
         return view
