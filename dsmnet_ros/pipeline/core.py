@@ -407,7 +407,7 @@ class RefinerCore:
         elif verdict.missing:
             self.counters.drops["transport_gap"] += verdict.missing
             self._event("transport_gap", f"{what} stream: about {verdict.missing} message(s) lost in "
-                        f"transport before {stamp_ns} ns (a {(stamp_ns - newest_ns) / 1e9:.3f} s step, "
+                        f"transport before {stamp_ns} ns (a {(stamp_ns - (newest_ns or 0)) / 1e9:.3f} s step, "
                         f"period {verdict.period_ns / 1e6:.1f} ms)")
         return True
 
@@ -428,6 +428,7 @@ class RefinerCore:
                 self._drop(reason, f"cloud at {cloud.stamp_ns} ns: {reason.replace('_', ' ')} "
                            f"(odometry {self._odom_span()})")
                 continue
+            assert lookup.T_odom_sensor is not None  # status "ok" carries a pose
             output = self._process(cloud, lookup.T_odom_sensor)
             if output is not None:
                 outputs.append(output)
@@ -441,6 +442,7 @@ class RefinerCore:
     def _deskew(self, cloud: _PendingCloud, T_odom_sensor: np.ndarray, points_sensor: np.ndarray) -> np.ndarray:
         """Move each point into the sensor frame at the cloud stamp using its own time's pose."""
         times = cloud.point_times_s
+        assert times is not None  # deskew runs only for clouds with point times
         lo, hi = float(times.min()), float(times.max())
         if hi - lo <= 0:
             return points_sensor
@@ -615,12 +617,13 @@ class RefinerCore:
                 continue  # the backend kept this keyframe's prior step (a rejected registration)
             information = after.information
             if before is not None and g.gate_support_sigma > 0:
-                information = self._supported_information(keyframes, j, T_refined, T_rel, target_refined,
-                                                          after, information)
-                if information is None:
+                supported = self._supported_information(keyframes, j, T_refined, T_rel, target_refined,
+                                                        after, information)
+                if supported is None:
                     rejected += 1
                     self.counters.gate_rejected += 1
                     continue
+                information = supported
             T_rel = self.graph.add_registration(keyframes[j - 1].index, keyframes[j].index, T_rel,
                                                 information)
             # start the new keyframe where its registration put it, relative to the window's

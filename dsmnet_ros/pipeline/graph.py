@@ -365,7 +365,8 @@ class PoseGraph:
 
     def odometry_sigmas_of(self, index: int) -> np.ndarray | None:
         """(6,) sigmas (rotation first) of the odometry factor into keyframe ``index``."""
-        return None if self._odom_sigmas[index] is None else self._odom_sigmas[index].copy()
+        sigmas = self._odom_sigmas[index]
+        return None if sigmas is None else sigmas.copy()
 
     def step_tangent(self, i: int, j: int, T_i_j: np.ndarray) -> np.ndarray:
         """``log(T_odom_i_j^-1 T_i_j)``: a relative pose as a (6,) tangent vector (rotation
@@ -440,7 +441,8 @@ class PoseGraph:
         estimate = self._isam.calculateEstimate()
         total = float(self._isam.getFactorsUnsafe().error(estimate))
         for index, T_input, sigmas, robust in self._anchors:
-            xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ matrix(estimate.atPose3(key(index)))))).reshape(6)
+            T_est = matrix(estimate.atPose3(key(index)))
+            xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ T_est))).reshape(6)
             r2 = float(np.sum((xi / sigmas) ** 2))
             k = self.config.anchor_kernel_k  # the anchors' loss, as gtsam counts it
             total -= 0.5 * k * k * float(np.log1p(r2 / (k * k))) if robust else 0.5 * r2

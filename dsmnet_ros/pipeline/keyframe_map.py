@@ -23,6 +23,7 @@ from __future__ import annotations
 import collections
 import os
 import tempfile
+import typing
 
 import numpy as np
 
@@ -146,7 +147,7 @@ class _CloudStore:
         self._resident = int(resident)
         self._memory: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
         self._offsets: list[tuple[int, int]] = []  # (byte offset, points) of every cloud
-        self._file = None
+        self._file: typing.IO[bytes] | None = None
         self._end = 0
 
     def __len__(self) -> int:
@@ -157,6 +158,7 @@ class _CloudStore:
         index = len(self._offsets)
         if self._file is None:
             self._file = tempfile.TemporaryFile(prefix="dsmnet_keyframes_")
+        assert self._file is not None
         os.pwrite(self._file.fileno(), cloud.tobytes(), self._end)
         self._offsets.append((self._end, len(cloud)))
         self._end += cloud.nbytes
@@ -171,6 +173,7 @@ class _CloudStore:
         if cloud is not None:
             return cloud
         offset, n = self._offsets[index]
+        assert self._file is not None  # every appended cloud is in the file
         data = os.pread(self._file.fileno(), 12 * n, offset)
         return np.frombuffer(data, dtype=np.float32).reshape(n, 3)
 

@@ -55,7 +55,8 @@ class LoopDetector:
         self.attempts = self.verified = 0
 
     def add_keyframe(self, T_map_sensor_prev: np.ndarray | None, T_map_sensor: np.ndarray) -> None:
-        step = 0.0 if T_map_sensor_prev is None else float(np.linalg.norm(T_map_sensor[:3, 3] - T_map_sensor_prev[:3, 3]))
+        step = (0.0 if T_map_sensor_prev is None
+                else float(np.linalg.norm(T_map_sensor[:3, 3] - T_map_sensor_prev[:3, 3])))
         self._path_m.append((self._path_m[-1] if self._path_m else 0.0) + step)
 
     def candidate(self, query: int, estimates: np.ndarray) -> int | None:
@@ -144,6 +145,8 @@ class LoopDetector:
                 continue
             if target is None:
                 target = prepare_target(target_world)
+                if target is None:
+                    return None  # too few target points (checked above; for the type checker)
             a = align(source, T, target, max_distance_m=c.loop_inlier_distance_m,
                       point_sigma_m=c.registration_point_sigma_m,
                       effective_points=c.loop_effective_points)
