@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dsmnet_ros.errors import InputFileError
-from dsmnet_ros.io.bags import BagError, BagWriter, default_typestore, open_bag
+from dsmnet_ros.io.bags import BagError, BagWriter, default_typestore, open_bag, reliable_qos
 
 TS = default_typestore()
 CLOUD = "sensor_msgs/msg/PointCloud2"
@@ -119,6 +119,44 @@ def test_ros1_bag_is_read_and_converted_to_ros2_cdr(tmp_path: Path) -> None:
     assert ros2_msg.header.frame_id == "velodyne"
     assert (ros2_msg.header.stamp.sec, ros2_msg.header.stamp.nanosec) == (5, 7)
     np.testing.assert_array_equal(cloud_points(ros2_msg), pts)
+
+
+def test_ros1_type_changed_in_ros2_is_migrated_field_by_field(tmp_path: Path) -> None:
+    """sensor_msgs/Range gained ``variance`` in ROS 2: the rest is copied, the new field is 0."""
+    from rosbags.rosbag1 import Writer as Ros1Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ros1 = get_typestore(Stores.ROS1_NOETIC)
+    rng = "sensor_msgs/msg/Range"
+    types = ros1.types
+    header = types["std_msgs/msg/Header"](seq=3, stamp=types["builtin_interfaces/msg/Time"](sec=9, nanosec=1),
+                                          frame_id="sonar")
+    msg = types[rng](header=header, radiation_type=1, field_of_view=0.5, min_range=0.25, max_range=4.0, range=1.5)
+    with Ros1Writer(tmp_path / "r.bag") as writer:
+        conn = writer.add_connection("/range", rng, typestore=ros1)
+        writer.write(conn, 1_000, ros1.serialize_ros1(msg, rng))
+    with open_bag(tmp_path / "r.bag") as bag:
+        (record,) = list(bag.messages())
+        out = TS.deserialize_cdr(record.cdr, rng)
+    assert (out.header.frame_id, out.header.stamp.sec, out.header.stamp.nanosec) == ("sonar", 9, 1)
+    assert (out.radiation_type, out.field_of_view, out.min_range, out.max_range, out.range) == (1, 0.5, 0.25, 4.0, 1.5)
+    assert out.variance == 0.0
+
+
+@pytest.mark.parametrize("name", ["one.mcap", "dir_mcap", "dir_sqlite3"])
+def test_offered_qos_profiles_read_back(tmp_path: Path, name: str) -> None:
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    latched = Qos(QosHistory.KEEP_ALL, 0, QosReliability.BEST_EFFORT, QosDurability.TRANSIENT_LOCAL,
+                  QosTime(2147483647, 4294967295), QosTime(1, 2), QosLiveliness.MANUAL_BY_TOPIC, QosTime(3, 4), True)
+    storage = "sqlite3" if name.endswith("sqlite3") else "mcap"
+    with BagWriter(tmp_path / name, storage=storage) as bag:
+        bag.add_topic("/a", "std_msgs/msg/String")
+        bag.add_topic("/b", "std_msgs/msg/String", qos=[reliable_qos(5), latched])
+        bag.write("/a", 1, TS.types["std_msgs/msg/String"](data="x"))
+    with open_bag(tmp_path / name) as bag:
+        assert bag.topics["/a"].qos == (reliable_qos(),)
+        assert bag.topics["/b"].qos == (reliable_qos(5), latched)
 
 
 def test_bare_storage_file_and_metadata_path_open(tmp_path: Path) -> None:

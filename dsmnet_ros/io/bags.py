@@ -48,6 +48,7 @@ from rosbags.typesys.store import Typestore
 
 from dsmnet_ros.errors import InputFileError
 from dsmnet_ros.io.atomic import atomic_path, deferred_signals
+from dsmnet_ros.io.msg_migrate import ros1_to_cdr_converter
 
 #: Storage plugins BagWriter can write into a rosbag2 directory.
 STORAGES = ("mcap", "sqlite3")
@@ -334,19 +335,10 @@ class BagReader:
                            f"{_one_line(err)}") from err
 
     def _make_ros1_converter(self, msgtype: str) -> Any:
-        from rosbags.convert.converter import is_same_wireformat, migrate_bytes
-
         source = self._typestore
-        target = self._fallback_typestore
-        if msgtype not in source.fielddefs:
+        if source is None or msgtype not in source.fielddefs:
             raise BagError(f"bag {str(self.path)!r}: unknown message type {msgtype!r}")
-        if msgtype not in target.fielddefs:
-            return functools.partial(source.ros1_to_cdr, typename=msgtype)
-        if is_same_wireformat(source, target, msgtype, msgtype):
-            return functools.partial(target.ros1_to_cdr, typename=msgtype)
-        cache: dict[str, object] = {}
-        return functools.partial(migrate_bytes, source, target, msgtype, msgtype, cache,
-                                 src_is2=False, dst_is2=True)
+        return ros1_to_cdr_converter(source, self._fallback_typestore, msgtype)
 
     def ros2_msgtype_known(self, msgtype: str) -> bool:
         """Whether rclpy-side code can expect ``msgtype`` to exist as a ROS 2 Jazzy type."""
@@ -407,7 +399,7 @@ class _McapFileWriter:
                 name=msgtype, encoding="ros2msg", data=msgdef.encode("utf-8"))
         return self._writer.register_channel(
             topic=topic, message_encoding="cdr", schema_id=self._schemas[msgtype],
-            metadata={"offered_qos_profiles": _qos_yaml(qos)})
+            metadata={"offered_qos_profiles": qos_profiles_yaml(qos)})
 
     def write(self, channel_id: int, stamp_ns: int, data: bytes, sequence: int) -> None:
         self._writer.add_message(channel_id=channel_id, log_time=stamp_ns, data=data,
@@ -424,15 +416,31 @@ class _McapFileWriter:
             self._stream.close()
 
 
-def _qos_yaml(qos: Sequence[Qos]) -> str:
-    """QoS profiles in the rosbag2 metadata form (version 9), as YAML text."""
-    from rosbags.rosbag2.metadata import dump_qos_v9
+def qos_profiles_yaml(qos: Sequence[Qos]) -> str:
+    """QoS profiles as the YAML text rosbag2 stores for a topic (``offered_qos_profiles``, metadata v9)."""
     from ruamel.yaml import YAML
 
+    def duration(time: QosTime) -> dict[str, int]:
+        return {"sec": time.sec, "nsec": time.nsec}
+
+    profiles = [
+        {
+            "history": profile.history.name.lower(),
+            "depth": profile.depth,
+            "reliability": profile.reliability.name.lower(),
+            "durability": profile.durability.name.lower(),
+            "deadline": duration(profile.deadline),
+            "lifespan": duration(profile.lifespan),
+            "liveliness": profile.liveliness.name.lower(),
+            "liveliness_lease_duration": duration(profile.liveliness_lease_duration),
+            "avoid_ros_namespace_conventions": profile.avoid_ros_namespace_conventions,
+        }
+        for profile in qos
+    ]
     yaml = YAML(typ="safe")
     yaml.default_flow_style = False
     stream = StringIO()
-    yaml.dump(dump_qos_v9(list(qos)), stream)
+    yaml.dump(profiles, stream)
     return stream.getvalue().strip()
 
 
@@ -495,8 +503,7 @@ class BagWriter:
 
     def _open_rosbag2(self, tmp_path: Path, stack: contextlib.ExitStack) -> Any:
         """rosbags names the storage file after its directory; stage it under the final name."""
-        from rosbags.rosbag2 import StoragePlugin, Writer
-        from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
         with deferred_signals():  # a signal between the two would leave the staging folder behind
             staging = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", suffix=".staging", dir=tmp_path.parent))
