@@ -333,8 +333,9 @@ class RefinerCore:
     def surface_points(self) -> np.ndarray:
         """(M, 3) float32 refined surface: every window's backend output (DSMNet's PCS samples,
         MLS-projected points, or the window's union) voxel-fused in the map frame, each carried
-        by the optimised pose of its window's first keyframe: a loop closure moves it with the
-        map (re-fused like the map's keyframes, within the same per-window budget)."""
+        by the optimised pose of its window's first keyframe. New surfaces are fused as windows
+        run; those whose keyframe a loop closure moved are re-fused by :meth:`settle_map` (a
+        save, the end of input), not per window (a window's surface is several keyframes big)."""
         return self.surface.points()
 
     def map_counts(self) -> np.ndarray:
@@ -564,8 +565,12 @@ class RefinerCore:
         points_map = transform_points(T_fix, points_map.astype(np.float64)).astype(np.float32)
         self.surface.add_keyframe(transform_points(invert(T_map_sensor[0]), points_map.astype(np.float64)))
         self._surface_anchors.append(keyframes[0].index)
+        # a window's surface is the union of its K keyframes (several times a keyframe's cloud:
+        # 20-30 ms to re-fuse at street scale, measured): while streaming only new surfaces are
+        # fused (all moved ones too when the budget is off); settle_map (a save, the end of
+        # input) re-fuses the moved ones
         self.surface.update(estimates[np.asarray(self._surface_anchors)],
-                            max_refuse=self.config.graph.refuse_max_keyframes)
+                            max_refuse=-1 if self.config.graph.refuse_max_keyframes > 0 else 0)
         self.counters.windows += 1
         info["graph_update_s"] = stats.last_update_s
         output = WindowOutput(

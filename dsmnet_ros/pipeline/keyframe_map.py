@@ -94,8 +94,8 @@ class KeyframeMap:
     def update(self, T_map_sensor: np.ndarray, upto: int | None = None, max_refuse: int = 0) -> int:
         """Bring the map in line with poses (N, 4, 4) of keyframes ``0..upto-1`` (default: all
         stored); returns how many keyframes were fused or re-fused. New keyframes are always
-        fused; of the moved ones at most ``max_refuse`` (0: all), the most moved first, are
-        re-fused now (:attr:`pending_refuse` says how many wait for a later update)."""
+        fused; of the moved ones at most ``max_refuse`` (0: all; negative: none), the most moved
+        first, are re-fused now (:attr:`pending_refuse` says how many wait for a later update)."""
         n = len(self._clouds) if upto is None else min(int(upto), len(self._clouds))
         if n == 0:
             return 0
@@ -113,7 +113,10 @@ class KeyframeMap:
             moved = (moved_m > self.refuse_translation_m) | (moved_deg > self.refuse_rotation_deg)
             candidates = idx[moved]
             self.pending_refuse = 0
-            if max_refuse > 0 and len(candidates) > max_refuse:
+            if max_refuse < 0:
+                self.pending_refuse = len(candidates)
+                candidates = candidates[:0]
+            elif max_refuse > 0 and len(candidates) > max_refuse:
                 # the most moved first, in units of the thresholds
                 score = np.maximum(moved_m[moved] / max(self.refuse_translation_m, 1e-12),
                                    moved_deg[moved] / max(self.refuse_rotation_deg, 1e-12))
