@@ -243,6 +243,9 @@ def test_ply_and_tum_writers_raise_typed_errors(tmp_path):
     poses[1, 0, 3] = np.nan
     with pytest.raises(OutputFileError, match="non-finite"):
         write_tum(tmp_path / "a.tum", np.array([1, 2]), poses)
+    # an empty trajectory (a node stopped before its first keyframe) is an empty file, not a crash
+    empty = write_tum(tmp_path / "empty.tum", np.zeros(0, dtype=np.int64), np.zeros((0, 4, 4)))
+    assert empty.read_text() == ""
     (tmp_path / "b.ply").write_text("ply\nformat ascii 1.0\nelement vertex many\nend_header\n")
     with pytest.raises(InputFileError, match="malformed PLY"):
         read_ply(tmp_path / "b.ply")

@@ -17,7 +17,7 @@ def write_tum(path: str | os.PathLike[str], stamps_ns: np.ndarray, poses: np.nda
     if len(stamps_ns) != len(poses):
         raise OutputFileError(f"write_tum: {len(stamps_ns)} stamps for {len(poses)} poses")
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-    bad = np.flatnonzero(~np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1))
+    bad = np.flatnonzero(~np.all(np.isfinite(poses.reshape(len(poses), 16)), axis=1))
     if len(bad):
         raise OutputFileError(f"write_tum {Path(path)}: pose {int(bad[0])} (stamp {int(stamps_ns[bad[0]])} ns) "
                               "has non-finite values")
