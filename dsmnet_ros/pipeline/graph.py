@@ -391,7 +391,7 @@ class PoseGraph:
         T_odom_i_j = invert(self._T_odom[i]) @ self._T_odom[j]
         T_i_j = project_measurement(T_i_j, T_odom_i_j, info)
         if j == i + 1:  # the input's step error against this registration (input_jitter)
-            d = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_odom_i_j) @ T_i_j)), dtype=np.float64).reshape(6)
+            d = self.step_tangent(i, j, T_i_j)
             if self._discrepancies:
                 self._discrepancy_next[-1] = self._last_discrepancy_index == i
             self._discrepancies.append(d)

@@ -102,6 +102,7 @@ class KeyframeMap:
         T_new_all = np.asarray(T_map_sensor[:n], dtype=np.float64)
         fused = self._is_fused[:n]
         todo = np.nonzero(~fused)[0].tolist()
+        self.pending_refuse = 0
         if fused.any():
             idx = np.nonzero(fused)[0]
             T_old = self._fused_T[idx]
@@ -112,7 +113,6 @@ class KeyframeMap:
             moved_deg = np.degrees(np.arccos(cos))
             moved = (moved_m > self.refuse_translation_m) | (moved_deg > self.refuse_rotation_deg)
             candidates = idx[moved]
-            self.pending_refuse = 0
             if max_refuse < 0:
                 self.pending_refuse = len(candidates)
                 candidates = candidates[:0]

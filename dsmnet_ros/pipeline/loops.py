@@ -128,11 +128,12 @@ class LoopDetector:
         target_gicp = gicp_prep.prepare(target_world, c.loop_downsampling_m)
         source_gicp = gicp_prep.prepare(source, c.loop_downsampling_m)
         starts = [T_init] if alternative is None else [T_init, np.asarray(alternative, dtype=np.float64)]
-        hypotheses = [(yaw, start) for yaw in (COARSE_YAWS_DEG if coarse else COARSE_YAWS_DEG[:1])
-                      for start in starts]
-        for yaw, start in hypotheses:
-            # rotate the start about the scan's centre, so a yaw hypothesis does not also shift it
-            centre = transform_points(start, source).mean(axis=0)
+        # each start's scan centre, once: a yaw hypothesis turns the start about it, so that it
+        # does not also shift the scan
+        centres = [transform_points(start, source).mean(axis=0) for start in starts]
+        hypotheses = [(yaw, start, centre) for yaw in (COARSE_YAWS_DEG if coarse else COARSE_YAWS_DEG[:1])
+                      for start, centre in zip(starts, centres)]
+        for yaw, start, centre in hypotheses:
             R = make_T(_rz(np.radians(yaw)))
             shift = make_T(translation=centre) @ R @ make_T(translation=-centre)
             init = shift @ start
