@@ -156,6 +156,15 @@ def test_corridor_roll_is_measured_although_yaw_is_pinned_far_better():
     assert roll_left(GraphConfig()) < 1.0, "the measured roll must win over the odometry's 2 deg error"
     assert roll_left(GraphConfig(registration_degenerate_ratio_rot=0.05)) > 1.8  # the old rule kept it
 
+def _fused_afresh(clouds, poses: np.ndarray, *, voxel_m: float) -> KeyframeMap:
+    """A new map with ``clouds`` fused once under ``poses``: what an incremental map must equal."""
+    fresh = KeyframeMap(voxel_m, 10**7, refuse_translation_m=0.01, refuse_rotation_deg=0.1)
+    for c in clouds:
+        fresh.add_keyframe(c)
+    fresh.update(poses)
+    return fresh
+
+
 def test_keyframe_map_refuses_moved_keyframes_and_fuses_each_once():
     rng = np.random.default_rng(3)
     clouds = [rng.uniform(-1, 1, (500, 3)).astype(np.float32) for _ in range(4)]
@@ -171,12 +180,9 @@ def test_keyframe_map_refuses_moved_keyframes_and_fuses_each_once():
     moved[3] = moved[3] @ exp_se3(np.array([0, 0, 0, 0.001, 0.0, 0.0]))  # below the threshold
     assert kmap.update(moved) == 1 and kmap.refused == 1
     assert kmap.counts().sum() == total, "a re-fused keyframe must not be counted twice"
-    fresh = KeyframeMap(0.05, 10**6, refuse_translation_m=0.01, refuse_rotation_deg=0.1)
-    for c in clouds:
-        fresh.add_keyframe(c)
     expected_poses = moved.copy()
     expected_poses[3] = poses[3]  # the map keeps keyframe 3 where it was fused
-    fresh.update(expected_poses)
+    fresh = _fused_afresh(clouds, expected_poses, voxel_m=0.05)
     a, b = kmap.points(), fresh.points()
     assert a.shape == b.shape
     np.testing.assert_allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=1e-5)
@@ -202,10 +208,7 @@ def test_keyframe_map_refuse_budget_moves_the_most_moved_first_and_catches_up():
     assert np.allclose(kmap._fused_T[5], poses[5]), "a less moved keyframe waits"
     assert kmap.update(moved, max_refuse=2) == 2 and kmap.pending_refuse == 1
     assert kmap.update(moved, max_refuse=2) == 1 and kmap.pending_refuse == 0
-    fresh = KeyframeMap(0.05, 10**6, refuse_translation_m=0.01, refuse_rotation_deg=0.1)
-    for c in clouds:
-        fresh.add_keyframe(c)
-    fresh.update(moved)
+    fresh = _fused_afresh(clouds, moved, voxel_m=0.05)
     np.testing.assert_allclose(np.sort(kmap.points(), axis=0), np.sort(fresh.points(), axis=0), atol=1e-5)
     assert kmap.counts().sum() == fresh.counts().sum()
 
@@ -286,10 +289,8 @@ def test_the_surface_follows_the_optimised_poses_after_a_loop_closure():
     fused = core.surface._fused_T[: core.surface.keyframes]
     # every surface sits at its keyframe's final pose, up to the re-fusion threshold (1 mm)
     assert np.abs(fused[:, :3, 3] - anchors[:, :3, 3]).max() <= 0.001 + 1e-9
-    fresh = KeyframeMap(core.surface.voxel_size_m, 10**7, refuse_translation_m=0.001, refuse_rotation_deg=0.2)
-    for i in range(core.surface.keyframes):
-        fresh.add_keyframe(core.surface.cloud(i))
-    fresh.update(fused)
+    fresh = _fused_afresh([core.surface.cloud(i) for i in range(core.surface.keyframes)], fused,
+                          voxel_m=core.surface.voxel_size_m)
     got, want = core.surface_points(), fresh.points()
     assert got.shape == want.shape
     np.testing.assert_allclose(np.sort(got, axis=0), np.sort(want, axis=0), atol=1e-4)
