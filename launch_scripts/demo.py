@@ -333,13 +333,19 @@ def main(argv: list[str] | None = None) -> int:
 
         def caught_up() -> bool:
             d = collector.diagnostics()
-            return (int(d.get("frames_processed", -1)) >= n and int(d.get("queue_depth_clouds", 1)) == 0
-                    and int(d.get("pending_clouds", 1)) == 0 and collector.count("odometry") >= n)
+            # a message DDS reports lost on the wire (the node counts it as transport_lost) is
+            # one ~/odometry fewer, not a reason to wait forever
+            lost = int(d.get("transport_lost", 0))
+            return (int(d.get("frames_processed", -1)) >= n - lost and int(d.get("queue_depth_clouds", 1)) == 0
+                    and int(d.get("pending_clouds", 1)) == 0 and collector.count("odometry") >= n - lost)
 
         if not wait_until(caught_up, remaining):
             log(f"error: the refiner did not process all {n} frames in time: {collector.diagnostics()}")
             return 1
         diag = collector.diagnostics()
+        if int(diag.get("transport_lost", 0)):
+            log(f"note: DDS reported {diag['transport_lost']} message(s) lost in transport (the machine was "
+                "too busy for the replay rate); the figures below are from what arrived")
         wait_until(lambda: collector.count("map") > 0, 10.0)
         response = collector.save_map()
         if not response.success:
