@@ -168,7 +168,7 @@ def test_stamps_loops_gaps_and_diagnostics_levels(tmp_path):
         for i in range(8):
             frame(i)
         assert driver.wait(lambda: diag_int("resets") >= 2 and diag_int("windows") >= windows_before + 8, 30.0), \
-            driver.diagnostics()
+            (diag_int("resets"), diag_int("windows"), windows_before, driver.diagnostics())
         assert ma.stamp_ns_from_header(driver.received["path"][-1].poses[0].header) == s[0]
 
         # 5. most input malformed: WARN, naming the reason
