@@ -60,3 +60,27 @@ def test_shutdown_drain_merges_by_stamp_with_odometry_first():
     queues.put(QueueItem("odom", ("odom", "loop"), stamp_ns=0))
     queues.merge_by_stamp(max_skew_ns=1000)
     assert queues.get(timeout_s=0.0).payload == ("cloud", "late")
+
+
+def test_held_clouds_let_odometry_overtake_them_only_while_it_goes_forward():
+    """The worker holds clouds back while the core waits for odometry. When the odometry loops
+    (a short bag replayed), the old pass's clouds must reach the core before the new pass's
+    odometry: handed after it, they started the new pass and a second, spurious reset followed."""
+    queues = InputQueues(cloud_capacity=10, odom_capacity=10)
+    for i in range(5, 8):  # the first pass ends: odometry and clouds 5..7
+        queues.put(QueueItem("odom", ("odom", i), stamp_ns=100 * i))
+        queues.put(QueueItem("cloud", ("cloud", i), stamp_ns=100 * i))
+    queues.put(QueueItem("odom", ("odom", 8), stamp_ns=800))
+    queues.put(QueueItem("odom", ("odom", 0), stamp_ns=0))  # the replay starts over
+    queues.put(QueueItem("cloud", ("cloud", 0), stamp_ns=0))
+    queues.put(QueueItem("odom", ("odom", 1), stamp_ns=100))
+    order = []
+    while (item := queues.get(timeout_s=0.0, hold_clouds=True)) is not None:
+        order.append(item.payload)
+    # forward odometry overtakes the held clouds; the looped odometry waits behind them
+    assert order[:4] == [("odom", 5), ("odom", 6), ("odom", 7), ("odom", 8)]
+    assert order[4:7] == [("cloud", 5), ("cloud", 6), ("cloud", 7)]
+    assert order[7] == ("odom", 0)
+    # after the loop, holding works again: odometry 1 overtakes cloud 0 of the new pass
+    assert order[8:] == [("odom", 1)]
+    assert queues.get(timeout_s=0.0, hold_clouds=False).payload == ("cloud", 0)

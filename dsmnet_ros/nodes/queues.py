@@ -47,6 +47,7 @@ class InputQueues:
         self.dropped = {"cloud": 0, "odom": 0, "command": 0}
         self._closed = False
         self._merge_skew_ns: int | None = None
+        self._newest_odom_out_ns: int | None = None  # the newest odometry stamp handed out
 
     def set_capacity(self, cloud_capacity: int, odom_capacity: int) -> None:
         with self._cond:
@@ -77,20 +78,36 @@ class InputQueues:
         """The oldest item over all kinds, waiting up to ``timeout_s``; None on timeout or close.
 
         ``hold_clouds``: hand out only odometry and commands (the consumer cannot take another
-        cloud until odometry catches up); clouds stay queued, under their own bound."""
+        cloud until odometry catches up); clouds stay queued, under their own bound. The hold
+        lets odometry overtake clouds only while it goes forward in time: an odometry stamp
+        behind the newest one handed out (the stream looped, e.g. a bag replayed) waits behind
+        the clouds that arrived before it, which belong to the pass before the loop."""
         with self._cond:
             deadline = time.monotonic() + timeout_s
             while not self._closed:
-                heads = [q[0] for kind, q in self._queues.items() if q and not (hold_clouds and kind == "cloud")]
+                hold = hold_clouds and not self._odom_jumps_back_past_clouds()
+                heads = [q[0] for kind, q in self._queues.items() if q and not (hold and kind == "cloud")]
                 if heads:
                     first = min(heads, key=lambda it: it.seq)
                     first = self._by_stamp(first)
-                    return self._queues[first.kind].popleft()
+                    item = self._queues[first.kind].popleft()
+                    if item.kind == "odom" and item.stamp_ns is not None:
+                        self._newest_odom_out_ns = item.stamp_ns
+                    return item
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return None
                 self._cond.wait(remaining)
             return None
+
+    def _odom_jumps_back_past_clouds(self) -> bool:
+        """The odometry head arrived after the cloud head and is older than the newest odometry
+        handed out: holding the clouds back would hand a new pass's odometry to the consumer
+        before the old pass's clouds."""
+        cloud, odom = self._queues["cloud"], self._queues["odom"]
+        if not cloud or not odom or self._newest_odom_out_ns is None or odom[0].stamp_ns is None:
+            return False
+        return odom[0].seq > cloud[0].seq and odom[0].stamp_ns < self._newest_odom_out_ns
 
     def _by_stamp(self, first: QueueItem) -> QueueItem:
         """The head to hand out in stamp-merge mode (``first``: the oldest by arrival)."""
