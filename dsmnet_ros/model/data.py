@@ -68,6 +68,24 @@ class RegistrationData:
     def __len__(self) -> int:
         return len(self.source)
 
+    @classmethod
+    def concat(cls, parts: list[RegistrationData]) -> RegistrationData:
+        """One set of several (same points per cloud); the manifest lists the parts' manifests
+        under 'parts' and carries 'split' = 'train' only if every part is training data."""
+        if not parts:
+            raise InputFileError("RegistrationData.concat: no parts")
+        if len(parts) == 1:
+            return parts[0]
+        sizes = {p.source.shape[1:] for p in parts} | {p.target.shape[1:] for p in parts}
+        if len(sizes) != 1:
+            raise InputFileError(f"registration sets differ in cloud shape: {sorted(sizes)}")
+        splits = {p.manifest.get("split") for p in parts}
+        manifest = {"kind": "registration", "parts": [p.manifest for p in parts],
+                    "split": "train" if splits <= {"train", None} else "mixed",
+                    "counts": {"pairs": sum(len(p) for p in parts), "by_part": [len(p) for p in parts]}}
+        return cls(np.concatenate([p.source for p in parts]), np.concatenate([p.target for p in parts]),
+                   np.concatenate([p.T_target_source for p in parts]), manifest)
+
 
 @dataclass
 class SamplingData:

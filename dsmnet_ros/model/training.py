@@ -104,12 +104,13 @@ def pcs_step(model: DSMNet, data: SamplingData, rng: np.random.Generator, settin
 
 
 def _save_checkpoint(path: Path, model: DSMNet, optimizer: torch.optim.Optimizer, step: int,
-                     rng: np.random.Generator, elapsed_s: float, settings: TrainSettings) -> None:
+                     rng: np.random.Generator, elapsed_s: float, settings: TrainSettings,
+                     init_meta: dict[str, Any] | None = None) -> None:
     state = rng.bit_generator.state
     payload = {
         "format": "dsmnet_ros.checkpoint.v1", "step": step, "elapsed_s": elapsed_s,
         "config": model.config.to_dict(), "settings": dataclasses.asdict(settings),
-        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+        "model": model.state_dict(), "optimizer": optimizer.state_dict(), "init_meta": dict(init_meta or {}),
         "torch_rng": torch.get_rng_state(),
         "numpy_rng": {"bit_generator": state["bit_generator"], "state": str(state["state"]["state"]),
                       "inc": str(state["state"]["inc"]), "has_uint32": state["has_uint32"],
@@ -157,26 +158,39 @@ def plot_curves(csv_path: Path, png_path: Path) -> None:
     plt.close(fig)
 
 
-def train(*, registration_dir: str | Path, sampling_dir: str | Path, out_path: str | Path,
+def train(*, registration_dir: str | Path | list[str | Path], sampling_dir: str | Path, out_path: str | Path,
           log_dir: str | Path, config: ModelConfig | None = None, settings: TrainSettings | None = None,
-          resume: str | Path | None = None, extra_meta: dict[str, Any] | None = None,
+          resume: str | Path | None = None, init: str | Path | None = None,
+          extra_meta: dict[str, Any] | None = None,
           log: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Train and write the weights (``out_path``) with their JSON record; return the record.
 
+    ``registration_dir`` may list several sets; batches draw pairs uniformly from their union.
+    ``init`` (a weights file) starts from those weights and their config (fine-tuning, with a
+    fresh optimizer and schedule) instead of a random initialisation; ``resume`` overrides it.
     ``log_dir`` receives train_log.csv, loss_curves.png and checkpoint.pt.
     """
     settings = (settings or TrainSettings()).validate()
     torch.set_num_threads(settings.num_threads)
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
-    reg_data = RegistrationData.load(registration_dir)
+    reg_dirs = registration_dir if isinstance(registration_dir, list | tuple) else [registration_dir]
+    reg_data = RegistrationData.concat([RegistrationData.load(d) for d in reg_dirs])
     samp_data = SamplingData.load(sampling_dir)
     for name, manifest in (("registration", reg_data.manifest), ("sampling", samp_data.manifest)):
         if manifest.get("split") not in (None, "train"):
             raise InputFileError(f"{name} set split is {manifest.get('split')!r}; training needs TRAIN_SEEDS data")
     torch.manual_seed(settings.seed)
     rng = np.random.default_rng(settings.seed)
-    model = DSMNet(config)
+    init_meta: dict[str, Any] = {}
+    if init is not None and resume is None:
+        from dsmnet_ros.model.weights import load_weights
+
+        model, loaded_meta = load_weights(init)
+        init_meta = {"init_weights": Path(init).name, "init_trained_steps": loaded_meta.get("trained_steps"),
+                     "init_training_time_min": loaded_meta.get("training_time_min")}
+    else:
+        model = DSMNet(config)
     optimizer = torch.optim.AdamW(model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     start_step, elapsed_before = 0, 0.0
     csv_path = log_dir / "train_log.csv"
@@ -192,6 +206,7 @@ def train(*, registration_dir: str | Path, sampling_dir: str | Path, out_path: s
         torch.set_rng_state(ckpt["torch_rng"])
         rng = _restore_numpy_rng(ckpt["numpy_rng"])
         start_step, elapsed_before = int(ckpt["step"]), float(ckpt["elapsed_s"])
+        init_meta = dict(ckpt.get("init_meta", {}))
         # keep only the log rows the checkpoint had seen
         if csv_path.is_file():
             rows = [r for r in csv.DictReader(csv_path.open()) if int(r["step"]) < start_step]
@@ -232,18 +247,18 @@ def train(*, registration_dir: str | Path, sampling_dir: str | Path, out_path: s
             if step % settings.checkpoint_every == 0:
                 fh.flush()
                 _save_checkpoint(ckpt_path, model, optimizer, step, rng,
-                                 elapsed_before + time.perf_counter() - t_start, settings)
+                                 elapsed_before + time.perf_counter() - t_start, settings, init_meta)
                 if log is not None:
                     log(f"step {step}/{settings.steps} {elapsed / 60:.1f} min pcr={last.get('pcr')} "
                         f"pcs={last.get('pcs')}")
     elapsed_total = elapsed_before + time.perf_counter() - t_start
-    _save_checkpoint(ckpt_path, model, optimizer, step, rng, elapsed_total, settings)
+    _save_checkpoint(ckpt_path, model, optimizer, step, rng, elapsed_total, settings, init_meta)
     plot_curves(csv_path, log_dir / "loss_curves.png")
     meta = {
         "trained_steps": step, "training_time_min": round(elapsed_total / 60, 2),
         "settings": dataclasses.asdict(settings), "final_losses": last,
         "data": {"registration": reg_data.manifest, "sampling": samp_data.manifest},
-        "torch": torch.__version__, **(extra_meta or {}),
+        "torch": torch.__version__, **init_meta, **(extra_meta or {}),
     }
     model.eval()
     save_weights(model, out_path, meta)

@@ -344,3 +344,183 @@ def generate_sampling_set(out_dir: str | os.PathLike[str], *, n_sets: int, frame
     }
     atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
     return npz_path
+
+
+#: scale -> (rotation deg, translation m) beyond which an odometry residual counts as a divergence
+#: and is left out of the odometry pairs (the refiner's max_correction_deg is 10)
+ODOMETRY_RESIDUAL_LIMITS: dict[str, tuple[float, float]] = {"object": (15.0, 0.3), "street": (15.0, 2.0)}
+
+
+def _rotation_deg(T: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _odometry_pairs_of_capture(capture, method: str, offsets: Sequence[int], per_capture: int, n_points: int,
+                               rng: np.random.Generator, *, scale: str, centre: np.ndarray,
+                               max_frame_points: int | None) -> tuple[list[dict], dict]:
+    """Pairs (anchor a, frame a + d) of one capture whose odometry ran with ``method``.
+
+    The target is frame a at its true pose, the source frame a + d placed relative to it by the
+    odometry (the refiner's prior); T_target_source is the correction from the prior to the truth,
+    in the capture's world frame shifted by ``centre``. Returns (pairs, residual counts)."""
+    from dsmnet_ros.geometry.se3 import invert as inv
+
+    Tg, To = capture.T_world_sensor_gt, capture.T_world_sensor_odom
+    frames = capture.frames_xyz()
+    shift = make_T(np.eye(3), -np.asarray(centre, dtype=np.float64))
+    max_r, max_t = ODOMETRY_RESIDUAL_LIMITS[scale]
+    candidates = [(a, d) for d in offsets for a in range(len(frames) - d)]
+    order = rng.permutation(len(candidates))
+    pairs, diverged, empty = [], 0, 0
+    for j in order:
+        if len(pairs) >= per_capture:
+            break
+        a, d = candidates[j]
+        k = a + d
+        if len(frames[a]) < 16 or len(frames[k]) < 16:
+            empty += 1
+            continue
+        G = inv(Tg[a]) @ Tg[k]  # true pose of k in a
+        P = inv(To[a]) @ To[k]  # odometry's
+        E_sensor = G @ inv(P)  # maps the prior-placed source onto the truth, in a's sensor frame
+        if _rotation_deg(E_sensor) > max_r or np.linalg.norm(E_sensor[:3, 3]) > max_t:
+            diverged += 1
+            continue
+        W = shift @ Tg[a]  # a's sensor frame -> the pair's frame
+        T_target_source = W @ E_sensor @ inv(W)
+        target = transform_points(W, frames[a])
+        source = transform_points(W @ P, frames[k])
+        if max_frame_points is not None:  # as the vehicle-scale backend does, per frame
+            from dsmnet_ros.model.inference import voxel_centroids
+
+            target = voxel_centroids(target, max_frame_points, 0.1)[0]
+            source = voxel_centroids(source, max_frame_points, 0.1)[0]
+        pairs.append({"source": resample(source, n_points, rng), "target": resample(target, n_points, rng),
+                      "T": T_target_source, "n_src": len(source), "n_tgt": len(target), "offset": d,
+                      "E_R_deg": _rotation_deg(E_sensor), "E_t_m": float(np.linalg.norm(E_sensor[:3, 3]))})
+    return pairs, {"diverged": diverged, "empty": empty}
+
+
+def generate_odometry_registration_set(out_dir: str | os.PathLike[str], *, object_seeds: Sequence[int],
+                                       street_seeds: Sequence[int], methods: Sequence[str] = ("icp", "gicp", "kiss"),
+                                       object_names: Sequence[str] = OBJECT_NAMES, pairs_per_capture: int = 40,
+                                       offsets: Sequence[int] = (1, 2, 3, 4), hpmb_groups: int = 18,
+                                       street_frames: int = 60, street_pairs_per_capture: int = 60,
+                                       sensor: str = "vlp16", n_points: int = 2048, rng_seed: int = 0,
+                                       max_frame_points: int = 2048, progress: Progress | None = None) -> Path:
+    """Registration pairs whose prior errors are the real odometry runners' residuals.
+
+    Object scale: one HPMB capture (``simulate_hpmb``, ``hpmb_groups`` rail positions x 5 turntable
+    steps of 5 deg) per object name and seed in ``object_seeds``; street scale: one VLP-16 drive
+    (``simulate_vehicle``, ``street_frames`` frames at 10 Hz) per seed in ``street_seeds``. Each
+    capture's odometry is run with every method in ``methods`` (icp, gicp, kiss). A pair is a
+    frame a (the target, at its true pose) and frame a + d, d in ``offsets`` (the source, placed
+    relative to a by the odometry, as the refiner's window prior places it);
+    ``T_target_source`` is the correction from that prior to the truth. Residuals beyond
+    :data:`ODOMETRY_RESIDUAL_LIMITS` (divergences) are left out and counted. Street frames are
+    voxel-downsampled to at most ``max_frame_points`` centroids first, as the vehicle-scale
+    backend does. Both seed lists must lie in TRAIN_SEEDS.
+
+    npz arrays: those of :func:`generate_registration_set` (object_name is 'street' for drives)
+    plus method (N,) str, scale (N,) str, offset (N,) int64, prior_E_R_deg / prior_E_t_m (N,).
+    """
+    from dsmnet_ros.odometry.runner import ODOMETRY_METHODS
+    from dsmnet_ros.sim.capture import simulate_hpmb, simulate_vehicle
+
+    object_seeds, street_seeds = [int(s) for s in object_seeds], [int(s) for s in street_seeds]
+    if not object_seeds and not street_seeds:
+        raise ConfigError("object_seeds and street_seeds are both empty")
+    outside = [s for s in object_seeds + street_seeds if s not in TRAIN_SEEDS]
+    if outside:
+        raise ConfigError(f"seeds {outside} are not training seeds (TRAIN_SEEDS = [{TRAIN_SEEDS.start}, "
+                          f"{TRAIN_SEEDS.stop}))")
+    unknown = [m for m in methods if m not in ODOMETRY_METHODS]
+    if unknown or not methods:
+        raise ConfigError(f"methods {list(methods)} must be among {ODOMETRY_METHODS}")
+    if any(int(d) < 1 for d in offsets) or not offsets:
+        raise ConfigError(f"offsets={list(offsets)} must be >= 1")
+    get_sensor(sensor)
+    rng = np.random.default_rng(rng_seed)
+    t_start = time.perf_counter()
+    jobs = [("object", name, s) for s in object_seeds for name in object_names] + \
+           [("street", "street", s) for s in street_seeds]
+    rows: list[dict] = []
+    residual_counts: dict[str, dict[str, int]] = {}
+    for j, (scale, name, seed) in enumerate(jobs):
+        for method in methods:
+            if scale == "object":
+                cap = simulate_hpmb(name, sensor=sensor, seed=seed, n_groups=hpmb_groups, odometry=method,
+                                    gt_max_views=1, gt_step_deg=1.0)
+                lo, hi = (np.asarray(b) for b in cap.metadata["object_bounds_m"])
+                centre, per, cap_points = (lo + hi) / 2.0, pairs_per_capture, None
+            else:
+                cap = simulate_vehicle(sensor=sensor, seed=seed, n_frames=street_frames, odometry=method,
+                                       gt_max_views=1, gt_step_deg=2.0)
+                centre, per, cap_points = np.zeros(3), street_pairs_per_capture, max_frame_points
+            pairs, counts = _odometry_pairs_of_capture(cap, method, offsets, per, n_points, rng, scale=scale,
+                                                       centre=centre, max_frame_points=cap_points)
+            key = f"{scale}/{method}"
+            acc = residual_counts.setdefault(key, {"pairs": 0, "diverged": 0, "empty": 0})
+            acc["pairs"] += len(pairs)
+            acc["diverged"] += counts["diverged"]
+            acc["empty"] += counts["empty"]
+            for p in pairs:
+                rows.append({**p, "name": name, "seed": seed, "method": method, "scale": scale})
+        if progress is not None:
+            progress(j + 1, len(jobs))
+    if not rows:
+        raise ConfigError("no odometry pair within the residual limits")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    npz_path = out / "pairs.npz"
+    _write_npz(npz_path, {
+        "source": np.stack([r["source"] for r in rows]).astype(np.float32),
+        "target": np.stack([r["target"] for r in rows]).astype(np.float32),
+        "T_target_source": np.stack([r["T"] for r in rows]),
+        "object_name": np.array([r["name"] for r in rows], dtype="<U16"),
+        "object_seed": np.array([r["seed"] for r in rows], dtype=np.int64),
+        "source_n_unique": np.array([r["n_src"] for r in rows], dtype=np.int64),
+        "target_n_unique": np.array([r["n_tgt"] for r in rows], dtype=np.int64),
+        "method": np.array([r["method"] for r in rows], dtype="<U8"),
+        "scale": np.array([r["scale"] for r in rows], dtype="<U8"),
+        "offset": np.array([r["offset"] for r in rows], dtype=np.int64),
+        "prior_E_R_deg": np.array([r["E_R_deg"] for r in rows]),
+        "prior_E_t_m": np.array([r["E_t_m"] for r in rows]),
+    })
+
+    def _stats(sel: list[dict]) -> dict:
+        e_r = np.array([r["E_R_deg"] for r in sel])
+        e_t = np.array([r["E_t_m"] for r in sel])
+        return {"pairs": len(sel), "E_R_deg_median": round(float(np.median(e_r)), 3),
+                "E_R_deg_p90": round(float(np.percentile(e_r, 90)), 3),
+                "E_t_m_median": round(float(np.median(e_t)), 4), "E_t_m_p90": round(float(np.percentile(e_t, 90)), 4)}
+
+    groups = sorted({(r["scale"], r["method"]) for r in rows})
+    manifest = {
+        "kind": "registration", "version": DATASET_VERSION, "file": npz_path.name,
+        "generator": "dsmnet_ros.sim.datasets.generate_odometry_registration_set",
+        "args": {"object_seeds": object_seeds, "street_seeds": street_seeds, "methods": list(methods),
+                 "object_names": list(object_names), "pairs_per_capture": pairs_per_capture,
+                 "offsets": [int(d) for d in offsets], "hpmb_groups": hpmb_groups, "street_frames": street_frames,
+                 "street_pairs_per_capture": street_pairs_per_capture, "sensor": sensor, "n_points": n_points,
+                 "rng_seed": rng_seed, "max_frame_points": max_frame_points},
+        "prior": "odometry residuals: T_target_source = correction from the odometry's relative pose to the truth",
+        "residual_limits": {k: {"max_rotation_deg": v[0], "max_translation_m": v[1]}
+                            for k, v in ODOMETRY_RESIDUAL_LIMITS.items()},
+        "residuals": {f"{s}/{m}": _stats([r for r in rows if r["scale"] == s and r["method"] == m])
+                      for s, m in groups},
+        "residual_counts": residual_counts,
+        "seeds": {"object": object_seeds, "street": street_seeds},
+        "split": split_of(set(object_seeds) | set(street_seeds)),
+        "sensor": get_sensor(sensor).describe(),
+        "frame": "object captures: object frame centred on the bounding box; drives: the anchor frame's pose "
+                 "in the world; T_target_source maps source into target",
+        "counts": {"pairs": len(rows),
+                   "by_scale": {s: sum(r["scale"] == s for r in rows) for s in ("object", "street")},
+                   "objects": {n: sum(r["name"] == n for r in rows) for n in sorted({r["name"] for r in rows})}},
+        "points_unique_median": {"source": float(np.median([r["n_src"] for r in rows])),
+                                 "target": float(np.median([r["n_tgt"] for r in rows]))},
+        "elapsed_s": round(time.perf_counter() - t_start, 2),
+    }
+    atomic_write_text(out / "manifest.json", json.dumps(manifest, indent=2) + "\n")
+    return npz_path
