@@ -73,6 +73,9 @@ refiner:
       anchor_kernel_k: 2.0
       anchor_white_correlation: -0.25
       anchor_white_min_samples: 12
+      anchor_white_min_m: 0.003
+      anchor_white_min_deg: 0.03
+      anchor_white_max_bias_t: 3.0
       odom_kernel_k: 3.0
       prior_sigma_m: 0.001
       prior_sigma_deg: 0.01
@@ -103,6 +106,7 @@ refiner:
       loop_coarse_min_path_m: 30.0
       loop_inlier_distance_m: 0.2
       loop_min_inlier_ratio: 0.6
+      loop_input_margin: 1.02
       loop_effective_points: 200.0
       loop_max_chi2: 30.0
       loop_iterations: 4

@@ -185,6 +185,15 @@ class GraphConfig:
         "anchors then stop growing with the path", lo=-1.0, hi=1.0)
     anchor_white_min_samples: int = _leaf(12, "... judged on at least this many consecutive steps",
                                           lo=2, hi=100000)
+    anchor_white_min_m: float = _leaf(
+        0.003, "... and when its per-pose noise is at least this (smaller step errors are the "
+        "registrations' own, not evidence); a drift-free input's anchors are twice its measured "
+        "noise, never tighter than this", lo=1e-6, hi=100.0)
+    anchor_white_min_deg: float = _leaf(0.03, "... their rotation sigma never tighter than this (deg)",
+                                        lo=1e-6, hi=180.0)
+    anchor_white_max_bias_t: float = _leaf(
+        3.0, "... and when the mean of its step errors on every axis is within this many standard "
+        "errors of zero (a steady bias is drift)", lo=0.0, hi=1000.0)
     odom_kernel_k: float = _leaf(3.0, "Huber kernel width of the odometry factors (whitened units; "
                                  "0: Gaussian)", lo=0.0, hi=1000.0)
     prior_sigma_m: float = _leaf(1e-3, "prior on the first keyframe (it defines the map frame)",
@@ -254,6 +263,11 @@ class GraphConfig:
     loop_inlier_distance_m: float = _leaf(0.2, "a verified loop has its points within this distance "
                                           "of the submap ...", lo=1e-5, hi=100.0)
     loop_min_inlier_ratio: float = _leaf(0.6, "... for at least this fraction of them", lo=0.0, hi=1.0)
+    loop_input_margin: float = _leaf(
+        1.02, "a verified loop measures the input's own relative pose instead of its registration "
+        "when that fits the old keyframes' submap with a residual within this factor of the "
+        "registration's and no fewer inliers (the input was right over the loop: 0 disables)",
+        lo=0.0, hi=100.0)
     loop_effective_points: float = _leaf(200.0, "independent correspondences a verified loop "
                                          "registration (against a submap) is worth", lo=1.0, hi=1e6)
     loop_max_chi2: float = _leaf(30.0, "a loop is removed again when, once absorbed, it raises the "

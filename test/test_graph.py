@@ -261,6 +261,52 @@ def test_a_drifted_revisit_is_tried_before_local_loops_and_closes():
     assert np.linalg.norm(loop.T_old_new[:3, 3] - T_true[:3, 3]) < 0.2
 
 
+def test_a_loop_measures_the_input_where_the_input_fits_as_well_and_the_scan_where_it_drifted():
+    """A perfect input must not be pulled away by loops: where the input's own relative pose of
+    the two keyframes fits the old keyframes as well as the loop's registration, the loop
+    measures the input (seen on train corridor and street captures with exact odometry: loops
+    that measured GICP's result bent the map, F -0.03 to -0.05). A drifted input fits worse,
+    and the loop measures the scan."""
+    from dsmnet_ros.pipeline.loops import LoopDetector
+
+    rng = np.random.default_rng(3)
+    world = _blocks_world()
+    gt = _square(n_side=10, side_m=20.0)[:16]
+    clouds = []
+    for T in gt:
+        local = transform_points(invert(T), world)
+        local = local[np.linalg.norm(local[:, :2], axis=1) < 25.0]
+        clouds.append((local + rng.normal(0.0, 0.02, local.shape)).astype(np.float32))
+    config = GraphConfig(loop_every_keyframes=1, loop_min_gap_keyframes=4, loop_min_path_m=5.0,
+                         loop_coarse_min_path_m=1000.0, loop_max_correspondence_m=2.0,
+                         loop_downsampling_m=0.25, loop_inlier_distance_m=0.2)
+    # the graph's estimates: the truth, but the query walked off by a chain of registrations
+    estimates = gt.copy()
+    query = len(gt) - 1
+    estimates[query] = estimates[query] @ exp_se3(np.array([0.0, 0.0, np.radians(0.5), 0.06, -0.04, 0.0]))
+    drifted = _drifted(gt, yaw_deg_per_step=0.5, scale=1.03)
+
+    def close(T_input: np.ndarray, margin: float):
+        detector = LoopDetector(GraphConfig(**{**config.__dict__, "loop_input_margin": margin}))
+        for k in range(len(gt)):
+            detector.add_keyframe(estimates[k - 1] if k else None, estimates[k])
+        loop = detector.try_close(query, estimates, lambda i: clouds[i], lambda i: T_input[i])
+        assert loop is not None, "the loop did not verify"
+        return loop, detector
+
+    loop, detector = close(gt, 1.02)  # an exact input: the loop keeps it
+    assert detector.input_kept == 1
+    T_input_rel = invert(gt[loop.old]) @ gt[query]
+    assert np.allclose(loop.T_old_new, T_input_rel, atol=1e-9)
+    scan, detector = close(gt, 0.0)  # the test off: the registration's own result, a little off
+    assert detector.input_kept == 0 and not np.allclose(scan.T_old_new, T_input_rel, atol=1e-4)
+    loop, detector = close(drifted, 1.02)  # a drifted input fits worse: the scan decides
+    assert detector.input_kept == 0
+    T_drift_rel = invert(drifted[loop.old]) @ drifted[query]
+    assert np.linalg.norm(T_drift_rel[:3, 3] - T_input_rel[:3, 3]) > 0.2, "the case needs a drifted input"
+    assert np.linalg.norm(loop.T_old_new[:3, 3] - T_input_rel[:3, 3]) < 0.05
+
+
 def test_the_surface_follows_the_optimised_poses_after_a_loop_closure():
     """Each window's backend surface hangs on its first keyframe: once a loop closure has moved
     the early keyframes, the surface output equals the window surfaces fused afresh under the

@@ -92,6 +92,37 @@ def test_odom_frame_clouds_give_the_same_poses_as_sensor_frame_clouds(capture):
     assert np.max(np.abs(T_a[:, :3, 3] - T_b[:, :3, 3])) < 1e-3  # float32 round trip of the clouds
 
 
+def test_odometry_far_from_its_origin_is_refined_as_near_it(capture):
+    """A UTM-like odom frame (600 km, 5000 km): GICP's voxel grid and the map's voxel keys cannot
+    hold such coordinates (before, the map came out empty and the poses 2 m off). The core works
+    in a local frame and moves every output back: the same poses as the capture near the origin."""
+    offset = np.array([600_000.0, 5_000_000.0, 0.0])  # on the local-origin grid: same arithmetic
+    far_cap = make_capture(40)
+    far_cap.T_odom_sensor = far_cap.T_odom_sensor.copy()
+    far_cap.T_odom_sensor[:, :3, 3] += offset
+    near, far = RefinerCore(_config("gicp")), RefinerCore(_config("gicp"))
+    out_near, out_far = _feed(near, capture), _feed(far, far_cap)
+    far_odom = RefinerCore(_config("gicp"))
+    _feed(far_odom, far_cap, frame="odom")
+    (_, T_near), (_, T_far), (_, T_far_odom) = near.trajectory(), far.trajectory(), far_odom.trajectory()
+    assert len(T_near) == len(T_far) >= 10
+    np.testing.assert_allclose(T_far[:, :3, 3] - offset, T_near[:, :3, 3], atol=1e-6)
+    np.testing.assert_allclose(T_far[:, :3, :3], T_near[:, :3, :3], atol=1e-9)
+    # odom-frame clouds that far out are float32 (0.5 m steps): only the order of magnitude holds
+    assert np.max(np.abs(T_far_odom[:, :3, 3] - offset - T_near[:, :3, 3])) < 1.0
+    # the correction, the window outputs and the map are in the odom frame's own coordinates
+    newest = len(far_cap.stamps_ns) - 1
+    np.testing.assert_allclose(far.correct(far_cap.T_odom_sensor[newest])[:3, 3] - offset,
+                               near.correct(capture.T_odom_sensor[newest])[:3, 3], atol=1e-6)
+    np.testing.assert_allclose(out_far[-1].T_map_sensor[:, :3, 3] - offset, out_near[-1].T_map_sensor[:, :3, 3],
+                               atol=1e-6)
+    map_near, map_far = near.map_points(), far.map_points()
+    assert len(map_far) == len(map_near) > 1000
+    assert np.max(np.abs(np.median(map_far.astype(np.float64), axis=0) - offset
+                         - np.median(map_near, axis=0))) < 1.0
+    assert any(kind == "origin" for kind, _ in far.drain_events())
+
+
 def test_bad_clouds_and_odometry_are_dropped_and_counted(capture):
     core = RefinerCore(_config("passthrough"))
     s = capture.stamps_ns

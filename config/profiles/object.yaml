@@ -85,6 +85,8 @@ refiner:
       anchor_per_m: 0.01
       anchor_sigma_deg: 0.3
       anchor_deg_per_m: 0.2
+      anchor_white_min_m: 0.0008
+      anchor_white_min_deg: 0.01
       refuse_translation_m: 0.002
       refuse_rotation_deg: 0.1
       refuse_max_keyframes: 12

@@ -69,6 +69,8 @@ refiner:
       anchor_per_m: 0.01
       anchor_sigma_deg: 0.5
       anchor_deg_per_m: 0.1
+      anchor_white_min_m: 0.003
+      anchor_white_min_deg: 0.03
       refuse_translation_m: 0.05
       refuse_rotation_deg: 0.2
       refuse_max_keyframes: 12

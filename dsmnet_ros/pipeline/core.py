@@ -75,6 +75,12 @@ from dsmnet_ros.pipeline.window import SlidingWindow
 MIN_POINTS = 10
 #: per-point times are grouped into this many bins for deskewing (one interpolated pose per bin)
 DESKEW_BINS = 32
+#: odometry this far from its frame's origin (a UTM, ECEF or similar frame) is refined in a local
+#: frame centred near the first pose: GICP's voxel grids, the voxel maps' keys (+-105 km at
+#: 0.1 m, +-4 km at 4 mm) and float32 points cannot hold such coordinates. The origin is on a
+#: LOCAL_ORIGIN_GRID_M grid; every output (trajectory, correction, map, windows) is moved back.
+LOCAL_ORIGIN_BEYOND_M = 1000.0
+LOCAL_ORIGIN_GRID_M = 1000.0
 DROP_REASONS = ("malformed", "empty", "no_odom", "odom_gap", "out_of_order", "pending_overflow",
                 "backend_error", "queue_full", "bad_stamp", "transport_gap", "frame")
 
@@ -186,7 +192,8 @@ class RefinerCore:
         self._odom_covariance: np.ndarray | None = None
         self._pending: collections.deque[_PendingCloud] = collections.deque()
         self._traj_stamps: list[int] = []
-        self._T_map_odom = np.eye(4)
+        self._T_map_odom = np.eye(4)  # in the local frame (see LOCAL_ORIGIN_BEYOND_M)
+        self._origin: np.ndarray | None = None  # the local frame's origin in the odom frame
         self._newest_cloud_ns: int | None = None
         self._newest_odom_ns: int | None = None
         self._window_index = 0
@@ -232,6 +239,7 @@ class RefinerCore:
         if not self._check_time(stamp_ns, self._newest_odom_ns, "odometry"):
             return []
         self._newest_odom_ns = stamp_ns
+        T = self._to_local(T)
         if covariance is not None:
             cov = np.asarray(covariance, dtype=np.float64)
             self._odom_covariance = cov.reshape(6, 6) if cov.size == 36 and np.all(np.isfinite(cov)) else None
@@ -312,23 +320,23 @@ class RefinerCore:
     @property
     def T_map_odom(self) -> np.ndarray:
         """(4, 4) float64 current correction: refined T_map_sensor @ inverse(T_odom_sensor)."""
-        return self._T_map_odom.copy()
+        return self._correction_out(self._T_map_odom)
 
     def correct(self, T_odom_sensor: np.ndarray) -> np.ndarray:
         """An odometry pose moved into the map frame: ``T_map_odom @ T_odom_sensor``."""
-        return self._T_map_odom @ np.asarray(T_odom_sensor, dtype=np.float64)
+        return self._correction_out(self._T_map_odom) @ np.asarray(T_odom_sensor, dtype=np.float64)
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Keyframe stamps (N,) int64 and optimised ``T_map_sensor`` (N, 4, 4) of every keyframe
         since the last reset (keyframes no window has refined yet: their graph prediction)."""
         stamps = np.array(self._traj_stamps, dtype=np.int64)
         poses = self.graph.estimates().reshape(-1, 4, 4)
-        return stamps, poses
+        return stamps, self._poses_out(poses)
 
     def map_points(self) -> np.ndarray:
         """(M, 3) float32 global map in the map frame: every refined keyframe's cloud fused once
         under its optimised pose (:class:`~dsmnet_ros.pipeline.keyframe_map.KeyframeMap`)."""
-        return self.map.points()
+        return self._points_out(self.map.points())
 
     def surface_points(self) -> np.ndarray:
         """(M, 3) float32 refined surface: every window's backend output (DSMNet's PCS samples,
@@ -336,7 +344,7 @@ class RefinerCore:
         by the optimised pose of its window's first keyframe. New surfaces are fused as windows
         run; those whose keyframe a loop closure moved are re-fused by :meth:`settle_map` (a
         save, the end of input), not per window (a window's surface is several keyframes big)."""
-        return self.surface.points()
+        return self._points_out(self.surface.points())
 
     def map_counts(self) -> np.ndarray:
         """(M,) int64 points fused into each voxel of :meth:`map_points`."""
@@ -361,6 +369,50 @@ class RefinerCore:
         events = list(self._events)
         self._events.clear()
         return events
+
+    # ---- the local frame (LOCAL_ORIGIN_BEYOND_M) --------------------------------------------------
+    def _to_local(self, T_odom_sensor: np.ndarray) -> np.ndarray:
+        """An input pose in the local frame; the first pose after a reset sets its origin."""
+        if self._origin is None:
+            t = T_odom_sensor[:3, 3]
+            far = float(np.max(np.abs(t))) > LOCAL_ORIGIN_BEYOND_M
+            self._origin = np.round(t / LOCAL_ORIGIN_GRID_M) * LOCAL_ORIGIN_GRID_M if far else np.zeros(3)
+            if far:
+                self._event("origin", f"odometry {np.round(t, 1).tolist()} m from its frame's origin: refined "
+                            f"in a local frame at {self._origin.tolist()} m; outputs are moved back (the "
+                            "map's float32 points are coarser that far out)")
+        if not self._origin.any():
+            return T_odom_sensor
+        T = T_odom_sensor.copy()
+        T[:3, 3] -= self._origin
+        return T
+
+    def _shift(self) -> np.ndarray | None:
+        """The local frame's origin, or None when it is the odom frame's own."""
+        return None if self._origin is None or not self._origin.any() else self._origin
+
+    def _poses_out(self, poses: np.ndarray) -> np.ndarray:
+        origin = self._shift()
+        if origin is None:
+            return poses
+        poses = np.array(poses, dtype=np.float64, copy=True)
+        poses[..., :3, 3] += origin
+        return poses
+
+    def _points_out(self, points: np.ndarray) -> np.ndarray:
+        origin = self._shift()
+        if origin is None:
+            return points
+        return (np.asarray(points, dtype=np.float64) + origin).astype(np.float32)
+
+    def _correction_out(self, T_local: np.ndarray) -> np.ndarray:
+        """A local-frame map<-odom correction as the odom frame sees it: S T S^-1."""
+        origin = self._shift()
+        if origin is None:
+            return T_local.copy()
+        T = T_local.copy()
+        T[:3, 3] = T_local[:3, 3] + origin - T_local[:3, :3] @ origin
+        return T
 
     # ---- internals ---------------------------------------------------------------------------
     def _event(self, kind: str, message: str) -> None:
@@ -465,8 +517,9 @@ class RefinerCore:
 
     def _process(self, cloud: _PendingCloud, T_odom_sensor: np.ndarray) -> WindowOutput | None:
         points = cloud.points
-        if cloud.frame == "odom":
-            points = transform_points(invert(T_odom_sensor), points.astype(np.float64)).astype(np.float32)
+        if cloud.frame == "odom":  # T_odom_sensor is in the local frame: so must the points be
+            local = points.astype(np.float64) - (self._origin if self._origin is not None else 0.0)
+            points = transform_points(invert(T_odom_sensor), local).astype(np.float32)
         elif self.config.input.deskew and cloud.point_times_s is not None:
             points = self._deskew(cloud, T_odom_sensor, points)
         # ---- profile hook (issue 16): the auto choice on the first cloud, settings warnings ----
@@ -498,12 +551,12 @@ class RefinerCore:
     def _apply_chosen_profile(self, config: RefinerConfig) -> None:
         """Switch to the config 'auto' chose on the first cloud (issue 16). No keyframe exists
         yet, so the state is rebuilt from the new config, keeping the odometry and the inputs."""
-        kept = (self.odometry, self._pending, self._newest_cloud_ns, self._newest_odom_ns)
+        kept = (self.odometry, self._pending, self._newest_cloud_ns, self._newest_odom_ns, self._origin)
         self.config = config
         if not self._backend_given:
             self.backend = make_backend(config.backend.name, config.backend.options_for())
         self._build_state()
-        self.odometry, self._pending, self._newest_cloud_ns, self._newest_odom_ns = kept
+        self.odometry, self._pending, self._newest_cloud_ns, self._newest_odom_ns, self._origin = kept
 
     def _run_window(self, keyframes: list[Keyframe]) -> WindowOutput:
         """Refine one window with the backend, turn it into graph factors (gated), look for loop
@@ -574,8 +627,9 @@ class RefinerCore:
         self.counters.windows += 1
         info["graph_update_s"] = stats.last_update_s
         output = WindowOutput(
-            index=self._window_index, stamps_ns=window.stamps_ns.copy(), T_map_sensor=T_map_sensor.copy(),
-            points_map=points_map, T_map_odom=self._T_map_odom.copy(),
+            index=self._window_index, stamps_ns=window.stamps_ns.copy(),
+            T_map_sensor=self._poses_out(T_map_sensor.copy()),
+            points_map=self._points_out(points_map), T_map_odom=self._correction_out(self._T_map_odom),
             process_s=time.perf_counter() - t0, backend_info=info)
         self._window_index += 1
         return output
@@ -685,7 +739,7 @@ class RefinerCore:
         if not self.config.graph.loop_closure:
             return
         for k in new_keyframes:
-            loop = self.loops.try_close(k.index, self.graph.estimates(), self.map.cloud)
+            loop = self.loops.try_close(k.index, self.graph.estimates(), self.map.cloud, self.graph.T_odom)
             if loop is None:
                 continue
             self.graph.add_loop(loop.old, loop.new, loop.T_old_new, loop.information)
@@ -712,12 +766,15 @@ class RefinerCore:
 
     def surface_readout(self):
         """The surface's voxels read in one pass (``.points``, ``.counts``)."""
-        return self.surface.voxels.read()
+        voxels = self.surface.voxels.read()
+        if self._shift() is None:
+            return voxels
+        return voxels._replace(points=self._points_out(voxels.points))
 
     def map_readout(self) -> tuple[np.ndarray, np.ndarray]:
         """The map's (M, 3) float32 points and (M,) counts, in voxel-key order, read in one pass."""
         voxels = self.map.voxels.read()
-        return voxels.points, voxels.counts
+        return self._points_out(voxels.points), voxels.counts
 
 
 def _union(T_world_sensor: np.ndarray, clouds: list[np.ndarray], max_points: int = 8000) -> np.ndarray:

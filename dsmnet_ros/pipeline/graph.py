@@ -306,8 +306,8 @@ class PoseGraph:
         jitter = self.input_jitter
         if jitter is not None:
             jitter_t, jitter_r = jitter
-            sigma_t = min(sigma_t, max(c.anchor_sigma_m, 2.0 * jitter_t))
-            sigma_r = min(sigma_r, max(np.radians(c.anchor_sigma_deg), 2.0 * jitter_r))
+            sigma_t = min(sigma_t, max(c.anchor_white_min_m, 2.0 * jitter_t))
+            sigma_r = min(sigma_r, max(np.radians(c.anchor_white_min_deg), 2.0 * jitter_r))
         return np.array([sigma_r] * 3 + [sigma_t] * 3), jitter is not None
 
     @property
@@ -339,9 +339,17 @@ class PoseGraph:
         self.jitter_correlation = rho
         if rho > c.anchor_white_correlation:
             return None
+        # a steady bias is drift, whatever the sign pattern: registrations whose own errors are
+        # per keyframe (each registered to the window's union) alternate too, and hid a constant
+        # yaw drift of 0.15 deg per step behind a correlation of -0.38. White pose noise
+        # telescopes: the mean of its step errors is far inside their spread / sqrt(n)
+        spread = recent.std(axis=0) / np.sqrt(len(recent))
+        seen = spread > 1e-12
+        if np.any(np.abs(recent.mean(axis=0))[seen] > c.anchor_white_max_bias_t * spread[seen]):
+            return None
         jitter_t = float(np.sqrt(np.mean(np.sum(recent[:, trans] ** 2, axis=1)) / 3.0 / 2.0))
         jitter_r = float(np.sqrt(np.mean(np.sum(recent[:, :3] ** 2, axis=1)) / 3.0 / 2.0))
-        if jitter_t < 0.5 * c.anchor_sigma_m:
+        if jitter_t < c.anchor_white_min_m:
             # step errors far below the anchors' own floor: the registrations were too weak to
             # see the input's errors (their unmeasured parts are the odometry's), not evidence
             # of a drift-free input

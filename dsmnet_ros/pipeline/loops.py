@@ -9,7 +9,8 @@ off (a revisit at least ``graph.loop_coarse_min_path_m`` of path later) gets a c
 registration is started from several yaw offsets around the estimate and the best-fitting
 result is kept; a local loop is registered once, from the prior. The result is verified (the
 fraction of ``q``'s points within ``graph.loop_inlier_distance_m`` of the submap, and a GICP that
-converged) before it becomes a robust factor ``between(x_c, x_q)``; the graph removes it again
+converged) and tested against the input's own relative pose (which it measures instead when that
+fits as well) before it becomes a robust factor ``between(x_c, x_q)``; the graph removes it again
 if the optimised poses disagree with it (:class:`~dsmnet_ros.pipeline.graph.PoseGraph`).
 """
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 from dsmnet_ros.config import GraphConfig
 from dsmnet_ros.geometry import gicp_prep
 from dsmnet_ros.geometry.se3 import invert, make_T, transform_points
-from dsmnet_ros.pipeline.information import NORMAL_NEIGHBOURS, align, prepare_target
+from dsmnet_ros.pipeline.information import NORMAL_NEIGHBOURS, TargetSurface, align, prepare_target
 
 #: coarse stage: yaw offsets (deg) tried around the prior when the prior alone does not verify
 COARSE_YAWS_DEG = (0.0, -10.0, 10.0, -25.0, 25.0)
@@ -48,11 +49,14 @@ class LoopDetector:
         self._last_try = -10**9
         self.attempts = 0
         self.verified = 0
+        self.input_kept = 0  # verified loops that measured the input's relative pose (input test)
+        self._target: TargetSurface | None = None  # the last registration's point-to-plane target
 
     def reset(self) -> None:
         self._path_m.clear()
         self._last_try = -10**9
-        self.attempts = self.verified = 0
+        self.attempts = self.verified = self.input_kept = 0
+        self._target = None
 
     def add_keyframe(self, T_map_sensor_prev: np.ndarray | None, T_map_sensor: np.ndarray) -> None:
         step = (0.0 if T_map_sensor_prev is None
@@ -86,9 +90,17 @@ class LoopDetector:
             return None
         return best
 
-    def try_close(self, query: int, estimates: np.ndarray, clouds) -> LoopCandidate | None:
+    def try_close(self, query: int, estimates: np.ndarray, clouds,
+                  T_input=None) -> LoopCandidate | None:
         """Search, register and verify a loop for keyframe ``query``; ``clouds(i)`` gives keyframe
-        i's sensor-frame cloud. Returns a verified candidate or None."""
+        i's sensor-frame cloud, ``T_input(i)`` its input (odometry) pose. Returns a verified
+        candidate or None.
+
+        The input test (``graph.loop_input_margin``, 0: off): when the input's own relative pose
+        of the two keyframes fits the submap about as well as the registration (residual within
+        the margin, inliers no fewer), the loop measures the input's relative pose instead. The
+        input was right over the loop's span, and a long-baseline constraint equal to it keeps a
+        chain of registrations from walking away from a good input."""
         old = self.candidate(query, estimates)
         if old is None:
             return None
@@ -112,6 +124,14 @@ class LoopDetector:
         if result is None:
             return None
         T_map_query, inlier_ratio, residual, information = result
+        if T_input is not None and c.loop_input_margin > 0 and self._target is not None:
+            T_map_query_input = estimates[old] @ invert(T_input(old)) @ T_input(query)
+            a = align(source, T_map_query_input, self._target, max_distance_m=c.loop_inlier_distance_m,
+                      point_sigma_m=c.registration_point_sigma_m, effective_points=c.loop_effective_points)
+            if a.residual_m <= c.loop_input_margin * residual and a.inlier_ratio >= inlier_ratio - 1e-9:
+                T_map_query, inlier_ratio, residual, information = (
+                    T_map_query_input, a.inlier_ratio, a.residual_m, a.information)
+                self.input_kept += 1
         self.verified += 1
         T_old_new = invert(estimates[old]) @ T_map_query
         return LoopCandidate(old, query, T_old_new, information, inlier_ratio, residual)
@@ -122,6 +142,7 @@ class LoopDetector:
         if len(target_world) < NORMAL_NEIGHBOURS + 1:
             return None  # prepare_target would give None: no loop
         target = None  # the point-to-plane target, built on the first converged hypothesis only
+        self._target = None
         best = None
         # downsampled clouds, covariances and the KD-tree once for all yaw hypotheses (the numpy
         # small_gicp.align rebuilt them on every try; same result, geometry.gicp_prep)
@@ -145,7 +166,7 @@ class LoopDetector:
             if not np.all(np.isfinite(T)):
                 continue
             if target is None:
-                target = prepare_target(target_world)
+                target = self._target = prepare_target(target_world)
                 if target is None:
                     return None  # too few target points (checked above; for the type checker)
             a = align(source, T, target, max_distance_m=c.loop_inlier_distance_m,
