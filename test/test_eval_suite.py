@@ -34,8 +34,11 @@ def test_verdicts_flag_harm_and_measure_the_gain():
                              f_raw_in=0.5, f_raw_out=0.5)
     blurred = suite.SuiteRow("c", "object", "kiss", "gicp", 0, ate_in_m=0.5, ate_out_m=0.5,
                              f_raw_in=0.5, f_raw_out=0.48)
-    v = suite.verdicts([good, harmful, blurred], "gicp")
-    assert v["harmed"] == ["b", "c"]
+    # a good input (gt+small) is never-harm checked but left out of the drift gain
+    small = suite.SuiteRow("d", "street", "gt+small", "gicp", 0, ate_in_m=0.017, ate_out_m=0.02,
+                           f_raw_in=0.9, f_raw_out=0.9)
+    v = suite.verdicts([good, harmful, blurred, small], "gicp")
+    assert v["harmed"] == ["b", "c", "d"]
     assert abs(v["drift_gain"] - (1 - 0.7 / 1.5)) < 1e-12
     assert abs(v["loop_gain"] - 0.95) < 1e-12
     text = suite.suite_markdown([good, harmful, blurred], "dsmnet benchmark --suite train")

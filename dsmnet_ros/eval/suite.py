@@ -4,8 +4,9 @@ Cases cross scenes with input odometry:
 
 * scenes: HPMB turntable captures of objects (object scale), a corridor whose axis registration
   cannot pin, a street loop that returns to its start, and an open street drive;
-* odometry: ground truth plus white noise (``gt+noise``), ``gt+drift``, and the real runners
-  ``icp``, ``gicp`` and ``kiss`` run on the simulated frames.
+* odometry: ground truth plus white noise (``gt+noise``, 5 cm / 0.5 deg, and ``gt+small``, a
+  good stack's 1 cm / 0.1 deg), ``gt+drift``, and the real runners ``icp``, ``gicp`` and ``kiss``
+  run on the simulated frames.
 
 Per case and backend the table gives the input and refined ATE and mean rotation error, the
 F-score of the *raw* clouds fused under the input and under the refined poses (pose quality seen
@@ -33,13 +34,16 @@ from dsmnet_ros.geometry.se3 import transform_points
 from dsmnet_ros.pipeline.map_fusion import voxel_downsample
 
 SCENES = ("object", "corridor", "loop", "street")
-SUITE_ODOMETRIES = ("gt+noise", "gt+drift", "icp", "gicp", "kiss")
-#: the default suite: 12 cases (scene, odometry)
+SUITE_ODOMETRIES = ("gt+noise", "gt+small", "gt+drift", "icp", "gicp", "kiss")
+#: inputs that do not drift: never harm them; they are left out of the drift gain
+DRIFT_FREE = ("gt+noise", "gt+small")
+#: the default suite: 15 cases (scene, odometry)
 DEFAULT_CASES: tuple[tuple[str, str], ...] = (
-    ("object", "gt+noise"), ("object", "gt+drift"), ("object", "gicp"), ("object", "kiss"),
-    ("corridor", "gt+noise"), ("corridor", "gt+drift"), ("corridor", "kiss"),
+    ("object", "gt+noise"), ("object", "gt+small"), ("object", "gt+drift"), ("object", "gicp"),
+    ("object", "kiss"),
+    ("corridor", "gt+noise"), ("corridor", "gt+small"), ("corridor", "gt+drift"), ("corridor", "kiss"),
     ("loop", "gt+noise"), ("loop", "gt+drift"), ("loop", "kiss"),
-    ("street", "gt+drift"), ("street", "kiss"),
+    ("street", "gt+small"), ("street", "gt+drift"), ("street", "kiss"),
 )
 #: seeds per split (objects draw their instance from the seed; scenes their layout)
 SPLIT_SEEDS = {"train": (1, 2, 3), "eval": (10_001, 10_002, 10_003)}
@@ -229,10 +233,10 @@ def verdicts(rows: Sequence[SuiteRow], backend: str) -> dict[str, Any]:
     """The issue's acceptance figures for one backend: never harm, gain where the input drifts."""
     mine = [r for r in rows if r.backend == backend and r.status == "ok"]
     harm = [r.case for r in mine if not (r.ate_out_m <= 1.02 * r.ate_in_m and r.f_raw_out >= r.f_raw_in - 0.01)]
-    drifting = [r for r in mine if r.odometry != "gt+noise"]
+    drifting = [r for r in mine if r.odometry not in DRIFT_FREE]
     gain = (1.0 - float(np.mean([r.ate_out_m for r in drifting])) / float(np.mean([r.ate_in_m for r in drifting]))
             if drifting else float("nan"))
-    loops = [r for r in mine if r.scene == "loop" and r.odometry != "gt+noise"]
+    loops = [r for r in mine if r.scene == "loop" and r.odometry not in DRIFT_FREE]
     loop_gain = (1.0 - float(np.mean([r.end_to_start_out_m for r in loops]))
                  / float(np.mean([r.end_to_start_in_m for r in loops])) if loops else float("nan"))
     return {"backend": backend, "cases": len(mine), "harmed": harm, "drift_gain": gain, "loop_gain": loop_gain}

@@ -33,7 +33,9 @@ from dsmnet_ros.sim.trajectories import corridor_poses, drive_distances, driving
 #: first frame stamp of every capture (2023-11-14T22:13:20Z), then 1 / rate_hz apart
 START_STAMP_NS = 1_700_000_000_000_000_000
 #: odometry sources accepted by the simulators
-ODOMETRY_SOURCES: tuple[str, ...] = ("gt", "gt+drift", "gt+noise", *ODOMETRY_METHODS)
+ODOMETRY_SOURCES: tuple[str, ...] = ("gt", "gt+drift", "gt+noise", "gt+small", *ODOMETRY_METHODS)
+#: 'gt+small': a good odometry stack (1 cm / 0.1 deg of white pose noise), which must come out no worse
+SMALL_NOISE = PoseNoiseModel(translation_sigma_m=0.01, rotation_sigma_deg=0.1)
 CAPTURE_VERSION = 1
 
 _STREAM_SENSOR, _STREAM_REFERENCE, _STREAM_DRIFT, _STREAM_NOISE = 1, 2, 3, 4
@@ -112,6 +114,9 @@ def _odometry(source: str, frames: list[np.ndarray], stamps: np.ndarray, gt: np.
         model = noise or PoseNoiseModel()
         return noisy_poses(gt, seed=int(np.random.default_rng([seed, _STREAM_NOISE]).integers(2**31)),
                            model=model), {"source": "gt+noise", "noise_model": model.as_dict()}
+    if source == "gt+small":
+        return noisy_poses(gt, seed=int(np.random.default_rng([seed, _STREAM_NOISE, 1]).integers(2**31)),
+                           model=SMALL_NOISE), {"source": "gt+small", "noise_model": SMALL_NOISE.as_dict()}
     if source == "gt+drift":
         model = drift or DriftModel()
         return drift_poses(gt, seed=int(np.random.default_rng([seed, _STREAM_DRIFT]).integers(2**31)),
@@ -138,7 +143,8 @@ def simulate_hpmb(object_name: str = "quadruped", *, sensor: str = "vlp16", seed
     K = n_groups * turns_per_group frames at 10 Hz. The world frame is the object's (turntable)
     frame, the object standing on z = 0; the sensor is level at the object's mid height, and
     ``distance_m`` from the turntable axis. ``mesh_path`` (PLY/OBJ/OFF/STL) replaces the procedural
-    object. ``odometry``: 'gt', 'gt+drift' (``drift``), 'gt+noise' (``noise``), 'icp', 'gicp' or 'kiss'.
+    object. ``odometry``: 'gt', 'gt+drift' (``drift``), 'gt+noise' (``noise``), 'gt+small' (1 cm / 0.1 deg
+    white noise), 'icp', 'gicp' or 'kiss'.
 
     The ground-truth surface is the noise-free reference scanner (``gt_step_deg`` grid over the
     sensor's elevation range) at up to ``gt_max_views`` of the K poses, evenly spread, merged

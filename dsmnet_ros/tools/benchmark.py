@@ -50,13 +50,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "with nothing else set, as a user's run without flags ('auto')")
     parser.add_argument("--suite", choices=("train", "eval"), default=None,
                         help="run the pose-graph scenario suite instead (dsmnet_ros.eval.suite): "
-                             "objects, a corridor, a street loop and a street x gt+noise, gt+drift "
-                             "and real odometry; 'train' builds it from training seeds (for tuning), "
+                             "objects, a corridor, a street loop and a street x gt+noise, gt+small, "
+                             "gt+drift and real odometry; 'train' builds it from training seeds (for tuning), "
                              "'eval' from evaluation seeds (the table in --results)")
     parser.add_argument("--suite-backends", nargs="+", default=["passthrough", "gicp"],
                         help="backends of the suite (default: passthrough gicp)")
     parser.add_argument("--suite-cases", nargs="+", default=None,
-                        help="scene:odometry cases of the suite (default: all 12)")
+                        help="scene:odometry cases of the suite (default: all 15)")
     parser.add_argument("--suite-seeds", nargs="+", type=int, default=None,
                         help="seeds of the suite (default: the split's first)")
     parser.add_argument("--workers", type=int, default=None,
