@@ -69,12 +69,15 @@ refiner:
       anchor_deg_per_m: 0.1
       anchor_min_per_m: 0.002
       anchor_min_deg_per_m: 0.02
+      anchor_heading_lever: 1.0
       anchor_drift_factor: 3.0
       anchor_kernel_k: 2.0
+      anchor_white_kernel_k: 5.0
       anchor_white_correlation: -0.25
       anchor_white_min_samples: 12
       anchor_white_min_m: 0.003
       anchor_white_min_deg: 0.03
+      anchor_white_sigma_factor: 1.0
       anchor_white_max_bias_t: 3.0
       odom_kernel_k: 3.0
       prior_sigma_m: 0.001

@@ -174,11 +174,18 @@ class GraphConfig:
     anchor_min_per_m: float = _leaf(0.002, "... the anchors' growth never below this fraction per metre",
                                     lo=0.0, hi=10.0)
     anchor_min_deg_per_m: float = _leaf(0.02, "... nor below this many degrees per metre", lo=0.0, hi=100.0)
+    anchor_heading_lever: float = _leaf(
+        1.0, "the anchors' translation sigma also grows by this x the heading drift rate x path^2 / 2 "
+        "(the position error a drifting heading integrates to; 0: linear growth only)", lo=0.0, hi=100.0)
     anchor_drift_factor: float = _leaf(3.0, "the anchors loosen this many times faster than the input is "
                                        "seen to drift against the registrations (their mean step error)",
                                        lo=0.0, hi=1000.0)
     anchor_kernel_k: float = _leaf(2.0, "Cauchy kernel width of the anchors (whitened units): an "
                                    "input pose many sigmas off pulls little", lo=0.01, hi=1000.0)
+    anchor_white_kernel_k: float = _leaf(
+        5.0, "... the Cauchy kernel width of a drift-free input's anchors (whitened units): "
+        "Gaussian within a few sigmas, while a stall or a jump many sigmas off pulls little",
+        lo=0.01, hi=1000.0)
     anchor_white_correlation: float = _leaf(
         -0.25, "the input counts as drift-free (white per-pose noise) when its step errors against "
         "the registrations have a lag-1 autocorrelation at most this (white noise: -0.5); its "
@@ -191,6 +198,9 @@ class GraphConfig:
         "noise, never tighter than this", lo=1e-6, hi=100.0)
     anchor_white_min_deg: float = _leaf(0.03, "... their rotation sigma never tighter than this (deg)",
                                         lo=1e-6, hi=180.0)
+    anchor_white_sigma_factor: float = _leaf(
+        1.0, "... a drift-free input's anchors are this many times its measured per-pose noise",
+        lo=0.01, hi=100.0)
     anchor_white_max_bias_t: float = _leaf(
         3.0, "... and when the mean of its step errors on every axis is within this many standard "
         "errors of zero (a steady bias is drift)", lo=0.0, hi=1000.0)

@@ -87,6 +87,9 @@ refiner:
       anchor_deg_per_m: 0.2
       anchor_white_min_m: 0.0008
       anchor_white_min_deg: 0.01
+      # the heading lever (path^2 growth of the translation anchors) is a vehicle's: around a
+      # turntable it loosened the anchors and harmed train chair#3/gicp (F 0.268 -> 0.194)
+      anchor_heading_lever: 0.0
       refuse_translation_m: 0.002
       refuse_rotation_deg: 0.1
       refuse_max_keyframes: 12

@@ -71,6 +71,7 @@ refiner:
       anchor_deg_per_m: 0.1
       anchor_white_min_m: 0.003
       anchor_white_min_deg: 0.03
+      anchor_heading_lever: 1.0
       refuse_translation_m: 0.05
       refuse_rotation_deg: 0.2
       refuse_max_keyframes: 12

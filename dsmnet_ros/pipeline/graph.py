@@ -192,6 +192,7 @@ class PoseGraph:
         self.stats = GraphStats()
         self._registration_kernel = self._kernel(config.registration_kernel, config.registration_kernel_k)
         self._anchor_kernel = self._kernel("cauchy", config.anchor_kernel_k)
+        self._white_anchor_kernel = self._kernel("cauchy", config.anchor_white_kernel_k)
         self._odometry_kernel = (self._kernel("huber", config.odom_kernel_k)
                                  if config.odom_kernel_k > 0 else None)
 
@@ -262,10 +263,12 @@ class PoseGraph:
     def _add_anchor(self, index: int, T_input: np.ndarray, sigmas: np.ndarray, *, robust: bool) -> None:
         gtsam = _gtsam()
         base = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
-        # robust (drifting input): an input that failed outright (a jump, a stall) is far outside
-        # the anchor's sigma, and then pulls little. Gaussian (drift-free input): its poses are
-        # right on average, however far a chain of registrations has walked from them
-        noise = self._robust(base, self._anchor_kernel) if robust else base
+        # drifting input: an input that failed outright (a jump, a stall) is far outside the
+        # anchor's sigma, and then pulls little. Drift-free input: its poses are right on
+        # average, however far a chain of registrations has walked from them, so the kernel is
+        # wide (Gaussian within anchor_white_kernel_k sigmas); a stall or a jump in an
+        # otherwise drift-free input is still many times that off, and pulls little
+        noise = self._robust(base, self._anchor_kernel if robust else self._white_anchor_kernel)
         self._graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_input), noise))
         self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, robust))
 
@@ -303,11 +306,14 @@ class PoseGraph:
         rate_t, rate_deg = self.drift_rates()
         sigma_t = c.anchor_sigma_m + rate_t * self._path_m
         sigma_r = np.radians(c.anchor_sigma_deg + rate_deg * self._path_m)
+        # a heading that drifts by rate_deg per metre moves the position by its integral, which
+        # grows with the square of the path: the translation anchors loosen that fast too
+        sigma_t += c.anchor_heading_lever * np.radians(rate_deg) * self._path_m ** 2 / 2.0
         jitter = self.input_jitter
         if jitter is not None:
             jitter_t, jitter_r = jitter
-            sigma_t = min(sigma_t, max(c.anchor_white_min_m, 2.0 * jitter_t))
-            sigma_r = min(sigma_r, max(np.radians(c.anchor_white_min_deg), 2.0 * jitter_r))
+            sigma_t = min(sigma_t, max(c.anchor_white_min_m, c.anchor_white_sigma_factor * jitter_t))
+            sigma_r = min(sigma_r, max(np.radians(c.anchor_white_min_deg), c.anchor_white_sigma_factor * jitter_r))
         return np.array([sigma_r] * 3 + [sigma_t] * 3), jitter is not None
 
     @property
@@ -337,7 +343,11 @@ class PoseGraph:
         den = float(np.sqrt(np.sum(centred_a[:, rot] ** 2) * np.sum(centred_b[:, rot] ** 2)))
         rho = num / den if den > 0 else 0.0
         self.jitter_correlation = rho
-        if rho > c.anchor_white_correlation:
+        # the sign pattern admits an input as drift-free; once admitted, only a steady bias (below)
+        # takes it out again: registration noise comparable to the input's (a good stack on a
+        # street) pulls the correlation towards 0, and the later keyframes then got a drifting
+        # input's loose anchors (train street#3 gt+small: ATE 0.016 -> 0.048 m, F -0.040)
+        if rho > c.anchor_white_correlation and not self._white:
             return None
         # a steady bias is drift, whatever the sign pattern: registrations whose own errors are
         # per keyframe (each registered to the window's union) alternate too, and hid a constant
@@ -452,8 +462,9 @@ class PoseGraph:
             T_est = matrix(estimate.atPose3(key(index)))
             xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ T_est))).reshape(6)
             r2 = float(np.sum((xi / sigmas) ** 2))
-            k = self.config.anchor_kernel_k  # the anchors' loss, as gtsam counts it
-            total -= 0.5 * k * k * float(np.log1p(r2 / (k * k))) if robust else 0.5 * r2
+            # the anchors' loss, as gtsam counts it (Cauchy; a drift-free input's kernel is wider)
+            k = self.config.anchor_kernel_k if robust else self.config.anchor_white_kernel_k
+            total -= 0.5 * k * k * float(np.log1p(r2 / (k * k)))
         return total
 
     def _add_loops(self) -> None:
