@@ -126,3 +126,18 @@ def test_concat_and_fine_tune_resume(odometry_set, tmp_path):
     dist = {n: float((p - init.state_dict()[n]).abs().max()) for n, p in a.state_dict().items()}
     dist_c = {n: float((p - init.state_dict()[n]).abs().max()) for n, p in c.state_dict().items()}
     assert sum(dist.values()) < sum(dist_c.values())
+
+
+def test_train_cli_arguments():
+    import argparse
+
+    from dsmnet_ros.tools import train as train_tool
+
+    parser = argparse.ArgumentParser()
+    train_tool.add_arguments(parser)
+    args = parser.parse_args(["--registration", "a", "b", "--init", "w.pt", "--odometry-object-seeds", "1", "2",
+                              "--odometry-street-seeds", "11", "--min-points", "32"])
+    assert args.registration == ["a", "b"] and args.init == "w.pt" and args.min_points == 32
+    assert args.odometry_object_seeds == [1, 2] and args.odometry_street_seeds == [11]
+    defaults = parser.parse_args([])
+    assert defaults.registration is None and defaults.init is None and defaults.odometry_object_seeds == []
