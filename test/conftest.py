@@ -10,6 +10,8 @@ import random
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 PROFILE = REPO / "launch_scripts" / "fastdds_loopback.xml"
 
@@ -26,3 +28,20 @@ os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(101, 200))
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+# ... and a fresh domain per test: a node that an earlier test left behind (an interrupt that
+# timed out on a loaded machine) must not answer the next test's driver. Seen in a clean-clone
+# CI run: a driver saw frames_processed=12 on another node's /diagnostics while the node it had
+# started received nothing, and saved an empty trajectory. Domains are drawn without repeats
+# until all 100 are used.
+_DOMAINS = random.SystemRandom().sample(range(101, 201), 100)
+
+
+@pytest.fixture(autouse=True)
+def _fresh_ros_domain(request, monkeypatch):
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(_DOMAINS[_fresh_ros_domain.count % len(_DOMAINS)]))
+    _fresh_ros_domain.count += 1
+    yield
+
+
+_fresh_ros_domain.count = 0
