@@ -33,8 +33,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 # timed out on a loaded machine) must not answer the next test's driver. Seen in a clean-clone
 # CI run: a driver saw frames_processed=12 on another node's /diagnostics while the node it had
 # started received nothing, and saved an empty trajectory. Domains are drawn without repeats
-# until all 100 are used.
-_DOMAINS = random.SystemRandom().sample(range(101, 201), 100)
+# from 1-101, the range whose DDS ports stay below Linux's ephemeral ports (drawn from 101-200,
+# several replay processes did not exit within 10 s of SIGINT in a clean-clone run).
+_DOMAINS = random.SystemRandom().sample(range(1, 102), 101)
 
 
 @pytest.fixture(autouse=True)
