@@ -10,8 +10,6 @@ import random
 import sys
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 PROFILE = REPO / "launch_scripts" / "fastdds_loopback.xml"
 
@@ -28,21 +26,3 @@ os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(101, 200))
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-# ... and a fresh domain per test: a node that an earlier test left behind (an interrupt that
-# timed out on a loaded machine) must not answer the next test's driver. Seen in a clean-clone
-# CI run: a driver saw frames_processed=12 on another node's /diagnostics while the node it had
-# started received nothing, and saved an empty trajectory. Domains are drawn without repeats
-# from 1-101, the range whose DDS ports stay below Linux's ephemeral ports (drawn from 101-200,
-# several replay processes did not exit within 10 s of SIGINT in a clean-clone run).
-_DOMAINS = random.SystemRandom().sample(range(1, 102), 101)
-
-
-@pytest.fixture(autouse=True)
-def _fresh_ros_domain(request, monkeypatch):
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(_DOMAINS[_fresh_ros_domain.count % len(_DOMAINS)]))
-    _fresh_ros_domain.count += 1
-    yield
-
-
-_fresh_ros_domain.count = 0
