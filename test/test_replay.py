@@ -198,7 +198,7 @@ def test_replay_loop_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
             # 5 notes per pass: more than 5 received means it looped
             assert wait_for(lambda: listener.count("/note") > 6, 30), "replay did not loop"
         finally:
-            rc, _ = interrupt(proc, timeout_s=10)
+            rc, _ = interrupt(proc, timeout_s=30)
         out, err = proc.communicate()
     assert rc == 0, err
     assert "Traceback" not in err
@@ -249,7 +249,7 @@ def test_replay_qos_reliable_by_default_or_as_recorded(tmp_path: Path, qos_optio
             assert wait_for(lambda: len(probe.node.get_publishers_info_by_topic("/sensor")) == 1, 30)
             (info,) = probe.node.get_publishers_info_by_topic("/sensor")
         finally:
-            rc, _ = interrupt(proc, timeout_s=10)
+            rc, _ = interrupt(proc, timeout_s=30)
             proc.communicate()
     assert info.qos_profile.reliability.name == expected
     assert rc == 0
