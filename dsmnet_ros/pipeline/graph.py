@@ -183,7 +183,7 @@ class PoseGraph:
         self._pending_loops: list[LoopFactor] = []
         self._n_factors = 0  # factors handed to iSAM2 so far (indices for removal)
         self._path_m = 0.0  # odometry path length so far
-        self._anchors: list[tuple[int, np.ndarray, np.ndarray, bool]] = []  # (keyframe, input, sigmas, robust)
+        self._anchors: list[tuple[int, np.ndarray, np.ndarray, float]] = []  # (keyframe, input, sigmas, Cauchy k)
         self._white = False  # the input was recognised as drift-free
         self._discrepancies: list[np.ndarray] = []  # odometry-vs-registration step errors (6,)
         self._discrepancy_next: list[bool] = []  # whether the next entry is the following step
@@ -250,8 +250,8 @@ class PoseGraph:
                     # too, so that what the registrations walked off early comes back
                     self._white = True
                     for earlier in range(1, index):
-                        self._add_anchor(earlier, self._T_odom[earlier], anchor, robust=False)
-                self._add_anchor(index, T_odom_sensor, anchor, robust=not white)
+                        self._add_anchor(earlier, self._T_odom[earlier], anchor, white=True)
+                self._add_anchor(index, T_odom_sensor, anchor, white=white)
         self._values.insert(key(index), pose3(T_init))
         self._estimates.append(orthonormalize(T_init))
         self._T_odom.append(T_odom_sensor.copy())
@@ -260,7 +260,7 @@ class PoseGraph:
         self.stats.keyframes += 1
         return index
 
-    def _add_anchor(self, index: int, T_input: np.ndarray, sigmas: np.ndarray, *, robust: bool) -> None:
+    def _add_anchor(self, index: int, T_input: np.ndarray, sigmas: np.ndarray, *, white: bool) -> None:
         gtsam = _gtsam()
         base = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
         # drifting input: an input that failed outright (a jump, a stall) is far outside the
@@ -268,9 +268,10 @@ class PoseGraph:
         # average, however far a chain of registrations has walked from them, so the kernel is
         # wide (Gaussian within anchor_white_kernel_k sigmas); a stall or a jump in an
         # otherwise drift-free input is still many times that off, and pulls little
-        noise = self._robust(base, self._anchor_kernel if robust else self._white_anchor_kernel)
+        noise = self._robust(base, self._white_anchor_kernel if white else self._anchor_kernel)
         self._graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_input), noise))
-        self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, robust))
+        k = self.config.anchor_white_kernel_k if white else self.config.anchor_kernel_k
+        self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, k))
 
     def drift_rates(self) -> tuple[float, float]:
         """(translation fraction per metre, degrees per metre) the anchors loosen by.
@@ -458,12 +459,11 @@ class PoseGraph:
         gtsam = _gtsam()
         estimate = self._isam.calculateEstimate()
         total = float(self._isam.getFactorsUnsafe().error(estimate))
-        for index, T_input, sigmas, robust in self._anchors:
+        for index, T_input, sigmas, k in self._anchors:
             T_est = matrix(estimate.atPose3(key(index)))
             xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ T_est))).reshape(6)
             r2 = float(np.sum((xi / sigmas) ** 2))
-            # the anchors' loss, as gtsam counts it (Cauchy; a drift-free input's kernel is wider)
-            k = self.config.anchor_kernel_k if robust else self.config.anchor_white_kernel_k
+            # the anchor's loss, as gtsam counts it (Cauchy of width k)
             total -= 0.5 * k * k * float(np.log1p(r2 / (k * k)))
         return total
 

@@ -22,7 +22,7 @@ import numpy as np
 from dsmnet_ros.config import GraphConfig
 from dsmnet_ros.geometry import gicp_prep
 from dsmnet_ros.geometry.se3 import invert, make_T, transform_points
-from dsmnet_ros.pipeline.information import NORMAL_NEIGHBOURS, TargetSurface, align, prepare_target
+from dsmnet_ros.pipeline.information import NORMAL_NEIGHBOURS, align, prepare_target
 
 #: coarse stage: yaw offsets (deg) tried around the prior when the prior alone does not verify
 COARSE_YAWS_DEG = (0.0, -10.0, 10.0, -25.0, 25.0)
@@ -50,13 +50,11 @@ class LoopDetector:
         self.attempts = 0
         self.verified = 0
         self.input_kept = 0  # verified loops that measured the input's relative pose (input test)
-        self._target: TargetSurface | None = None  # the last registration's point-to-plane target
 
     def reset(self) -> None:
         self._path_m.clear()
         self._last_try = -10**9
         self.attempts = self.verified = self.input_kept = 0
-        self._target = None
 
     def add_keyframe(self, T_map_sensor_prev: np.ndarray | None, T_map_sensor: np.ndarray) -> None:
         step = (0.0 if T_map_sensor_prev is None
@@ -123,10 +121,10 @@ class LoopDetector:
                                 alternative=snap if coarse else None)
         if result is None:
             return None
-        T_map_query, inlier_ratio, residual, information = result
-        if T_input is not None and c.loop_input_margin > 0 and self._target is not None:
+        T_map_query, inlier_ratio, residual, information, target = result
+        if T_input is not None and c.loop_input_margin > 0:
             T_map_query_input = estimates[old] @ invert(T_input(old)) @ T_input(query)
-            a = align(source, T_map_query_input, self._target, max_distance_m=c.loop_inlier_distance_m,
+            a = align(source, T_map_query_input, target, max_distance_m=c.loop_inlier_distance_m,
                       point_sigma_m=c.registration_point_sigma_m, effective_points=c.loop_effective_points)
             if a.residual_m <= c.loop_input_margin * residual and a.inlier_ratio >= inlier_ratio - 1e-9:
                 T_map_query, inlier_ratio, residual, information = (
@@ -142,7 +140,6 @@ class LoopDetector:
         if len(target_world) < NORMAL_NEIGHBOURS + 1:
             return None  # prepare_target would give None: no loop
         target = None  # the point-to-plane target, built on the first converged hypothesis only
-        self._target = None
         best = None
         # downsampled clouds, covariances and the KD-tree once for all yaw hypotheses (the numpy
         # small_gicp.align rebuilt them on every try; same result, geometry.gicp_prep)
@@ -166,14 +163,14 @@ class LoopDetector:
             if not np.all(np.isfinite(T)):
                 continue
             if target is None:
-                target = self._target = prepare_target(target_world)
+                target = prepare_target(target_world)
                 if target is None:
                     return None  # too few target points (checked above; for the type checker)
             a = align(source, T, target, max_distance_m=c.loop_inlier_distance_m,
                       point_sigma_m=c.registration_point_sigma_m,
                       effective_points=c.loop_effective_points)
             if best is None or a.inlier_ratio > best[1]:
-                best = (T, a.inlier_ratio, a.residual_m, a.information)
+                best = (T, a.inlier_ratio, a.residual_m, a.information, target)
             if a.inlier_ratio >= c.loop_min_inlier_ratio and yaw == 0.0:
                 break  # a start itself verifies: no coarse search needed
         if best is None or best[1] < c.loop_min_inlier_ratio:
