@@ -1,6 +1,7 @@
 """``dsmnet replay``: real bags in tmp_path played into real rclpy subscribers over loopback DDS."""
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import threading
@@ -206,6 +207,31 @@ def test_replay_loop_stops_cleanly_on_ctrl_c(tmp_path: Path) -> None:
     with listener.lock:
         data = [m.data for m in listener.received["/note"]]
     assert data[:7] == ["n0", "n1", "n2", "n3", "n4", "n0", "n1"]
+
+
+def test_replay_stops_on_sigint_even_when_started_with_sigint_ignored(tmp_path: Path) -> None:
+    """A shell script's background job ('dsmnet replay bag &') inherits SIGINT ignored; Python
+    then installs no KeyboardInterrupt handler, and the replay used to ignore Ctrl-C / kill -INT."""
+    from std_msgs.msg import String
+
+    bag_path = tmp_path / "bg.mcap"
+    write_cloud_bag(bag_path, frames=5)
+
+    def ignore_sigint() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    with Listener({"/note": String}) as listener:
+        proc = subprocess.Popen(dsmnet("replay", str(bag_path), "--loop", "--rate", "2", "--topics", "/note",
+                                       "--wait-for-subscribers", "1"),
+                                env=ros_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=ignore_sigint)
+        try:
+            assert wait_for(lambda: listener.count("/note") >= 2, 30), "replay published nothing"
+        finally:
+            rc, _ = interrupt(proc, timeout_s=30)
+        out, err = proc.communicate()
+    assert rc == 0, f"replay did not stop on SIGINT (rc {rc}): {err}"
+    assert "interrupted after" in out
 
 
 @pytest.mark.parametrize("case", ["missing_bag", "corrupt_bag", "missing_topic", "bad_remap", "bad_rate"])

@@ -101,9 +101,15 @@ def main(argv: list[str] | None = None) -> int:
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
     previous = {}
-    for signum in (signal.SIGTERM, signal.SIGHUP):
+    # SIGINT is KeyboardInterrupt (the clean stop) even when the parent ignored it: a shell
+    # script's background job ('dsmnet replay bag &') and everything it starts inherit SIGINT
+    # ignored, and Python then never installs its handler, so Ctrl-C or 'kill -INT' did nothing.
+    # The node (refiner) and 'ros2 bag play' handle SIGINT the same way, whatever they inherited.
+    handlers = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: _raise_signalled,
+                signal.SIGHUP: _raise_signalled}
+    for signum, handler in handlers.items():
         try:
-            previous[signum] = signal.signal(signum, _raise_signalled)
+            previous[signum] = signal.signal(signum, handler)
         except ValueError:  # not the main thread (called from a test's worker): leave them
             pass
     try:
