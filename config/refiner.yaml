@@ -113,6 +113,12 @@ refiner:
       loop_effective_points: 200.0
       loop_max_chi2: 30.0
       loop_iterations: 4
+      relocate: true
+      relocate_trigger: 0.7
+      relocate_min_factor: 2.0
+      relocate_min_fraction: 0.4
+      relocate_velocity_tolerance: 0.3
+      relocate_submap_keyframes: 5
       relinearize_threshold: 0.01
       extra_iterations: 1
       refuse_translation_m: 0.02

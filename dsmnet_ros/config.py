@@ -284,6 +284,25 @@ class GraphConfig:
                                  "error of the other factors by more than this (gtsam error units, "
                                  "half the chi-square)", lo=0.0, hi=1e9)
     loop_iterations: int = _leaf(4, "iSAM2 iterations after adding a loop factor", lo=1, hi=50)
+    relocate: bool = _leaf(True, "re-localise a keyframe whose input pose jumped (a jump or a stall "
+                           "of the odometry stack): it is registered with a wide search against "
+                           "the keyframes before it, and when that verifies, the odometry step "
+                           "into it is replaced and the input's later poses are re-based")
+    relocate_trigger: float = _leaf(0.7, "a keyframe without a registration factor is re-localised "
+                                    "when its inlier ratio (graph.loop_inlier_distance_m) against "
+                                    "the keyframes before it is below this fraction of its "
+                                    "predecessor's", lo=0.0, hi=1.0)
+    relocate_min_factor: float = _leaf(2.0, "a re-localisation holds when its inlier ratio is at least "
+                                       "this many times the keyframe's at its estimate ...", lo=1.0, hi=100.0)
+    relocate_min_fraction: float = _leaf(0.4, "... and at least this fraction of its predecessor's (a "
+                                         "stall's keyframe is far from the keyframes before it, and "
+                                         "overlaps them less) ...", lo=0.0, hi=1.0)
+    relocate_velocity_tolerance: float = _leaf(
+        0.3, "... and it agrees with the constant-velocity prediction from the two keyframes before "
+        "(the graph's poses, which did not jump): within this fraction of the predicted motion, plus "
+        "graph.loop_max_correspondence_m and 10 deg", lo=0.0, hi=10.0)
+    relocate_submap_keyframes: int = _leaf(5, "the keyframes before it a keyframe is re-localised "
+                                           "against", lo=1, hi=100)
     relinearize_threshold: float = _leaf(0.01, "iSAM2 relinearisation threshold", lo=1e-6, hi=10.0)
     extra_iterations: int = _leaf(1, "extra iSAM2 iterations per update", lo=0, hi=20)
     refuse_translation_m: float = _leaf(0.02, "a keyframe whose optimised pose moved this far since it "

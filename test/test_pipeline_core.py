@@ -225,3 +225,71 @@ def test_deskew_undoes_motion_during_the_sweep():
     # in the sensor frame at stamps[1] the wall is at x = 5 - 0.2; bins of 3 ms leave < 4 mm
     assert np.max(np.abs(kf_points[:, 0] - (5.0 - speed * 0.1))) < 0.004
     assert np.ptp(skewed[:, 0]) > 0.19  # the raw cloud was smeared by 0.2 m
+
+
+def _jumped(cap, at: int, jump):
+    """The capture with its odometry off by ``jump`` (4x4, in the odom frame) from frame ``at``
+    on: a stack that re-initialised, or a wheel slip it never saw."""
+    import dataclasses
+
+    odom = cap.T_odom_sensor.copy()
+    odom[at:] = jump @ odom[at:]
+    return dataclasses.replace(cap, T_odom_sensor=odom)
+
+
+def test_a_jump_of_the_odometry_is_relocalised_and_the_input_after_it_rebased():
+    from dsmnet_ros.geometry.se3 import exp_se3
+
+    exact = make_capture(40, drift_yaw_deg_per_m=0.0, drift_xy_per_m=0.0)
+    # 1.3 m and 4 deg: beyond what GICP corrects (max_correction_m 1.0), so no registration
+    # factor bridges it, and the anchors alone would keep the offset for good
+    jumped = _jumped(exact, 20, exp_se3(np.array([0.0, 0.0, np.radians(4.0), 1.2, -0.5, 0.0])))
+    results = {}
+    for relocate in (True, False):
+        core = RefinerCore(_config("gicp", graph__relocate=relocate))
+        _feed(core, jumped)
+        stamps, T = core.trajectory()
+        idx = np.searchsorted(jumped.stamps_ns, stamps)
+        after = idx >= 20
+        results[relocate] = (core.counters.relocations,
+                             ate_m(T[after], jumped.T_world_sensor_gt[idx[after]]),
+                             ate_m(T[~after], jumped.T_world_sensor_gt[idx[~after]]),
+                             ate_m(jumped.T_odom_sensor[idx[after]], jumped.T_world_sensor_gt[idx[after]]),
+                             core, T, idx)
+    n, ate_after, ate_before, ate_input, core, T, idx = results[True]
+    assert ate_input > 1.0
+    assert n == 1, [m for kind, m in core.drain_events() if kind == "relocate"]
+    assert ate_after < 0.1 * ate_input, (ate_after, ate_input)
+    assert ate_before < 0.05
+    # the correction maps the jumped odometry onto the refined pose: a node's ~/odometry follows
+    newest = np.searchsorted(jumped.stamps_ns, core.trajectory()[0][-1])
+    np.testing.assert_allclose(core.correct(jumped.T_odom_sensor[newest]), T[-1], atol=1e-9)
+    # without re-localisation the jump stays (what the refiner did before)
+    assert results[False][0] == 0 and results[False][1] > 0.5 * ate_input
+    # and a drift-free input without a jump is never re-localised
+    core = RefinerCore(_config("gicp"))
+    _feed(core, exact)
+    assert core.counters.relocations == 0
+
+
+def test_a_stall_of_the_odometry_is_relocalised_where_the_motion_was_heading():
+    import dataclasses
+
+    from dsmnet_ros.geometry.se3 import invert
+
+    exact = make_capture(40, drift_yaw_deg_per_m=0.0, drift_xy_per_m=0.0)
+    # the stack reports no motion for 15 frames (1.5 m) while the sensor moves, then goes on
+    odom = exact.T_odom_sensor.copy()
+    odom[15:30] = odom[15]
+    odom[30:] = odom[15] @ invert(exact.T_odom_sensor[29]) @ exact.T_odom_sensor[30:]
+    stalled = dataclasses.replace(exact, T_odom_sensor=odom)
+    core = RefinerCore(_config("gicp"))
+    _feed(core, stalled)
+    stamps, T = core.trajectory()
+    idx = np.searchsorted(stalled.stamps_ns, stamps)
+    after = idx >= 30
+    ate_input = ate_m(odom[idx[after]], stalled.T_world_sensor_gt[idx[after]])
+    ate_after = ate_m(T[after], stalled.T_world_sensor_gt[idx[after]])
+    assert ate_input > 1.0
+    assert core.counters.relocations == 1, [m for kind, m in core.drain_events() if kind == "relocate"]
+    assert ate_after < 0.1 * ate_input, (ate_after, ate_input)

@@ -67,6 +67,10 @@ refiner:
       registration_degenerate_sigma_m: 0.01
       registration_max_distance_m: 0.05
       registration_max_points: 2500
+      # no re-localisation at object scale: consecutive turntable views overlap too unevenly for
+      # the trigger (24 false re-localisations on train quadruped#1 gt+noise, ATE 7x); its runners
+      # drift smoothly
+      relocate: false
       loop_radius_m: 0.8
       loop_min_gap_keyframes: 10
       loop_min_path_m: 1.0

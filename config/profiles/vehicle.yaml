@@ -55,6 +55,7 @@ refiner:
       registration_degenerate_sigma_m: 0.02
       registration_max_distance_m: 0.5
       registration_max_points: 1200
+      relocate: true
       loop_radius_m: 10.0
       loop_min_gap_keyframes: 6
       loop_min_path_m: 3.0

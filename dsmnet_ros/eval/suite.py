@@ -74,6 +74,7 @@ class SuiteRow:
     loops: int = 0
     loops_rejected: int = 0
     gate_rejected: int = 0
+    relocations: int = 0
     window_p50_s: float = float("nan")
     wall_s: float = float("nan")
     status: str = "ok"
@@ -190,6 +191,7 @@ def run_case(capture: EvalCapture, scene: str, backend: str, *, seed: int, odome
         row.end_to_start_out_m = float(np.linalg.norm((np.linalg.inv(T_out[0]) @ T_out[-1] - rel_gt)[:3, 3]))
     c = session.counters()
     row.loops, row.loops_rejected, row.gate_rejected = c.loop_closures, c.loops_rejected, c.gate_rejected
+    row.relocations = c.relocations
     times = [o.process_s for o in outputs]
     row.window_p50_s = float(np.median(times)) if times else float("nan")
     return row
@@ -225,7 +227,7 @@ def format_row(row: SuiteRow) -> str:
     return (f"{row.case:32s} {row.backend:11s} ATE {row.ate_in_m:.4f}->{row.ate_out_m:.4f} m "
             f"({row.ate_ratio:.2f}x) rot {row.rot_in_deg:.2f}->{row.rot_out_deg:.2f} deg "
             f"F_raw {row.f_raw_in:.3f}->{row.f_raw_out:.3f} F_map {row.f_map:.3f}{loop} "
-            f"loops {row.loops}/{row.loops_rejected} gate {row.gate_rejected} "
+            f"loops {row.loops}/{row.loops_rejected} gate {row.gate_rejected} reloc {row.relocations} "
             f"p50 {row.window_p50_s:.3f}s {row.status}")
 
 
@@ -246,17 +248,17 @@ def suite_markdown(rows: Sequence[SuiteRow], command: str) -> str:
     lines = [f"Command: `{command}`", "",
              "| case | backend | ATE in (m) | ATE out (m) | ratio | rot in (deg) | rot out (deg) | "
              "F raw in | F raw out | F map | end-to-start in/out (m) | loops (kept/rejected) | gate rejected | "
-             "window p50 (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "re-localised | window p50 (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r.status != "ok":
-            lines.append(f"| {r.case} | {r.backend} | {r.status} |" + " |" * 12)
+            lines.append(f"| {r.case} | {r.backend} | {r.status} |" + " |" * 13)
             continue
         e2s = f"{r.end_to_start_in_m:.3f} / {r.end_to_start_out_m:.3f}" if r.scene == "loop" else ""
         lines.append(f"| {r.case} | {r.backend} | {r.ate_in_m:.4f} | {r.ate_out_m:.4f} | {r.ate_ratio:.2f} | "
                      f"{r.rot_in_deg:.2f} | {r.rot_out_deg:.2f} | {r.f_raw_in:.3f} | {r.f_raw_out:.3f} | "
                      f"{r.f_map:.3f} | {e2s} | {r.loops}/{r.loops_rejected} | {r.gate_rejected} | "
-                     f"{r.window_p50_s:.3f} |")
+                     f"{r.relocations} | {r.window_p50_s:.3f} |")
     lines.append("")
     for backend in dict.fromkeys(r.backend for r in rows):
         v = verdicts(rows, backend)

@@ -531,7 +531,7 @@ class RefinerNode(Node):
             "pending_clouds": pending, "map_voxels": map_size,
             "graph.registration_factors": c.registration_factors, "graph.gate_rejected": c.gate_rejected,
             "graph.loop_closures": c.loop_closures, "graph.loops_rejected": c.loops_rejected,
-            "graph.refused_keyframes": c.refused_keyframes,
+            "graph.refused_keyframes": c.refused_keyframes, "graph.relocations": c.relocations,
             "window_latency_p50_s": float(np.percentile(latencies, 50)) if len(latencies) else 0.0,
             "window_latency_p95_s": float(np.percentile(latencies, 95)) if len(latencies) else 0.0,
             "cloud_callback_p50_ms": float(np.percentile(callbacks_ms, 50)) if len(callbacks_ms) else 0.0,

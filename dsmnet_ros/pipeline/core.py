@@ -58,7 +58,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dsmnet_ros.config import RefinerConfig
-from dsmnet_ros.geometry.se3 import invert, orthonormalize, transform_points
+from dsmnet_ros.geometry.se3 import invert, orthonormalize, rotation_angle_deg, transform_points
 from dsmnet_ros.pipeline import stream_time
 from dsmnet_ros.pipeline.backend import Backend, Window, make_backend
 from dsmnet_ros.pipeline.graph import GraphStats, PoseGraph
@@ -81,6 +81,8 @@ DESKEW_BINS = 32
 #: LOCAL_ORIGIN_GRID_M grid; every output (trajectory, correction, map, windows) is moved back.
 LOCAL_ORIGIN_BEYOND_M = 1000.0
 LOCAL_ORIGIN_GRID_M = 1000.0
+#: points of the target a keyframe's inliers are counted against, for the re-localisation test
+RELOCATE_TARGET_POINTS = 20000
 DROP_REASONS = ("malformed", "empty", "no_odom", "odom_gap", "out_of_order", "pending_overflow",
                 "backend_error", "queue_full", "bad_stamp", "transport_gap", "frame")
 
@@ -103,6 +105,8 @@ class Counters:
     loop_closures: int = 0
     loops_rejected: int = 0
     refused_keyframes: int = 0
+    #: keyframes re-localised after a jump or a stall of the input (graph.relocate)
+    relocations: int = 0
 
     @property
     def dropped(self) -> int:
@@ -112,7 +116,7 @@ class Counters:
         return Counters(self.frames_in, self.odom_in, self.keyframes, self.windows, self.resets,
                         self.clouds_with_nan, self.deskewed, dict(self.drops), self.gate_rejected,
                         self.registration_factors, self.loop_closures, self.loops_rejected,
-                        self.refused_keyframes)
+                        self.refused_keyframes, self.relocations)
 
 
 @dataclass
@@ -598,6 +602,7 @@ class RefinerCore:
             k.refined = True
         self.graph.update()
         if refined_ok and self.backend.refines_poses:
+            self._relocate_jumps(keyframes[n_fixed:])
             self._close_loops(keyframes[n_fixed:])
         estimates = self.graph.estimates()
         before = self.map.refused
@@ -734,12 +739,89 @@ class RefinerCore:
                         f"({alt.residual_m * 1e3:.1f} mm); the odometry keeps that direction")
         return None if kept <= 0 else info
 
+    def _relocate_jumps(self, new_keyframes: list[Keyframe]) -> None:
+        """Re-localise the new keyframes whose input pose jumped (``graph.relocate*``).
+
+        A jump or a stall of the odometry stack leaves one keyframe far from where its scan
+        fits, beyond what the backend corrects (GICP refuses corrections over
+        ``max_correction_m``, or stops in a wrong basin nearby), and the anchors would keep the
+        offset for good. Such a keyframe fits the keyframes before its predecessor (at the
+        graph's estimates) with far fewer inliers than its predecessor does
+        (``relocate_trigger``). It is then registered against the keyframes before it with the
+        loop search, from its estimate and from the constant-velocity prediction by time (a
+        stall missed the motion of every frame it held), each with the coarse yaw stage. The
+        result re-localises it (:meth:`PoseGraph.relocate`) when three things agree: its inliers
+        are several times those at the estimate (``relocate_min_factor``) and near its
+        predecessor's (``relocate_min_fraction``), and it is where the keyframes before it were
+        heading (``relocate_velocity_tolerance``): the scan and the motion both say the input is
+        what jumped."""
+        g = self.config.graph
+        if not g.relocate:
+            return
+        for k in new_keyframes:
+            j = k.index
+            if j < 3:
+                continue
+            estimates = self.graph.estimates()
+            # one small target for both: the keyframes before the predecessor
+            members = list(range(max(0, j - 1 - g.relocate_submap_keyframes), j - 1))
+            target = prepare_target(_union(estimates[members], [self.map.cloud(m) for m in members],
+                                           max_points=RELOCATE_TARGET_POINTS))
+            if target is None:
+                continue
+            ratio_j = self._inliers(j, estimates[j], target)
+            ratio_i = self._inliers(j - 1, estimates[j - 1], target)
+            if ratio_j >= g.relocate_trigger * ratio_i:
+                continue
+            # constant velocity, by time: a stall missed the motion of every frame it held
+            dt_prev = self._traj_stamps[j - 1] - self._traj_stamps[j - 2]
+            dt = self._traj_stamps[j] - self._traj_stamps[j - 1]
+            if dt_prev <= 0 or dt <= 0:
+                continue
+            T_cv = estimates[j - 1] @ _scaled_step(invert(estimates[j - 2]) @ estimates[j - 1], dt / dt_prev)
+            around = range(max(0, j - g.relocate_submap_keyframes), j)
+            submap = np.concatenate([transform_points(estimates[m], self.map.cloud(m).astype(np.float64))
+                                     for m in around])
+            best = None
+            for start in (estimates[j], T_cv):
+                result = self.loops._register(submap, k.points_sensor.astype(np.float64), start, coarse=True,
+                                              min_inlier_ratio=0.0)
+                if result is not None and (best is None or result[1] > best[1]):
+                    best = result
+            if best is None:
+                continue
+            T_map_j, _, _, information, _ = best
+            ratio = self._inliers(j, T_map_j, target)
+            moved = invert(estimates[j - 1]) @ T_cv
+            off = invert(T_cv) @ T_map_j
+            agrees = (np.linalg.norm(off[:3, 3]) <= g.relocate_velocity_tolerance * np.linalg.norm(moved[:3, 3])
+                      + g.loop_max_correspondence_m
+                      and rotation_angle_deg(off[:3, :3]) <= g.relocate_velocity_tolerance
+                      * rotation_angle_deg(moved[:3, :3]) + 10.0)
+            if ratio < max(g.relocate_min_factor * ratio_j, g.relocate_min_fraction * ratio_i) or not agrees:
+                self._event("relocate", f"keyframe {j}: inliers {ratio_j:.0%} against the keyframes "
+                            f"before it (its predecessor {ratio_i:.0%}); a wide search found {ratio:.0%}"
+                            f"{'' if agrees else ' away from where the keyframes before it were heading'}"
+                            ", not re-localised")
+                continue
+            offset = self.graph.relocate(j - 1, j, invert(estimates[j - 1]) @ T_map_j, information)
+            self.counters.relocations += 1
+            self._event("relocate", f"keyframe {j}: the input jumped by {np.linalg.norm(offset[:3, 3]):.2f} m "
+                        f"(inliers {ratio_j:.0%} -> {ratio:.0%}, its predecessor {ratio_i:.0%}); "
+                        "re-localised, the input after it re-based")
+
+    def _inliers(self, j: int, T_map_j: np.ndarray, target) -> float:
+        """Inlier ratio (``graph.loop_inlier_distance_m``) of keyframe ``j`` at ``T_map_j``."""
+        g = self.config.graph
+        return align(self.map.cloud(j).astype(np.float64), T_map_j, target, max_distance_m=g.loop_inlier_distance_m,
+                     point_sigma_m=1.0, effective_points=1.0, max_points=g.registration_max_points).inlier_ratio
+
     def _close_loops(self, new_keyframes: list[Keyframe]) -> None:
         """Try a loop closure for each newly refined keyframe; update the graph when one holds."""
         if not self.config.graph.loop_closure:
             return
         for k in new_keyframes:
-            loop = self.loops.try_close(k.index, self.graph.estimates(), self.map.cloud, self.graph.T_odom)
+            loop = self.loops.try_close(k.index, self.graph.estimates(), self.map.cloud, self.graph.T_input)
             if loop is None:
                 continue
             self.graph.add_loop(loop.old, loop.new, loop.T_old_new, loop.information)
@@ -775,6 +857,17 @@ class RefinerCore:
         """The map's (M, 3) float32 points and (M,) counts, in voxel-key order, read in one pass."""
         voxels = self.map.voxels.read()
         return self._points_out(voxels.points), voxels.counts
+
+
+def _scaled_step(T: np.ndarray, factor: float) -> np.ndarray:
+    """The relative pose ``T`` with its rotation vector and its translation scaled by ``factor``
+    (a constant-velocity prediction over ``factor`` times the step's time)."""
+    from scipy.spatial.transform import Rotation
+
+    from dsmnet_ros.geometry.se3 import make_T
+
+    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    return make_T(Rotation.from_rotvec(factor * rotvec).as_matrix(), factor * T[:3, 3])
 
 
 def _union(T_world_sensor: np.ndarray, clouds: list[np.ndarray], max_points: int = 8000) -> np.ndarray:

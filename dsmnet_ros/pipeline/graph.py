@@ -183,10 +183,19 @@ class PoseGraph:
         self._pending_loops: list[LoopFactor] = []
         self._n_factors = 0  # factors handed to iSAM2 so far (indices for removal)
         self._path_m = 0.0  # odometry path length so far
-        self._anchors: list[tuple[int, np.ndarray, np.ndarray, float]] = []  # (keyframe, input, sigmas, Cauchy k)
+        # (keyframe, input, sigmas, Cauchy k, factor index)
+        self._anchors: list[tuple[int, np.ndarray, np.ndarray, float, int]] = []
+        self._odom_factor: list[int] = []  # per keyframe: the index of the odometry factor into it (-1: none)
+        self._step_factors: dict[int, list[int]] = {}  # keyframe j: registration factors between j-1 and j
+        # the input's poses as the anchors hold them: T_odom, re-based after a re-localisation
+        # (relocate) by the offset the input jumped by; later keyframes get _input_offset @ T_odom
+        self._T_input: list[np.ndarray] = []
+        self._input_offset = np.eye(4)
+        self.relocations: list[tuple[int, int, np.ndarray]] = []  # (i, j, offset the input got)
         self._white = False  # the input was recognised as drift-free
         self._discrepancies: list[np.ndarray] = []  # odometry-vs-registration step errors (6,)
         self._discrepancy_next: list[bool] = []  # whether the next entry is the following step
+        self._discrepancy_of: dict[int, int] = {}  # keyframe j: its step's entry in _discrepancies
         self._last_discrepancy_index = -10
         self.jitter_correlation = float("nan")
         self.stats = GraphStats()
@@ -213,6 +222,13 @@ class PoseGraph:
     def __len__(self) -> int:
         return len(self._estimates)
 
+    def _add(self, factor) -> int:
+        """Buffer a factor; returns the index iSAM2 will give it (factors are numbered in the
+        order they are handed over, and the buffer is handed over whole)."""
+        index = self._n_factors + self._graph.size()
+        self._graph.add(factor)
+        return index
+
     # ---- building ----------------------------------------------------------------------------
     def add_keyframe(self, T_odom_sensor: np.ndarray, covariance: np.ndarray | None = None) -> int:
         """A new keyframe with its odometry pose; returns its index. Its initial estimate is the
@@ -220,11 +236,13 @@ class PoseGraph:
         gtsam = _gtsam()
         T_odom_sensor = np.asarray(T_odom_sensor, dtype=np.float64)
         index = len(self._estimates)
+        T_input = self._input_offset @ T_odom_sensor
         sig = None
         if index == 0:
             T_init = T_odom_sensor.copy()
             sig = np.array([np.radians(self.config.prior_sigma_deg)] * 3 + [self.config.prior_sigma_m] * 3)
-            self._graph.add(gtsam.PriorFactorPose3(key(0), pose3(T_init), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            self._add(gtsam.PriorFactorPose3(key(0), pose3(T_init), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            self._odom_factor.append(-1)
         else:
             step = invert(self._T_odom[-1]) @ T_odom_sensor
             T_init = self._estimates[-1] @ step
@@ -236,7 +254,8 @@ class PoseGraph:
             # robust too: a stack's failure (a jump, a stall) is one step many sigmas off, and
             # then the registrations decide it
             odom_noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(sig), self._odometry_kernel)
-            self._graph.add(gtsam.BetweenFactorPose3(key(index - 1), key(index), pose3(step), odom_noise))
+            self._odom_factor.append(
+                self._add(gtsam.BetweenFactorPose3(key(index - 1), key(index), pose3(step), odom_noise)))
             self.stats.odometry_factors += 1
             self._path_m += float(np.linalg.norm(step[:3, 3]))
             c = self.config
@@ -250,11 +269,12 @@ class PoseGraph:
                     # too, so that what the registrations walked off early comes back
                     self._white = True
                     for earlier in range(1, index):
-                        self._add_anchor(earlier, self._T_odom[earlier], anchor, white=True)
-                self._add_anchor(index, T_odom_sensor, anchor, white=white)
+                        self._add_anchor(earlier, self._T_input[earlier], anchor, white=True)
+                self._add_anchor(index, T_input, anchor, white=white)
         self._values.insert(key(index), pose3(T_init))
         self._estimates.append(orthonormalize(T_init))
         self._T_odom.append(T_odom_sensor.copy())
+        self._T_input.append(T_input)
         self._cov.append(None if covariance is None else np.asarray(covariance, dtype=np.float64).reshape(6, 6))
         self._odom_sigmas.append(None if index == 0 else np.asarray(sig, dtype=np.float64))
         self.stats.keyframes += 1
@@ -269,9 +289,9 @@ class PoseGraph:
         # wide (Gaussian within anchor_white_kernel_k sigmas); a stall or a jump in an
         # otherwise drift-free input is still many times that off, and pulls little
         noise = self._robust(base, self._white_anchor_kernel if white else self._anchor_kernel)
-        self._graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_input), noise))
+        factor_index = self._add(gtsam.PriorFactorPose3(key(index), pose3(T_input), noise))
         k = self.config.anchor_white_kernel_k if white else self.config.anchor_kernel_k
-        self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, k))
+        self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, k, factor_index))
 
     def drift_rates(self) -> tuple[float, float]:
         """(translation fraction per metre, degrees per metre) the anchors loosen by.
@@ -415,11 +435,63 @@ class PoseGraph:
                 self._discrepancy_next[-1] = self._last_discrepancy_index == i
             self._discrepancies.append(d)
             self._discrepancy_next.append(False)
+            self._discrepancy_of[j] = len(self._discrepancies) - 1
             self._last_discrepancy_index = j
         noise = self._robust(gtsam.noiseModel.Gaussian.Information(info), self._registration_kernel)
-        self._graph.add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), noise))
+        index = self._add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), noise))
+        if j == i + 1:
+            self._step_factors.setdefault(j, []).append(index)
         self.stats.registration_factors += 1
         return T_i_j
+
+    def relocate(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> np.ndarray:
+        """Re-localise keyframe ``j`` (already handed to iSAM2): the input jumped between ``i``
+        and ``j`` (a jump or a stall of the odometry stack), and a wide registration measured
+        ``T_i_j`` instead. The odometry factor into ``j`` (and any registration of that step,
+        which stopped in a wrong basin near the jumped pose) is removed, the registration is added
+        as a Gaussian factor (a robust one, linearised at the jumped pose, would call the
+        correction an outlier), and the anchors of ``j`` and of every later keyframe are re-based
+        by the offset the input jumped by, as are the anchors of keyframes still to come: the
+        input is right again after its jump, only shifted. Returns that offset (4, 4)."""
+        gtsam = _gtsam()
+        info = clamp_information(information, self.config)
+        T_i_j = np.asarray(T_i_j, dtype=np.float64)
+        # the offset that moves the input's pose of j to where the measured step from i's input
+        # pose puts it (the input before j keeps its anchors)
+        offset = orthonormalize(self._T_input[i] @ T_i_j @ invert(self._T_input[j]))
+        remove = ([] if self._odom_factor[j] < 0 else [self._odom_factor[j]]) + self._step_factors.pop(j, [])
+        self._odom_factor[j] = -1
+        if j in self._discrepancy_of:
+            # the jump is not the input's jitter or drift: against the re-based input, the step
+            # measured here has no error
+            self._discrepancies[self._discrepancy_of[j]] = np.zeros(6)
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), gtsam.noiseModel.Gaussian.Information(info)))
+        n_new = 1
+        kept = []
+        rebased = []
+        for index, T_input, sigmas, k, factor_index in self._anchors:
+            if index < j:
+                kept.append((index, T_input, sigmas, k, factor_index))
+                continue
+            remove.append(factor_index)
+            T_new = offset @ T_input
+            kernel = self._kernel("cauchy", k)
+            graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_new),
+                                             self._robust(gtsam.noiseModel.Diagonal.Sigmas(sigmas), kernel)))
+            rebased.append((index, T_new, sigmas, k, self._n_factors + n_new))
+            n_new += 1
+        self._anchors = kept + rebased
+        for index in range(j, len(self._T_input)):
+            self._T_input[index] = orthonormalize(offset @ self._T_input[index])
+        self._input_offset = orthonormalize(offset @ self._input_offset)
+        self._isam.update(graph, gtsam.Values(), remove)
+        self._n_factors += n_new
+        for _ in range(self.config.loop_iterations):
+            self._isam.update()
+        self._refresh()
+        self.relocations.append((i, j, offset.copy()))
+        return offset
 
     def add_loop(self, old: int, new: int, T_old_new: np.ndarray, information: np.ndarray) -> None:
         """A loop-closure factor, added at the next :meth:`update` after the other new factors,
@@ -459,7 +531,7 @@ class PoseGraph:
         gtsam = _gtsam()
         estimate = self._isam.calculateEstimate()
         total = float(self._isam.getFactorsUnsafe().error(estimate))
-        for index, T_input, sigmas, k in self._anchors:
+        for index, T_input, sigmas, k, _ in self._anchors:
             T_est = matrix(estimate.atPose3(key(index)))
             xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ T_est))).reshape(6)
             r2 = float(np.sum((xi / sigmas) ** 2))
@@ -531,3 +603,8 @@ class PoseGraph:
 
     def T_odom(self, index: int) -> np.ndarray:
         return self._T_odom[index].copy()
+
+    def T_input(self, index: int) -> np.ndarray:
+        """The input pose of keyframe ``index`` as its anchors hold it: the odometry's, moved by
+        every re-localisation up to it (:meth:`relocate`)."""
+        return self._T_input[index].copy()

@@ -135,8 +135,9 @@ class LoopDetector:
         return LoopCandidate(old, query, T_old_new, information, inlier_ratio, residual)
 
     def _register(self, target_world: np.ndarray, source: np.ndarray, T_init: np.ndarray, *, coarse: bool = True,
-                  alternative: np.ndarray | None = None):
+                  alternative: np.ndarray | None = None, min_inlier_ratio: float | None = None):
         c = self.config
+        min_ratio = c.loop_min_inlier_ratio if min_inlier_ratio is None else min_inlier_ratio
         if len(target_world) < NORMAL_NEIGHBOURS + 1:
             return None  # prepare_target would give None: no loop
         target = None  # the point-to-plane target, built on the first converged hypothesis only
@@ -171,9 +172,9 @@ class LoopDetector:
                       effective_points=c.loop_effective_points)
             if best is None or a.inlier_ratio > best[1]:
                 best = (T, a.inlier_ratio, a.residual_m, a.information, target)
-            if a.inlier_ratio >= c.loop_min_inlier_ratio and yaw == 0.0:
+            if a.inlier_ratio >= min_ratio and yaw == 0.0:
                 break  # a start itself verifies: no coarse search needed
-        if best is None or best[1] < c.loop_min_inlier_ratio:
+        if best is None or best[1] < min_ratio:
             return None
         return best
 
