@@ -9,6 +9,8 @@ other, and times each stage of every window, exclusive of the stages nested in i
 - ``backend``: ``backend.refine``;
 - ``gate``: the registration factors' point-to-plane information and the quality gate;
 - ``isam2``: ``PoseGraph.update`` (also the ones after loop closures);
+- ``relocate``: the re-localisation test of each new keyframe, and its wide search when it
+  fires (``_relocate_jumps``, with the iSAM2 update of a re-localisation);
 - ``loops``: loop search, registration and verification (``_close_loops`` less its updates);
 - ``map``: the keyframe map's fusion / re-fusion (``KeyframeMap.update``);
 - ``surface``: the window surface's fusion;
@@ -42,7 +44,7 @@ sys.path.insert(0, str(REPO))
 
 from street_drive import load_drive  # noqa: E402
 
-STAGES = ("intake", "backend", "gate", "isam2", "loops", "map", "surface", "snapshot", "other")
+STAGES = ("intake", "backend", "gate", "isam2", "relocate", "loops", "map", "surface", "snapshot", "other")
 
 
 class StageTimer:
@@ -180,6 +182,7 @@ def main() -> int:
     timer.wrap(RefinerCore, "_process", "intake")
     timer.wrap(RefinerCore, "_run_window", "other")
     timer.wrap(RefinerCore, "_add_registration_factors", "gate")
+    timer.wrap(RefinerCore, "_relocate_jumps", "relocate")
     timer.wrap(RefinerCore, "_close_loops", "loops")
     timer.wrap(PoseGraph, "update", "isam2")
     timer.wrap(KeyframeMap, "update", "map")

@@ -110,6 +110,7 @@ refiner:
       loop_inlier_distance_m: 0.2
       loop_min_inlier_ratio: 0.6
       loop_input_margin: 1.02
+      loop_input_inlier_slack: 0.02
       loop_effective_points: 200.0
       loop_max_chi2: 30.0
       loop_iterations: 4
@@ -118,6 +119,7 @@ refiner:
       relocate_min_factor: 2.0
       relocate_min_fraction: 0.4
       relocate_velocity_tolerance: 0.3
+      relocate_step_sigma: 10.0
       relocate_submap_keyframes: 5
       relinearize_threshold: 0.01
       extra_iterations: 1

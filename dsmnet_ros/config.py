@@ -276,8 +276,11 @@ class GraphConfig:
     loop_input_margin: float = _leaf(
         1.02, "a verified loop measures the input's own relative pose instead of its registration "
         "when that fits the old keyframes' submap with a residual within this factor of the "
-        "registration's and no fewer inliers (the input was right over the loop: 0 disables)",
+        "registration's (the input was right over the loop: 0 disables) ...",
         lo=0.0, hi=100.0)
+    loop_input_inlier_slack: float = _leaf(
+        0.02, "... and an inlier ratio at most this much below the registration's (GICP's own optimum "
+        "often holds a point or two more within the inlier distance while fitting worse)", lo=0.0, hi=1.0)
     loop_effective_points: float = _leaf(200.0, "independent correspondences a verified loop "
                                          "registration (against a submap) is worth", lo=1.0, hi=1e6)
     loop_max_chi2: float = _leaf(30.0, "a loop is removed again when, once absorbed, it raises the "
@@ -301,6 +304,12 @@ class GraphConfig:
         0.3, "... and it agrees with the constant-velocity prediction from the two keyframes before "
         "(the graph's poses, which did not jump): within this fraction of the predicted motion, plus "
         "graph.loop_max_correspondence_m and 10 deg", lo=0.0, hi=10.0)
+    relocate_step_sigma: float = _leaf(
+        10.0, "a keyframe whose registration factor (through the gate and the support test) has a step "
+        "error against the odometry more than this many spreads off the step errors before it (their "
+        "median and 1.4826 x MAD, at least half the odometry sigma) is re-localised by that "
+        "registration when it lies where the keyframes before it were heading: the backend bridged "
+        "a jump of the input (0 disables)", lo=0.0, hi=1e6)
     relocate_submap_keyframes: int = _leaf(5, "the keyframes before it a keyframe is re-localised "
                                            "against", lo=1, hi=100)
     relinearize_threshold: float = _leaf(0.01, "iSAM2 relinearisation threshold", lo=1e-6, hi=10.0)

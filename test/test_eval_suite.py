@@ -37,9 +37,13 @@ def test_verdicts_flag_harm_and_measure_the_gain():
     # a good input (gt+small) is never-harm checked but left out of the drift gain
     small = suite.SuiteRow("d", "street", "gt+small", "gicp", 0, ate_in_m=0.017, ate_out_m=0.02,
                            f_raw_in=0.9, f_raw_out=0.9)
-    v = suite.verdicts([good, harmful, blurred, small], "gicp")
+    # an input that failed once (a jump) has its own gain, out of the drift gain
+    jumped = suite.SuiteRow("e", "street", "gt+jump", "gicp", 0, ate_in_m=2.0, ate_out_m=0.1,
+                            f_raw_in=0.5, f_raw_out=0.8)
+    v = suite.verdicts([good, harmful, blurred, small, jumped], "gicp")
     assert v["harmed"] == ["b", "c", "d"]
     assert abs(v["drift_gain"] - (1 - 0.7 / 1.5)) < 1e-12
+    assert abs(v["failure_gain"] - 0.95) < 1e-12
     assert abs(v["loop_gain"] - 0.95) < 1e-12
     text = suite.suite_markdown([good, harmful, blurred], "dsmnet benchmark --suite train")
     assert "harmed (ATE > 1.02x input or raw F down > 0.01): b, c" in text

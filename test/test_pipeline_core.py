@@ -293,3 +293,30 @@ def test_a_stall_of_the_odometry_is_relocalised_where_the_motion_was_heading():
     assert ate_input > 1.0
     assert core.counters.relocations == 1, [m for kind, m in core.drain_events() if kind == "relocate"]
     assert ate_after < 0.1 * ate_input, (ate_after, ate_input)
+
+
+def test_a_jump_the_registrations_bridge_splits_the_input_instead_of_being_held_by_its_anchors():
+    import dataclasses
+
+    from pipeline_scene import make_loop_capture
+
+    from dsmnet_ros.geometry.se3 import exp_se3
+    from dsmnet_ros.odometry.drift import PoseNoiseModel, noisy_poses
+
+    # a good stack (1 cm / 0.1 deg white noise: its anchors are tight) that jumps by 0.45 m /
+    # 2 deg, within what GICP corrects: the step's registration is many spreads off the steps
+    # before it, so the input is split there, and the later anchors hold its shape only
+    lap = make_loop_capture(120, drift_yaw_deg_per_m=0.0)
+    odom = noisy_poses(lap.T_world_sensor_gt, seed=3, model=PoseNoiseModel(0.01, 0.1))
+    odom[60:] = exp_se3(np.array([0.0, 0.0, np.radians(2.0), 0.4, -0.2, 0.0])) @ odom[60:]
+    jumped = dataclasses.replace(lap, T_odom_sensor=odom)
+    core = RefinerCore(_config("gicp"))
+    _feed(core, jumped)
+    stamps, T = core.trajectory()
+    idx = np.searchsorted(jumped.stamps_ns, stamps)
+    after = idx >= 60
+    ate_input = ate_m(odom[idx[after]], jumped.T_world_sensor_gt[idx[after]])
+    assert core.counters.relocations == 1
+    assert core.graph.stats.keyframes == len(stamps)
+    assert ate_m(T[after], jumped.T_world_sensor_gt[idx[after]]) < 0.03 * ate_input
+    assert ate_m(T[~after], jumped.T_world_sensor_gt[idx[~after]]) < 0.01

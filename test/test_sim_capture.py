@@ -174,6 +174,26 @@ def test_vehicle_capture():
     assert scene["buildings"] > 0 and scene["cars"] > 0 and scene["trees"] + scene["poles"] > 0
 
 
+def test_input_failures_jump_once_or_stall_and_go_on():
+    from dsmnet_ros.geometry.se3 import exp_se3
+    from dsmnet_ros.sim.capture import JUMP, STALL_FRAMES, input_failure
+
+    gt = np.array([exp_se3(np.array([0.0, 0.0, 0.01 * k, 0.8 * k, 0.0, 0.0])) for k in range(60)])
+    jumped = input_failure(gt, gt, "gt+jump")
+    np.testing.assert_allclose(jumped[:30], gt[:30])
+    np.testing.assert_allclose(jumped[30:], exp_se3(np.array(JUMP)) @ gt[30:], atol=1e-12)
+    stalled = input_failure(gt, gt, "gt+stall")
+    np.testing.assert_allclose(stalled[20:20 + STALL_FRAMES], np.repeat(gt[20:21], STALL_FRAMES, axis=0))
+    # after the stall the motion goes on from where it stopped: the steps are the truth's again
+    steps = np.einsum("nij,njk->nik", np.linalg.inv(stalled[35:-1]), stalled[36:])
+    np.testing.assert_allclose(steps, np.einsum("nij,njk->nik", np.linalg.inv(gt[35:-1]), gt[36:]), atol=1e-9)
+    assert np.linalg.norm(stalled[-1, :3, 3] - gt[-1, :3, 3]) > 10.0  # 15 frames x 0.8 m of motion lost
+    cap = simulate_vehicle(sensor="vlp16", n_frames=6, seed=1, gt_max_views=1, odometry="gt+jump")
+    assert cap.metadata["odometry"]["source"] == "gt+jump"
+    with pytest.raises(ConfigError, match="unknown"):
+        input_failure(gt, gt, "gt+spin")
+
+
 def test_simulator_input_errors():
     with pytest.raises(ConfigError, match="odometry='slam'"):
         simulate_hpmb(n_groups=1, odometry="slam")

@@ -5,8 +5,10 @@ Cases cross scenes with input odometry:
 * scenes: HPMB turntable captures of objects (object scale), a corridor whose axis registration
   cannot pin, a street loop that returns to its start, and an open street drive;
 * odometry: ground truth plus white noise (``gt+noise``, 5 cm / 0.5 deg, and ``gt+small``, a
-  good stack's 1 cm / 0.1 deg), ``gt+drift``, and the real runners ``icp``, ``gicp`` and ``kiss``
-  run on the simulated frames.
+  good stack's 1 cm / 0.1 deg), ``gt+drift``, the real runners ``icp``, ``gicp`` and ``kiss``
+  run on the simulated frames, and a good stack that fails once (``gt+jump``: 0.5 m / 3 deg
+  halfway through; ``gt+stall``: no motion reported for 15 frames), see
+  :func:`dsmnet_ros.sim.capture.input_failure`.
 
 Per case and backend the table gives the input and refined ATE and mean rotation error, the
 F-score of the *raw* clouds fused under the input and under the refined poses (pose quality seen
@@ -34,16 +36,20 @@ from dsmnet_ros.geometry.se3 import transform_points
 from dsmnet_ros.pipeline.map_fusion import voxel_downsample
 
 SCENES = ("object", "corridor", "loop", "street")
-SUITE_ODOMETRIES = ("gt+noise", "gt+small", "gt+drift", "icp", "gicp", "kiss")
+SUITE_ODOMETRIES = ("gt+noise", "gt+small", "gt+drift", "icp", "gicp", "kiss", "gt+jump", "gt+stall")
 #: inputs that do not drift: never harm them; they are left out of the drift gain
 DRIFT_FREE = ("gt+noise", "gt+small")
-#: the default suite: 15 cases (scene, odometry)
+#: a good stack that fails once: never harm them; they have their own gain, not the drift gain
+#: (their metres of offset would swamp it)
+FAILURES = ("gt+jump", "gt+stall")
+#: the default suite: 17 cases (scene, odometry)
 DEFAULT_CASES: tuple[tuple[str, str], ...] = (
     ("object", "gt+noise"), ("object", "gt+small"), ("object", "gt+drift"), ("object", "gicp"),
     ("object", "kiss"),
     ("corridor", "gt+noise"), ("corridor", "gt+small"), ("corridor", "gt+drift"), ("corridor", "kiss"),
     ("loop", "gt+noise"), ("loop", "gt+drift"), ("loop", "kiss"),
     ("street", "gt+small"), ("street", "gt+drift"), ("street", "kiss"),
+    ("street", "gt+jump"), ("street", "gt+stall"),
 )
 #: seeds per split (objects draw their instance from the seed; scenes their layout)
 SPLIT_SEEDS = {"train": (1, 2, 3), "eval": (10_001, 10_002, 10_003)}
@@ -235,13 +241,17 @@ def verdicts(rows: Sequence[SuiteRow], backend: str) -> dict[str, Any]:
     """The issue's acceptance figures for one backend: never harm, gain where the input drifts."""
     mine = [r for r in rows if r.backend == backend and r.status == "ok"]
     harm = [r.case for r in mine if not (r.ate_out_m <= 1.02 * r.ate_in_m and r.f_raw_out >= r.f_raw_in - 0.01)]
-    drifting = [r for r in mine if r.odometry not in DRIFT_FREE]
+    drifting = [r for r in mine if r.odometry not in DRIFT_FREE + FAILURES]
     gain = (1.0 - float(np.mean([r.ate_out_m for r in drifting])) / float(np.mean([r.ate_in_m for r in drifting]))
             if drifting else float("nan"))
-    loops = [r for r in mine if r.scene == "loop" and r.odometry not in DRIFT_FREE]
+    loops = [r for r in mine if r.scene == "loop" and r.odometry not in DRIFT_FREE + FAILURES]
+    failed = [r for r in mine if r.odometry in FAILURES]
+    failure_gain = (1.0 - float(np.mean([r.ate_out_m for r in failed])) / float(np.mean([r.ate_in_m for r in failed]))
+                    if failed else float("nan"))
     loop_gain = (1.0 - float(np.mean([r.end_to_start_out_m for r in loops]))
                  / float(np.mean([r.end_to_start_in_m for r in loops])) if loops else float("nan"))
-    return {"backend": backend, "cases": len(mine), "harmed": harm, "drift_gain": gain, "loop_gain": loop_gain}
+    return {"backend": backend, "cases": len(mine), "harmed": harm, "drift_gain": gain, "loop_gain": loop_gain,
+            "failure_gain": failure_gain}
 
 
 def suite_markdown(rows: Sequence[SuiteRow], command: str) -> str:
@@ -264,7 +274,9 @@ def suite_markdown(rows: Sequence[SuiteRow], command: str) -> str:
         v = verdicts(rows, backend)
         lines.append(f"- **{backend}**: {v['cases']} cases; harmed (ATE > 1.02x input or raw F down > 0.01): "
                      f"{', '.join(v['harmed']) or 'none'}; mean ATE gain on drifting inputs "
-                     f"{100 * v['drift_gain']:.0f}%; loop end-to-start gain {100 * v['loop_gain']:.0f}%")
+                     f"{100 * v['drift_gain']:.0f}%; loop end-to-start gain {100 * v['loop_gain']:.0f}%"
+                     + (f"; mean ATE gain where the input failed once (jump, stall) {100 * v['failure_gain']:.0f}%"
+                        if np.isfinite(v["failure_gain"]) else ""))
     return "\n".join(lines) + "\n"
 
 

@@ -763,6 +763,24 @@ class RefinerCore:
             if j < 3:
                 continue
             estimates = self.graph.estimates()
+            # constant velocity, by time: a stall missed the motion of every frame it held
+            dt_prev = self._traj_stamps[j - 1] - self._traj_stamps[j - 2]
+            dt = self._traj_stamps[j] - self._traj_stamps[j - 1]
+            if dt_prev <= 0 or dt <= 0:
+                continue
+            T_cv = estimates[j - 1] @ _scaled_step(invert(estimates[j - 2]) @ estimates[j - 1], dt / dt_prev)
+            # a registration of the step that the gate and the support test let through, yet many
+            # odometry sigmas off the odometry's step: the backend bridged the jump itself
+            step = self.graph.registered_step(j)
+            if step is not None and g.relocate_step_sigma > 0 and step[2] > g.relocate_step_sigma:
+                T_i_j, information, off_sigma = step
+                if self._heading_agrees(estimates[j - 1], T_cv, estimates[j - 1] @ T_i_j):
+                    offset = self.graph.relocate(j - 1, j, T_i_j, information)
+                    self.counters.relocations += 1
+                    self._event("relocate", f"keyframe {j}: the input jumped by {np.linalg.norm(offset[:3, 3]):.2f} m "
+                                f"(the step error of its registration is {off_sigma:.0f} spreads off the "
+                                "steps' before); re-localised, the input after it re-based")
+                    continue
             # one small target for both: the keyframes before the predecessor
             members = list(range(max(0, j - 1 - g.relocate_submap_keyframes), j - 1))
             target = prepare_target(_union(estimates[members], [self.map.cloud(m) for m in members],
@@ -773,12 +791,6 @@ class RefinerCore:
             ratio_i = self._inliers(j - 1, estimates[j - 1], target)
             if ratio_j >= g.relocate_trigger * ratio_i:
                 continue
-            # constant velocity, by time: a stall missed the motion of every frame it held
-            dt_prev = self._traj_stamps[j - 1] - self._traj_stamps[j - 2]
-            dt = self._traj_stamps[j] - self._traj_stamps[j - 1]
-            if dt_prev <= 0 or dt <= 0:
-                continue
-            T_cv = estimates[j - 1] @ _scaled_step(invert(estimates[j - 2]) @ estimates[j - 1], dt / dt_prev)
             around = range(max(0, j - g.relocate_submap_keyframes), j)
             submap = np.concatenate([transform_points(estimates[m], self.map.cloud(m).astype(np.float64))
                                      for m in around])
@@ -792,12 +804,7 @@ class RefinerCore:
                 continue
             T_map_j, _, _, information, _ = best
             ratio = self._inliers(j, T_map_j, target)
-            moved = invert(estimates[j - 1]) @ T_cv
-            off = invert(T_cv) @ T_map_j
-            agrees = (np.linalg.norm(off[:3, 3]) <= g.relocate_velocity_tolerance * np.linalg.norm(moved[:3, 3])
-                      + g.loop_max_correspondence_m
-                      and rotation_angle_deg(off[:3, :3]) <= g.relocate_velocity_tolerance
-                      * rotation_angle_deg(moved[:3, :3]) + 10.0)
+            agrees = self._heading_agrees(estimates[j - 1], T_cv, T_map_j)
             if ratio < max(g.relocate_min_factor * ratio_j, g.relocate_min_fraction * ratio_i) or not agrees:
                 self._event("relocate", f"keyframe {j}: inliers {ratio_j:.0%} against the keyframes "
                             f"before it (its predecessor {ratio_i:.0%}); a wide search found {ratio:.0%}"
@@ -809,6 +816,18 @@ class RefinerCore:
             self._event("relocate", f"keyframe {j}: the input jumped by {np.linalg.norm(offset[:3, 3]):.2f} m "
                         f"(inliers {ratio_j:.0%} -> {ratio:.0%}, its predecessor {ratio_i:.0%}); "
                         "re-localised, the input after it re-based")
+
+    def _heading_agrees(self, T_prev: np.ndarray, T_cv: np.ndarray, T_found: np.ndarray) -> bool:
+        """Whether ``T_found`` lies where the constant-velocity prediction ``T_cv`` from the
+        keyframe before (``T_prev``) puts it: within ``relocate_velocity_tolerance`` of the
+        predicted motion, plus ``loop_max_correspondence_m`` and 10 deg."""
+        g = self.config.graph
+        moved = invert(T_prev) @ T_cv
+        off = invert(T_cv) @ T_found
+        return bool(np.linalg.norm(off[:3, 3]) <= g.relocate_velocity_tolerance * np.linalg.norm(moved[:3, 3])
+                    + g.loop_max_correspondence_m
+                    and rotation_angle_deg(off[:3, :3]) <= g.relocate_velocity_tolerance
+                    * rotation_angle_deg(moved[:3, :3]) + 10.0)
 
     def _inliers(self, j: int, T_map_j: np.ndarray, target) -> float:
         """Inlier ratio (``graph.loop_inlier_distance_m``) of keyframe ``j`` at ``T_map_j``."""
@@ -860,14 +879,13 @@ class RefinerCore:
 
 
 def _scaled_step(T: np.ndarray, factor: float) -> np.ndarray:
-    """The relative pose ``T`` with its rotation vector and its translation scaled by ``factor``
-    (a constant-velocity prediction over ``factor`` times the step's time)."""
-    from scipy.spatial.transform import Rotation
+    """The relative pose ``T`` scaled along its screw motion, ``exp(factor * log(T))``: a
+    constant-velocity prediction over ``factor`` times the step's time (an arc when it turns)."""
+    import gtsam
 
-    from dsmnet_ros.geometry.se3 import make_T
+    from dsmnet_ros.pipeline.graph import matrix, pose3
 
-    rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
-    return make_T(Rotation.from_rotvec(factor * rotvec).as_matrix(), factor * T[:3, 3])
+    return matrix(gtsam.Pose3.Expmap(factor * np.asarray(gtsam.Pose3.Logmap(pose3(T)))))
 
 
 def _union(T_world_sensor: np.ndarray, clouds: list[np.ndarray], max_points: int = 8000) -> np.ndarray:

@@ -45,6 +45,11 @@ def key(index: int) -> int:
     return int(_gtsam().symbol("x", int(index)))
 
 
+def segment_key(segment: int) -> int:
+    """The gtsam key of input segment ``segment`` >= 1 (its offset, see :meth:`PoseGraph.relocate`)."""
+    return int(_gtsam().symbol("s", int(segment)))
+
+
 def pose3(T: np.ndarray):
     gtsam = _gtsam()
     T = orthonormalize(np.asarray(T, dtype=np.float64))
@@ -183,14 +188,16 @@ class PoseGraph:
         self._pending_loops: list[LoopFactor] = []
         self._n_factors = 0  # factors handed to iSAM2 so far (indices for removal)
         self._path_m = 0.0  # odometry path length so far
-        # (keyframe, input, sigmas, Cauchy k, factor index)
-        self._anchors: list[tuple[int, np.ndarray, np.ndarray, float, int]] = []
+        # (keyframe, input pose in its segment's odom frame, sigmas, Cauchy k, factor index, segment)
+        self._anchors: list[tuple[int, np.ndarray, np.ndarray, float, int, int]] = []
         self._odom_factor: list[int] = []  # per keyframe: the index of the odometry factor into it (-1: none)
         self._step_factors: dict[int, list[int]] = {}  # keyframe j: registration factors between j-1 and j
-        # the input's poses as the anchors hold them: T_odom, re-based after a re-localisation
-        # (relocate) by the offset the input jumped by; later keyframes get _input_offset @ T_odom
-        self._T_input: list[np.ndarray] = []
-        self._input_offset = np.eye(4)
+        self._step_measured: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # j: (T_{j-1,j}, information)
+        # input segments: the input is split where it jumped (relocate); segment 0 is the map
+        # frame itself, segment m >= 1 has an offset variable s_m (T_map_odom of that stretch of
+        # the input), and the anchors of its keyframes are between(s_m, x_k) = T_odom_k
+        self._segment: list[int] = []  # per keyframe
+        self._segment_T: list[np.ndarray] = [np.eye(4)]  # latest estimate of each offset
         self.relocations: list[tuple[int, int, np.ndarray]] = []  # (i, j, offset the input got)
         self._white = False  # the input was recognised as drift-free
         self._discrepancies: list[np.ndarray] = []  # odometry-vs-registration step errors (6,)
@@ -236,7 +243,7 @@ class PoseGraph:
         gtsam = _gtsam()
         T_odom_sensor = np.asarray(T_odom_sensor, dtype=np.float64)
         index = len(self._estimates)
-        T_input = self._input_offset @ T_odom_sensor
+        segment = len(self._segment_T) - 1
         sig = None
         if index == 0:
             T_init = T_odom_sensor.copy()
@@ -269,18 +276,23 @@ class PoseGraph:
                     # too, so that what the registrations walked off early comes back
                     self._white = True
                     for earlier in range(1, index):
-                        self._add_anchor(earlier, self._T_input[earlier], anchor, white=True)
-                self._add_anchor(index, T_input, anchor, white=white)
+                        self._add_anchor(earlier, self._T_odom[earlier], anchor, white=True,
+                                         segment=self._segment[earlier])
+                self._add_anchor(index, T_odom_sensor, anchor, white=white, segment=segment)
         self._values.insert(key(index), pose3(T_init))
         self._estimates.append(orthonormalize(T_init))
         self._T_odom.append(T_odom_sensor.copy())
-        self._T_input.append(T_input)
+        self._segment.append(segment)
         self._cov.append(None if covariance is None else np.asarray(covariance, dtype=np.float64).reshape(6, 6))
         self._odom_sigmas.append(None if index == 0 else np.asarray(sig, dtype=np.float64))
         self.stats.keyframes += 1
         return index
 
-    def _add_anchor(self, index: int, T_input: np.ndarray, sigmas: np.ndarray, *, white: bool) -> None:
+    def _add_anchor(self, index: int, T_input: np.ndarray, sigmas: np.ndarray, *, white: bool,
+                    segment: int = 0, graph=None) -> int:
+        """An anchor of keyframe ``index`` at its input pose ``T_input`` (in its segment's odom
+        frame), into ``graph`` (default: the buffer). Returns the factor's position in ``graph``
+        (in the buffer: the index iSAM2 will give it)."""
         gtsam = _gtsam()
         base = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
         # drifting input: an input that failed outright (a jump, a stall) is far outside the
@@ -288,10 +300,19 @@ class PoseGraph:
         # average, however far a chain of registrations has walked from them, so the kernel is
         # wide (Gaussian within anchor_white_kernel_k sigmas); a stall or a jump in an
         # otherwise drift-free input is still many times that off, and pulls little
-        noise = self._robust(base, self._white_anchor_kernel if white else self._anchor_kernel)
-        factor_index = self._add(gtsam.PriorFactorPose3(key(index), pose3(T_input), noise))
         k = self.config.anchor_white_kernel_k if white else self.config.anchor_kernel_k
-        self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, k, factor_index))
+        noise = self._robust(base, self._white_anchor_kernel if white else self._anchor_kernel)
+        if segment == 0:
+            factor = gtsam.PriorFactorPose3(key(index), pose3(T_input), noise)
+        else:
+            factor = gtsam.BetweenFactorPose3(segment_key(segment), key(index), pose3(T_input), noise)
+        if graph is None:
+            factor_index = self._add(factor)
+        else:
+            factor_index = graph.size()
+            graph.add(factor)
+        self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, k, factor_index, segment))
+        return factor_index
 
     def drift_rates(self) -> tuple[float, float]:
         """(translation fraction per metre, degrees per metre) the anchors loosen by.
@@ -441,8 +462,31 @@ class PoseGraph:
         index = self._add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), noise))
         if j == i + 1:
             self._step_factors.setdefault(j, []).append(index)
+            self._step_measured[j] = (T_i_j.copy(), info.copy())
         self.stats.registration_factors += 1
         return T_i_j
+
+    def registered_step(self, j: int) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(T_{j-1,j}, information, outlier score) of the latest registration factor of the step
+        into keyframe ``j``. The score is how far its step error against the odometry lies from
+        the step errors of the steps before (their median), in units of their spread (1.4826 x
+        MAD per axis, at least half the odometry factor's sigma), the largest over the six axes:
+        white pose noise and drift give every step a similar error, a jump gives one step a far
+        larger one. None when the step has no registration factor or no odometry factor any more,
+        or fewer than ``anchor_white_min_samples`` steps came before."""
+        if j not in self._step_measured or self._odom_factor[j] < 0 or self._odom_sigmas[j] is None:
+            return None
+        position = self._discrepancy_of.get(j)
+        if position is None or position < self.config.anchor_white_min_samples:
+            return None
+        before = np.array(self._discrepancies[max(0, position - 4 * self.config.anchor_white_min_samples):position])
+        T_i_j, info = self._step_measured[j]
+        xi = self.step_tangent(j - 1, j, T_i_j)
+        median = np.median(before, axis=0)
+        odom_sigmas = self._odom_sigmas[j]
+        assert odom_sigmas is not None  # checked above
+        spread = np.maximum(1.4826 * np.median(np.abs(before - median), axis=0), 0.5 * odom_sigmas)
+        return T_i_j.copy(), info.copy(), float(np.max(np.abs(xi - median) / spread))
 
     def relocate(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> np.ndarray:
         """Re-localise keyframe ``j`` (already handed to iSAM2): the input jumped between ``i``
@@ -456,10 +500,13 @@ class PoseGraph:
         gtsam = _gtsam()
         info = clamp_information(information, self.config)
         T_i_j = np.asarray(T_i_j, dtype=np.float64)
-        # the offset that moves the input's pose of j to where the measured step from i's input
-        # pose puts it (the input before j keeps its anchors)
-        offset = orthonormalize(self._T_input[i] @ T_i_j @ invert(self._T_input[j]))
+        # a new input segment from j on; its offset starts where the measured step from i's
+        # input pose puts j's, and is then estimated from all its keyframes' anchors at once
+        # (from one step alone it would carry that step's input noise into every later anchor)
+        segment = len(self._segment_T)
+        offset = orthonormalize(self.T_input(i) @ T_i_j @ invert(self._T_odom[j]))
         remove = ([] if self._odom_factor[j] < 0 else [self._odom_factor[j]]) + self._step_factors.pop(j, [])
+        self._step_measured.pop(j, None)
         self._odom_factor[j] = -1
         if j in self._discrepancy_of:
             # the jump is not the input's jitter or drift: against the re-based input, the step
@@ -467,31 +514,34 @@ class PoseGraph:
             self._discrepancies[self._discrepancy_of[j]] = np.zeros(6)
         graph = gtsam.NonlinearFactorGraph()
         graph.add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), gtsam.noiseModel.Gaussian.Information(info)))
-        n_new = 1
-        kept = []
-        rebased = []
-        for index, T_input, sigmas, k, factor_index in self._anchors:
+        old = self._anchors
+        self._anchors = []
+        positions = []
+        for index, T_input, sigmas, k, factor_index, seg in old:
             if index < j:
-                kept.append((index, T_input, sigmas, k, factor_index))
+                self._anchors.append((index, T_input, sigmas, k, factor_index, seg))
                 continue
             remove.append(factor_index)
-            T_new = offset @ T_input
-            kernel = self._kernel("cauchy", k)
-            graph.add(gtsam.PriorFactorPose3(key(index), pose3(T_new),
-                                             self._robust(gtsam.noiseModel.Diagonal.Sigmas(sigmas), kernel)))
-            rebased.append((index, T_new, sigmas, k, self._n_factors + n_new))
-            n_new += 1
-        self._anchors = kept + rebased
-        for index in range(j, len(self._T_input)):
-            self._T_input[index] = orthonormalize(offset @ self._T_input[index])
-        self._input_offset = orthonormalize(offset @ self._input_offset)
-        self._isam.update(graph, gtsam.Values(), remove)
-        self._n_factors += n_new
+            positions.append(len(self._anchors))
+            self._add_anchor(index, self._T_odom[index], sigmas, white=k == self.config.anchor_white_kernel_k,
+                             segment=segment, graph=graph)
+        # the new factors' indices: iSAM2 numbers them in order after the ones it holds
+        for position in positions:
+            entry = self._anchors[position]
+            self._anchors[position] = entry[:4] + (self._n_factors + entry[4],) + entry[5:]
+        for index in range(j, len(self._segment)):
+            self._segment[index] = segment
+        self._segment_T.append(offset)
+        values = gtsam.Values()
+        values.insert(segment_key(segment), pose3(offset))
+        self._isam.update(graph, values, remove)
+        self._n_factors += graph.size()
         for _ in range(self.config.loop_iterations):
             self._isam.update()
         self._refresh()
-        self.relocations.append((i, j, offset.copy()))
-        return offset
+        jump = orthonormalize(self._segment_T[segment] @ invert(self._segment_T[self._segment[i]]))
+        self.relocations.append((i, j, jump))
+        return jump
 
     def add_loop(self, old: int, new: int, T_old_new: np.ndarray, information: np.ndarray) -> None:
         """A loop-closure factor, added at the next :meth:`update` after the other new factors,
@@ -531,8 +581,10 @@ class PoseGraph:
         gtsam = _gtsam()
         estimate = self._isam.calculateEstimate()
         total = float(self._isam.getFactorsUnsafe().error(estimate))
-        for index, T_input, sigmas, k, _ in self._anchors:
+        for index, T_input, sigmas, k, _, segment in self._anchors:
             T_est = matrix(estimate.atPose3(key(index)))
+            if segment:
+                T_input = matrix(estimate.atPose3(segment_key(segment))) @ T_input
             xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ T_est))).reshape(6)
             r2 = float(np.sum((xi / sigmas) ** 2))
             # the anchor's loss, as gtsam counts it (Cauchy of width k)
@@ -577,9 +629,14 @@ class PoseGraph:
     def _refresh(self) -> None:
         """Every estimate from iSAM2 in one vectorised read (gtsam orders 'x' keys by index)."""
         gtsam = _gtsam()
-        rows = np.asarray(gtsam.utilities.extractPose3(self._isam.calculateEstimate()), dtype=np.float64)
+        estimate = self._isam.calculateEstimate()
+        for m in range(1, len(self._segment_T)):
+            if estimate.exists(segment_key(m)):
+                self._segment_T[m] = orthonormalize(matrix(estimate.atPose3(segment_key(m))))
+        rows = np.asarray(gtsam.utilities.extractPose3(estimate), dtype=np.float64)
+        # gtsam orders keys by symbol: the segments' 's' before the keyframes' 'x'
+        rows = rows[len(self._segment_T) - 1:]
         if len(rows) != len(self._estimates):  # not every keyframe handed over yet: read one by one
-            estimate = self._isam.calculateEstimate()
             for i in range(len(self._estimates)):
                 if estimate.exists(key(i)):
                     self._estimates[i] = orthonormalize(matrix(estimate.atPose3(key(i))))
@@ -605,6 +662,7 @@ class PoseGraph:
         return self._T_odom[index].copy()
 
     def T_input(self, index: int) -> np.ndarray:
-        """The input pose of keyframe ``index`` as its anchors hold it: the odometry's, moved by
-        every re-localisation up to it (:meth:`relocate`)."""
-        return self._T_input[index].copy()
+        """The input pose of keyframe ``index`` in the map frame as its anchors hold it: the
+        odometry's, moved by its input segment's offset (identity until a re-localisation,
+        :meth:`relocate`, splits the input)."""
+        return self._segment_T[self._segment[index]] @ self._T_odom[index]

@@ -91,12 +91,14 @@ class LoopDetector:
     def try_close(self, query: int, estimates: np.ndarray, clouds,
                   T_input=None) -> LoopCandidate | None:
         """Search, register and verify a loop for keyframe ``query``; ``clouds(i)`` gives keyframe
-        i's sensor-frame cloud, ``T_input(i)`` its input (odometry) pose. Returns a verified
+        i's sensor-frame cloud, ``T_input(i)`` its input pose in the map frame (the odometry's,
+        moved by its input segment's offset, :meth:`PoseGraph.T_input`). Returns a verified
         candidate or None.
 
         The input test (``graph.loop_input_margin``, 0: off): when the input's own relative pose
         of the two keyframes fits the submap about as well as the registration (residual within
-        the margin, inliers no fewer), the loop measures the input's relative pose instead. The
+        the margin, an inlier ratio at most ``loop_input_inlier_slack`` below), the loop measures
+        the input's relative pose instead. The
         input was right over the loop's span, and a long-baseline constraint equal to it keeps a
         chain of registrations from walking away from a good input."""
         old = self.candidate(query, estimates)
@@ -126,7 +128,8 @@ class LoopDetector:
             T_map_query_input = estimates[old] @ invert(T_input(old)) @ T_input(query)
             a = align(source, T_map_query_input, target, max_distance_m=c.loop_inlier_distance_m,
                       point_sigma_m=c.registration_point_sigma_m, effective_points=c.loop_effective_points)
-            if a.residual_m <= c.loop_input_margin * residual and a.inlier_ratio >= inlier_ratio - 1e-9:
+            if (a.residual_m <= c.loop_input_margin * residual
+                    and a.inlier_ratio >= inlier_ratio - c.loop_input_inlier_slack - 1e-9):
                 T_map_query, inlier_ratio, residual, information = (
                     T_map_query_input, a.inlier_ratio, a.residual_m, a.information)
                 self.input_kept += 1

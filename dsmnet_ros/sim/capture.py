@@ -33,9 +33,16 @@ from dsmnet_ros.sim.trajectories import corridor_poses, drive_distances, driving
 #: first frame stamp of every capture (2023-11-14T22:13:20Z), then 1 / rate_hz apart
 START_STAMP_NS = 1_700_000_000_000_000_000
 #: odometry sources accepted by the simulators
-ODOMETRY_SOURCES: tuple[str, ...] = ("gt", "gt+drift", "gt+noise", "gt+small", *ODOMETRY_METHODS)
+ODOMETRY_SOURCES: tuple[str, ...] = ("gt", "gt+drift", "gt+noise", "gt+small", "gt+jump", "gt+stall",
+                                      *ODOMETRY_METHODS)
 #: 'gt+small': a good odometry stack (1 cm / 0.1 deg of white pose noise), which must come out no worse
 SMALL_NOISE = PoseNoiseModel(translation_sigma_m=0.01, rotation_sigma_deg=0.1)
+#: 'gt+jump': that stack re-initialising once, halfway through: every later pose is off by this
+#: (rx, ry, rz rad, tx, ty, tz m) in the odom frame (0.5 m, 0.3 m and 3 deg of yaw)
+JUMP = (0.0, 0.0, float(np.radians(3.0)), 0.5, 0.3, 0.0)
+#: 'gt+stall': that stack reporting no motion for this many frames from a third of the way through,
+#: then going on from where it stopped (the motion of the stalled frames is lost)
+STALL_FRAMES = 15
 CAPTURE_VERSION = 1
 
 _STREAM_SENSOR, _STREAM_REFERENCE, _STREAM_DRIFT, _STREAM_NOISE = 1, 2, 3, 4
@@ -117,6 +124,11 @@ def _odometry(source: str, frames: list[np.ndarray], stamps: np.ndarray, gt: np.
     if source == "gt+small":
         return noisy_poses(gt, seed=int(np.random.default_rng([seed, _STREAM_NOISE, 1]).integers(2**31)),
                            model=SMALL_NOISE), {"source": "gt+small", "noise_model": SMALL_NOISE.as_dict()}
+    if source in ("gt+jump", "gt+stall"):
+        poses = noisy_poses(gt, seed=int(np.random.default_rng([seed, _STREAM_NOISE, 1]).integers(2**31)),
+                            model=SMALL_NOISE)
+        return input_failure(poses, gt, source), {"source": source, "noise_model": SMALL_NOISE.as_dict(),
+                                                  "jump": list(JUMP), "stall_frames": STALL_FRAMES}
     if source == "gt+drift":
         model = drift or DriftModel()
         return drift_poses(gt, seed=int(np.random.default_rng([seed, _STREAM_DRIFT]).integers(2**31)),
@@ -124,6 +136,26 @@ def _odometry(source: str, frames: list[np.ndarray], stamps: np.ndarray, gt: np.
     callback = None if progress is None else (lambda i, n: progress(f"odometry {source}", i, n))
     poses = run_odometry(frames, stamps, source, initial=gt[0], progress=callback)
     return poses, {"source": source, "initial": "ground truth of frame 0"}
+
+
+def input_failure(poses: np.ndarray, gt: np.ndarray, kind: str) -> np.ndarray:
+    """``poses`` (N, 4, 4) with one failure of the stack: 'gt+jump' (every pose from N // 2 on
+    off by :data:`JUMP`) or 'gt+stall' (:data:`STALL_FRAMES` frames from N // 3 on held at the
+    first one's pose, later ones moved by the true motion from the end of the stall)."""
+    from dsmnet_ros.geometry.se3 import exp_se3
+
+    out = np.array(poses, dtype=np.float64, copy=True)
+    n = len(out)
+    if kind == "gt+jump":
+        out[n // 2:] = exp_se3(np.array(JUMP)) @ out[n // 2:]
+    elif kind == "gt+stall":
+        start, end = n // 3, min(n // 3 + STALL_FRAMES, n)
+        out[start:end] = out[start]
+        if end < n:
+            out[end:] = out[start] @ invert(gt[end - 1]) @ gt[end:]
+    else:
+        raise ConfigError(f"input failure {kind!r} is unknown (gt+jump, gt+stall)")
+    return out
 
 
 def _check_positive(**values: float) -> None:
@@ -144,7 +176,8 @@ def simulate_hpmb(object_name: str = "quadruped", *, sensor: str = "vlp16", seed
     frame, the object standing on z = 0; the sensor is level at the object's mid height, and
     ``distance_m`` from the turntable axis. ``mesh_path`` (PLY/OBJ/OFF/STL) replaces the procedural
     object. ``odometry``: 'gt', 'gt+drift' (``drift``), 'gt+noise' (``noise``), 'gt+small' (1 cm / 0.1 deg
-    white noise), 'icp', 'gicp' or 'kiss'.
+    white noise), 'gt+jump' / 'gt+stall' ('gt+small' failing once, :func:`input_failure`), 'icp', 'gicp'
+    or 'kiss'.
 
     The ground-truth surface is the noise-free reference scanner (``gt_step_deg`` grid over the
     sensor's elevation range) at up to ``gt_max_views`` of the K poses, evenly spread, merged

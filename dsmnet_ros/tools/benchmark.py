@@ -51,12 +51,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--suite", choices=("train", "eval"), default=None,
                         help="run the pose-graph scenario suite instead (dsmnet_ros.eval.suite): "
                              "objects, a corridor, a street loop and a street x gt+noise, gt+small, "
-                             "gt+drift and real odometry; 'train' builds it from training seeds (for tuning), "
+                             "gt+drift, real odometry and a good stack that jumps or stalls once; "
+                             "'train' builds it from training seeds (for tuning), "
                              "'eval' from evaluation seeds (the table in --results)")
     parser.add_argument("--suite-backends", nargs="+", default=["passthrough", "gicp"],
                         help="backends of the suite (default: passthrough gicp)")
     parser.add_argument("--suite-cases", nargs="+", default=None,
-                        help="scene:odometry cases of the suite (default: all 15)")
+                        help="scene:odometry cases of the suite (default: all 17)")
     parser.add_argument("--suite-seeds", nargs="+", type=int, default=None,
                         help="seeds of the suite (default: the split's first)")
     parser.add_argument("--workers", type=int, default=None,
