@@ -185,6 +185,8 @@ class RefinerCore:
                                refuse_rotation_deg=c.graph.refuse_rotation_deg)
         self.graph = PoseGraph(c.graph)
         self._fused_upto = 0  # keyframes 0.._fused_upto-1 are in the map
+        self._registered_whole: set[int] = set()  # this window's keyframes registered in full
+        self._support_dropped = False  # the last support test dropped a direction
         self.loops = LoopDetector(c.graph)
         # the backends' window surfaces (PCS, MLS, or the window union): the surface output,
         # beside the raw keyframe map. Each is stored in its window's first keyframe's frame and
@@ -647,6 +649,9 @@ class RefinerCore:
         refined poses than at the priors (no ground truth needed)."""
         g = self.config.graph
         accepted = rejected = 0
+        # keyframes whose step got a registration factor with every informed direction kept: the
+        # scan and the odometry agreed within what the backend corrects (no jump to look for)
+        self._registered_whole = set()
         if np.allclose(T_refined, priors, rtol=0.0, atol=1e-9):
             return {"accepted": 0, "rejected": 0}  # the backend registered nothing (passthrough, mls)
         for j in range(max(n_fixed, 1), len(keyframes)):
@@ -680,6 +685,7 @@ class RefinerCore:
             if np.allclose(T_rel, invert(priors[j - 1]) @ priors[j], rtol=0.0, atol=1e-9):
                 continue  # the backend kept this keyframe's prior step (a rejected registration)
             information = after.information
+            whole = True
             if before is not None and g.gate_support_sigma > 0:
                 supported = self._supported_information(keyframes, j, T_refined, T_rel, target_refined,
                                                         after, information)
@@ -687,12 +693,15 @@ class RefinerCore:
                     rejected += 1
                     self.counters.gate_rejected += 1
                     continue
+                whole = not self._support_dropped
                 information = supported
             T_rel = self.graph.add_registration(keyframes[j - 1].index, keyframes[j].index, T_rel,
                                                 information)
             # start the new keyframe where its registration put it, relative to the window's
             # keyframe before it as the graph has it
             self.graph.set_initial(keyframes[j].index, self.graph.estimate(keyframes[j - 1].index) @ T_rel)
+            if whole:
+                self._registered_whole.add(keyframes[j].index)
             accepted += 1
         return {"accepted": accepted, "rejected": rejected}
 
@@ -708,6 +717,7 @@ class RefinerCore:
         that slid back onto its own beam rings along the axis (door recesses made the axis look
         measured) while fixing a real rotation error. None when no direction is left."""
         g = self.config.graph
+        self._support_dropped = False
         i_kf, j_kf = keyframes[j - 1].index, keyframes[j].index
         sig = self.graph.odometry_sigmas_of(j_kf)
         if sig is None:
@@ -732,6 +742,7 @@ class RefinerCore:
             if after.residual_m <= g.gate_support_gain * alt.residual_m:
                 continue
             info = info - w[k] * np.outer(e, e)
+            self._support_dropped = True
             kept -= 1
             self._event("gate", f"keyframe {j_kf}: a registration direction {abs(along) / sigma_e:.1f} "
                         f"odometry sigmas off the odometry, yet its residual ({after.residual_m * 1e3:.1f} mm) "
@@ -781,6 +792,8 @@ class RefinerCore:
                                 f"(the step error of its registration is {off_sigma:.0f} spreads off the "
                                 "steps' before); re-localised, the input after it re-based")
                     continue
+            if j in self._registered_whole:
+                continue  # registered in full: the scan and the odometry agreed
             # one small target for both: the keyframes before the predecessor
             members = list(range(max(0, j - 1 - g.relocate_submap_keyframes), j - 1))
             target = prepare_target(_union(estimates[members], [self.map.cloud(m) for m in members],
