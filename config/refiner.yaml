@@ -79,6 +79,7 @@ refiner:
       anchor_white_min_deg: 0.03
       anchor_white_sigma_factor: 1.0
       anchor_white_max_bias_t: 3.0
+      anchor_gated_fraction: 0.0
       odom_kernel_k: 3.0
       prior_sigma_m: 0.001
       prior_sigma_deg: 0.01

@@ -204,6 +204,11 @@ class GraphConfig:
     anchor_white_max_bias_t: float = _leaf(
         3.0, "... and when the mean of its step errors on every axis is within this many standard "
         "errors of zero (a steady bias is drift)", lo=0.0, hi=1000.0)
+    anchor_gated_fraction: float = _leaf(
+        0.0, "an input counts as drift-free, anchored at graph.anchor_white_min_m / _deg, when the "
+        "quality gate found its pose fitting better than the registration's on at least this "
+        "fraction of the last 4 x anchor_white_min_samples keyframes (at least that many): a "
+        "precise input leaves the registrations too few steps to judge it by (0: off)", lo=0.0, hi=1.0)
     odom_kernel_k: float = _leaf(3.0, "Huber kernel width of the odometry factors (whitened units; "
                                  "0: Gaussian)", lo=0.0, hi=1000.0)
     prior_sigma_m: float = _leaf(1e-3, "prior on the first keyframe (it defines the map frame)",

@@ -342,3 +342,47 @@ def test_the_surface_follows_the_optimised_poses_after_a_loop_closure():
     got, want = core.surface_points(), fresh.points()
     assert got.shape == want.shape
     np.testing.assert_allclose(np.sort(got, axis=0), np.sort(want, axis=0), atol=1e-4)
+
+
+def test_relocation_splits_the_input_and_later_keyframes_follow_the_split():
+    # a straight drive whose odometry jumps by (1.0, 0.6) m at keyframe 10; a re-localisation
+    # measures the true step (x only weakly, as along a corridor: that direction gets the
+    # odometry's information, not none); keyframe 10 and every later one, those added after the
+    # re-localisation too, come out on the truth, and the input is split there
+    gt = np.array([exp_se3(np.array([0.0, 0.0, 0.0, 0.8 * k, 0.0, 0.0])) for k in range(20)])
+    odom = gt.copy()
+    odom[10:] = exp_se3(np.array([0.0, 0.0, 0.0, 1.0, 0.6, 0.0])) @ odom[10:]
+    graph = _graph_over(odom[:15])
+    weak_x = _strong_info()
+    weak_x[3, 3] = 0.0  # no information along x
+    jump = graph.relocate(9, 10, invert(gt[9]) @ gt[10], weak_x)
+    np.testing.assert_allclose(jump[:3, 3], [-1.0, -0.6, 0.0], atol=0.02)
+    for T in odom[15:]:
+        graph.add_keyframe(T)
+    graph.update()
+    est = graph.estimates()
+    err = np.abs(est[:, :3, 3] - gt[:, :3, 3])
+    assert err.max() < 0.02, err.max(axis=1)
+    assert len(graph.relocations) == 1
+    np.testing.assert_allclose(graph.T_input(19), est[19], atol=0.02)
+    np.testing.assert_allclose(graph.T_input(5), odom[5], atol=1e-12)  # before the split: as given
+
+
+def test_an_input_the_gate_prefers_on_most_keyframes_is_anchored_at_the_floor():
+    # exact odometry: the quality gate finds the input fitting better than the registrations on
+    # most keyframes, so no step errors come in to judge it by; it is then taken as drift-free
+    # at the floor sigma instead of a drifting input's anchors that loosen along the path
+    gt = np.array([exp_se3(np.array([0.0, 0.0, 0.0, 0.8 * k, 0.0, 0.0])) for k in range(40)])
+    sigmas = {}
+    for fraction in (0.5, 0.0):
+        config = GraphConfig(anchor_gated_fraction=fraction)
+        graph = PoseGraph(config)
+        for k, T in enumerate(gt):
+            graph.add_keyframe(T)
+            if k:
+                graph.note_registration(k, gated=k % 4 != 0)  # 3 of 4 gated
+        sigmas[fraction] = graph._anchor_sigmas()
+    (sig_on, white_on), (sig_off, white_off) = sigmas[0.5], sigmas[0.0]
+    assert white_on and not white_off
+    assert sig_on[3] == GraphConfig().anchor_white_min_m
+    assert sig_off[3] > 10 * sig_on[3]  # 31 m of path at the drift caps

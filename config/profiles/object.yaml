@@ -89,6 +89,7 @@ refiner:
       anchor_per_m: 0.01
       anchor_sigma_deg: 0.3
       anchor_deg_per_m: 0.2
+      anchor_gated_fraction: 0.0
       anchor_white_min_m: 0.0008
       anchor_white_min_deg: 0.01
       # the heading lever (path^2 growth of the translation anchors) is a vehicle's: around a

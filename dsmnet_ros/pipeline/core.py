@@ -672,6 +672,7 @@ class RefinerCore:
                                    effective_points=1.0, max_points=g.registration_max_points)
                     worse = (after.residual_m > g.gate_margin * before.residual_m + 1e-9
                              or after.inlier_ratio + 0.05 < before.inlier_ratio)
+                    self.graph.note_registration(keyframes[j].index, gated=worse)
                     if worse:
                         rejected += 1
                         self.counters.gate_rejected += 1

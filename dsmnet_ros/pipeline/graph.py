@@ -200,6 +200,7 @@ class PoseGraph:
         self._segment_T: list[np.ndarray] = [np.eye(4)]  # latest estimate of each offset
         self.relocations: list[tuple[int, int, np.ndarray]] = []  # (i, j, offset the input got)
         self._white = False  # the input was recognised as drift-free
+        self._gated: dict[int, bool] = {}  # keyframe: whether the gate found its input fitting better
         self._discrepancies: list[np.ndarray] = []  # odometry-vs-registration step errors (6,)
         self._discrepancy_next: list[bool] = []  # whether the next entry is the following step
         self._discrepancy_of: dict[int, int] = {}  # keyframe j: its step's entry in _discrepancies
@@ -352,11 +353,29 @@ class PoseGraph:
         # grows with the square of the path: the translation anchors loosen that fast too
         sigma_t += c.anchor_heading_lever * np.radians(rate_deg) * self._path_m ** 2 / 2.0
         jitter = self.input_jitter
+        if jitter is None and self._gated_precise():
+            # the input fits the scans better than the registrations on most keyframes: too
+            # precise for its step errors to be measured; anchored at the floor
+            jitter = (0.0, 0.0)
         if jitter is not None:
             jitter_t, jitter_r = jitter
             sigma_t = min(sigma_t, max(c.anchor_white_min_m, c.anchor_white_sigma_factor * jitter_t))
             sigma_r = min(sigma_r, max(np.radians(c.anchor_white_min_deg), c.anchor_white_sigma_factor * jitter_r))
         return np.array([sigma_r] * 3 + [sigma_t] * 3), jitter is not None
+
+    def note_registration(self, j: int, *, gated: bool) -> None:
+        """Record whether the quality gate found keyframe ``j``'s input pose fitting its window
+        better than the registration's (``graph.anchor_gated_fraction``)."""
+        self._gated[int(j)] = bool(gated)
+
+    def _gated_precise(self) -> bool:
+        """Whether the gate found the input better than the registrations on at least
+        ``anchor_gated_fraction`` of the last ``4 x anchor_white_min_samples`` keyframes."""
+        c = self.config
+        if c.anchor_gated_fraction <= 0:
+            return False
+        recent = [self._gated[k] for k in sorted(self._gated)[-4 * c.anchor_white_min_samples:]]
+        return len(recent) >= c.anchor_white_min_samples and float(np.mean(recent)) >= c.anchor_gated_fraction
 
     @property
     def input_jitter(self) -> tuple[float, float] | None:
@@ -500,6 +519,17 @@ class PoseGraph:
         gtsam = _gtsam()
         info = clamp_information(information, self.config)
         T_i_j = np.asarray(T_i_j, dtype=np.float64)
+        # where the scan measures the step only weakly (a corridor's axis: clamped to no
+        # information), the found step gets the odometry's information: nothing else would hold
+        # j there once the odometry factor is gone, and the odometry's own value there is the
+        # jumped one (train corridor jumps: 0.13 / 0.16x so, 0.35 / 0.33x with the odometry's value)
+        odom_sigmas = self._odom_sigmas[j]
+        if odom_sigmas is not None:
+            w, V = np.linalg.eigh(0.5 * (info + info.T))
+            weak = V[:, w < 1e-6 * max(float(w.max()), 1e-12)]
+            if weak.shape[1]:
+                odom_info = np.diag(1.0 / odom_sigmas ** 2)
+                info = info + weak @ (weak.T @ odom_info @ weak) @ weak.T
         # a new input segment from j on; its offset starts where the measured step from i's
         # input pose puts j's, and is then estimated from all its keyframes' anchors at once
         # (from one step alone it would carry that step's input noise into every later anchor)
