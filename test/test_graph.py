@@ -374,15 +374,15 @@ def test_an_input_the_gate_prefers_on_most_keyframes_is_anchored_at_the_floor():
     # at the floor sigma instead of a drifting input's anchors that loosen along the path
     gt = np.array([exp_se3(np.array([0.0, 0.0, 0.0, 0.8 * k, 0.0, 0.0])) for k in range(40)])
     sigmas = {}
-    for fraction in (0.5, 0.0):
-        config = GraphConfig(anchor_gated_fraction=fraction)
+    for fraction in (0.7, 0.0):
+        config = GraphConfig(anchor_gated_fraction=fraction)  # 0.7 in the vehicle profile
         graph = PoseGraph(config)
         for k, T in enumerate(gt):
             graph.add_keyframe(T)
             if k:
                 graph.note_registration(k, gated=k % 4 != 0)  # 3 of 4 gated
         sigmas[fraction] = graph._anchor_sigmas()
-    (sig_on, white_on), (sig_off, white_off) = sigmas[0.5], sigmas[0.0]
+    (sig_on, white_on), (sig_off, white_off) = sigmas[0.7], sigmas[0.0]
     assert white_on and not white_off
     assert sig_on[3] == GraphConfig().anchor_white_min_m
     assert sig_off[3] > 10 * sig_on[3]  # 31 m of path at the drift caps

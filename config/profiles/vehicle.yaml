@@ -70,7 +70,7 @@ refiner:
       anchor_per_m: 0.01
       anchor_sigma_deg: 0.5
       anchor_deg_per_m: 0.1
-      anchor_gated_fraction: 0.5
+      anchor_gated_fraction: 0.7
       anchor_white_min_m: 0.003
       anchor_white_min_deg: 0.03
       anchor_heading_lever: 1.0
