@@ -237,6 +237,17 @@ def _jumped(cap, at: int, jump):
     return dataclasses.replace(cap, T_odom_sensor=odom)
 
 
+def _split_ates(core: RefinerCore, cap, at: int) -> tuple[float, float, float]:
+    """(refined ATE before frame ``at``, refined ATE from it on, input ATE from it on) over the
+    core's keyframes."""
+    stamps, T = core.trajectory()
+    idx = np.searchsorted(cap.stamps_ns, stamps)
+    after = idx >= at
+    gt = cap.T_world_sensor_gt[idx]
+    return (ate_m(T[~after], gt[~after]), ate_m(T[after], gt[after]),
+            ate_m(cap.T_odom_sensor[idx[after]], gt[after]))
+
+
 def test_a_jump_of_the_odometry_is_relocalised_and_the_input_after_it_rebased():
     from dsmnet_ros.geometry.se3 import exp_se3
 
@@ -248,15 +259,10 @@ def test_a_jump_of_the_odometry_is_relocalised_and_the_input_after_it_rebased():
     for relocate in (True, False):
         core = RefinerCore(_config("gicp", graph__relocate=relocate))
         _feed(core, jumped)
-        stamps, T = core.trajectory()
-        idx = np.searchsorted(jumped.stamps_ns, stamps)
-        after = idx >= 20
-        results[relocate] = (core.counters.relocations,
-                             ate_m(T[after], jumped.T_world_sensor_gt[idx[after]]),
-                             ate_m(T[~after], jumped.T_world_sensor_gt[idx[~after]]),
-                             ate_m(jumped.T_odom_sensor[idx[after]], jumped.T_world_sensor_gt[idx[after]]),
-                             core, T, idx)
-    n, ate_after, ate_before, ate_input, core, T, idx = results[True]
+        ate_before, ate_after, ate_input = _split_ates(core, jumped, 20)
+        results[relocate] = (core.counters.relocations, ate_after, ate_before, ate_input, core)
+    n, ate_after, ate_before, ate_input, core = results[True]
+    T = core.trajectory()[1]
     assert ate_input > 1.0
     assert n == 1, [m for kind, m in core.drain_events() if kind == "relocate"]
     assert ate_after < 0.1 * ate_input, (ate_after, ate_input)
@@ -285,11 +291,7 @@ def test_a_stall_of_the_odometry_is_relocalised_where_the_motion_was_heading():
     stalled = dataclasses.replace(exact, T_odom_sensor=odom)
     core = RefinerCore(_config("gicp"))
     _feed(core, stalled)
-    stamps, T = core.trajectory()
-    idx = np.searchsorted(stalled.stamps_ns, stamps)
-    after = idx >= 30
-    ate_input = ate_m(odom[idx[after]], stalled.T_world_sensor_gt[idx[after]])
-    ate_after = ate_m(T[after], stalled.T_world_sensor_gt[idx[after]])
+    _, ate_after, ate_input = _split_ates(core, stalled, 30)
     assert ate_input > 1.0
     assert core.counters.relocations == 1, [m for kind, m in core.drain_events() if kind == "relocate"]
     assert ate_after < 0.1 * ate_input, (ate_after, ate_input)
@@ -312,11 +314,8 @@ def test_a_jump_the_registrations_bridge_splits_the_input_instead_of_being_held_
     jumped = dataclasses.replace(lap, T_odom_sensor=odom)
     core = RefinerCore(_config("gicp"))
     _feed(core, jumped)
-    stamps, T = core.trajectory()
-    idx = np.searchsorted(jumped.stamps_ns, stamps)
-    after = idx >= 60
-    ate_input = ate_m(odom[idx[after]], jumped.T_world_sensor_gt[idx[after]])
+    ate_before, ate_after, ate_input = _split_ates(core, jumped, 60)
     assert core.counters.relocations == 1
-    assert core.graph.stats.keyframes == len(stamps)
-    assert ate_m(T[after], jumped.T_world_sensor_gt[idx[after]]) < 0.03 * ate_input
-    assert ate_m(T[~after], jumped.T_world_sensor_gt[idx[~after]]) < 0.01
+    assert core.graph.stats.keyframes == len(core.trajectory()[0])
+    assert ate_after < 0.03 * ate_input
+    assert ate_before < 0.01

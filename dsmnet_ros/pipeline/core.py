@@ -185,8 +185,6 @@ class RefinerCore:
                                refuse_rotation_deg=c.graph.refuse_rotation_deg)
         self.graph = PoseGraph(c.graph)
         self._fused_upto = 0  # keyframes 0.._fused_upto-1 are in the map
-        self._registered_whole: set[int] = set()  # this window's keyframes registered in full
-        self._support_dropped = False  # the last support test dropped a direction
         self.loops = LoopDetector(c.graph)
         # the backends' window surfaces (PCS, MLS, or the window union): the surface output,
         # beside the raw keyframe map. Each is stored in its window's first keyframe's frame and
@@ -598,13 +596,16 @@ class RefinerCore:
             points_map = np.concatenate([transform_points(T, p) for T, p in
                                          zip(T_refined, window.points_sensor)]).astype(np.float32)
         T_refined = np.stack([orthonormalize(T) for T in T_refined])
+        # keyframes whose step got a registration factor with every informed direction kept: the
+        # scan and the odometry agreed within what the backend corrects (no jump to look for)
+        registered_whole: set[int] = set()
         if refined_ok:
-            info["gate"] = self._add_registration_factors(keyframes, priors, T_refined, n_fixed)
+            info["gate"] = self._add_registration_factors(keyframes, priors, T_refined, n_fixed, registered_whole)
         for k in keyframes:
             k.refined = True
         self.graph.update()
         if refined_ok and self.backend.refines_poses:
-            self._relocate_jumps(keyframes[n_fixed:])
+            self._relocate_jumps(keyframes[n_fixed:], registered_whole)
             self._close_loops(keyframes[n_fixed:])
         estimates = self.graph.estimates()
         before = self.map.refused
@@ -642,16 +643,14 @@ class RefinerCore:
         return output
 
     def _add_registration_factors(self, keyframes: list[Keyframe], priors: np.ndarray,
-                                  T_refined: np.ndarray, n_fixed: int) -> dict:
+                                  T_refined: np.ndarray, n_fixed: int, registered_whole: set[int]) -> dict:
         """One between(x_{j-1}, x_j) factor per newly refined keyframe j of the window, with the
         information of j's point-to-plane alignment to the window's earlier keyframes at its
         refined pose. The quality gate drops the factor when j fits those keyframes worse at the
-        refined poses than at the priors (no ground truth needed)."""
+        refined poses than at the priors (no ground truth needed). Adds to ``registered_whole``
+        the keyframes whose factor kept every informed direction of its registration."""
         g = self.config.graph
         accepted = rejected = 0
-        # keyframes whose step got a registration factor with every informed direction kept: the
-        # scan and the odometry agreed within what the backend corrects (no jump to look for)
-        self._registered_whole = set()
         if np.allclose(T_refined, priors, rtol=0.0, atol=1e-9):
             return {"accepted": 0, "rejected": 0}  # the backend registered nothing (passthrough, mls)
         for j in range(max(n_fixed, 1), len(keyframes)):
@@ -688,13 +687,13 @@ class RefinerCore:
             information = after.information
             whole = True
             if before is not None and g.gate_support_sigma > 0:
-                supported = self._supported_information(keyframes, j, T_refined, T_rel, target_refined,
-                                                        after, information)
+                supported, dropped = self._supported_information(keyframes, j, T_refined, T_rel,
+                                                                 target_refined, after, information)
                 if supported is None:
                     rejected += 1
                     self.counters.gate_rejected += 1
                     continue
-                whole = not self._support_dropped
+                whole = not dropped
                 information = supported
             T_rel = self.graph.add_registration(keyframes[j - 1].index, keyframes[j].index, T_rel,
                                                 information)
@@ -702,12 +701,13 @@ class RefinerCore:
             # keyframe before it as the graph has it
             self.graph.set_initial(keyframes[j].index, self.graph.estimate(keyframes[j - 1].index) @ T_rel)
             if whole:
-                self._registered_whole.add(keyframes[j].index)
+                registered_whole.add(keyframes[j].index)
             accepted += 1
         return {"accepted": accepted, "rejected": rejected}
 
     def _supported_information(self, keyframes: list[Keyframe], j: int, T_refined: np.ndarray,
-                               T_rel: np.ndarray, target, after, information: np.ndarray) -> np.ndarray | None:
+                               T_rel: np.ndarray, target, after,
+                               information: np.ndarray) -> tuple[np.ndarray | None, bool]:
         """Keep only the directions of a registration the scan supports (``graph.gate_support_*``).
 
         Along each eigen-direction of the registration's information where the refined step is
@@ -716,18 +716,18 @@ class RefinerCore:
         that direction: its residual below ``gate_support_gain`` x the alternative's. Otherwise
         the direction's information is dropped and the odometry keeps it, e.g. a corridor scan
         that slid back onto its own beam rings along the axis (door recesses made the axis look
-        measured) while fixing a real rotation error. None when no direction is left."""
+        measured) while fixing a real rotation error. Returns the information kept (None when
+        no direction is left) and whether a direction was dropped."""
         g = self.config.graph
-        self._support_dropped = False
         i_kf, j_kf = keyframes[j - 1].index, keyframes[j].index
         sig = self.graph.odometry_sigmas_of(j_kf)
         if sig is None:
-            return information
+            return information, False
         xi = self.graph.step_tangent(i_kf, j_kf, T_rel)  # measured step, in the odometry step's tangent
         info = 0.5 * (information + information.T)
         w, V = np.linalg.eigh(info)
         informed = w > 1e-6 * max(float(w.max()), 1e-12)
-        kept = int(informed.sum())
+        n_informed = kept = int(informed.sum())
         for k in np.argsort(w):  # weakest directions first: where a wrong basin hides
             if not informed[k]:
                 continue
@@ -743,15 +743,14 @@ class RefinerCore:
             if after.residual_m <= g.gate_support_gain * alt.residual_m:
                 continue
             info = info - w[k] * np.outer(e, e)
-            self._support_dropped = True
             kept -= 1
             self._event("gate", f"keyframe {j_kf}: a registration direction {abs(along) / sigma_e:.1f} "
                         f"odometry sigmas off the odometry, yet its residual ({after.residual_m * 1e3:.1f} mm) "
                         f"is not below {g.gate_support_gain:g} x that at the odometry's value "
                         f"({alt.residual_m * 1e3:.1f} mm); the odometry keeps that direction")
-        return None if kept <= 0 else info
+        return (None if kept <= 0 else info), kept < n_informed
 
-    def _relocate_jumps(self, new_keyframes: list[Keyframe]) -> None:
+    def _relocate_jumps(self, new_keyframes: list[Keyframe], registered_whole: set[int]) -> None:
         """Re-localise the new keyframes whose input pose jumped (``graph.relocate*``).
 
         A jump or a stall of the odometry stack leaves one keyframe far from where its scan
@@ -761,12 +760,15 @@ class RefinerCore:
         graph's estimates) with far fewer inliers than its predecessor does
         (``relocate_trigger``). It is then registered against the keyframes before it with the
         loop search, from its estimate and from the constant-velocity prediction by time (a
-        stall missed the motion of every frame it held), each with the coarse yaw stage. The
+        stall missed the motion of every frame it held). With no inlier floor (``min_inlier_ratio``
+        0), a start whose GICP converges is kept as it is: the coarse yaw offsets are tried only
+        from a start whose GICP did not converge. The
         result re-localises it (:meth:`PoseGraph.relocate`) when three things agree: its inliers
         are several times those at the estimate (``relocate_min_factor``) and near its
         predecessor's (``relocate_min_fraction``), and it is where the keyframes before it were
         heading (``relocate_velocity_tolerance``): the scan and the motion both say the input is
-        what jumped."""
+        what jumped. A keyframe in ``registered_whole`` (its step registered in full) is only
+        tested for a bridged jump."""
         g = self.config.graph
         if not g.relocate:
             return
@@ -774,35 +776,42 @@ class RefinerCore:
             j = k.index
             if j < 3:
                 continue
-            estimates = self.graph.estimates()
+            # a registration of the step that the gate and the support test let through, yet many
+            # spreads off the steps before: the backend bridged the jump itself
+            step = self.graph.registered_step(j)
+            bridged = step is not None and g.relocate_step_sigma > 0 and step[2] > g.relocate_step_sigma
+            if not bridged and j in registered_whole:
+                continue  # registered in full: the scan and the odometry agreed
             # constant velocity, by time: a stall missed the motion of every frame it held
             dt_prev = self._traj_stamps[j - 1] - self._traj_stamps[j - 2]
             dt = self._traj_stamps[j] - self._traj_stamps[j - 1]
             if dt_prev <= 0 or dt <= 0:
                 continue
-            T_cv = estimates[j - 1] @ _scaled_step(invert(estimates[j - 2]) @ estimates[j - 1], dt / dt_prev)
-            # a registration of the step that the gate and the support test let through, yet many
-            # odometry sigmas off the odometry's step: the backend bridged the jump itself
-            step = self.graph.registered_step(j)
-            if step is not None and g.relocate_step_sigma > 0 and step[2] > g.relocate_step_sigma:
+            T_prev = self.graph.estimate(j - 1)
+            T_cv = T_prev @ _scaled_step(invert(self.graph.estimate(j - 2)) @ T_prev, dt / dt_prev)
+            if bridged:
+                assert step is not None  # for the type checker
                 T_i_j, information, off_sigma = step
-                if self._heading_agrees(estimates[j - 1], T_cv, estimates[j - 1] @ T_i_j):
+                if self._heading_agrees(T_prev, T_cv, T_prev @ T_i_j):
                     offset = self.graph.relocate(j - 1, j, T_i_j, information)
                     self.counters.relocations += 1
                     self._event("relocate", f"keyframe {j}: the input jumped by {np.linalg.norm(offset[:3, 3]):.2f} m "
                                 f"(the step error of its registration is {off_sigma:.0f} spreads off the "
                                 "steps' before); re-localised, the input after it re-based")
                     continue
-            if j in self._registered_whole:
-                continue  # registered in full: the scan and the odometry agreed
+                if j in registered_whole:
+                    continue
+            # the estimates this test reads: the keyframe and the submap before it, not all of them
+            first = max(0, j - 1 - g.relocate_submap_keyframes)
+            estimates = {m: self.graph.estimate(m) for m in range(first, j + 1)}
             # one small target for both: the keyframes before the predecessor
-            members = list(range(max(0, j - 1 - g.relocate_submap_keyframes), j - 1))
-            target = prepare_target(_union(estimates[members], [self.map.cloud(m) for m in members],
-                                           max_points=RELOCATE_TARGET_POINTS))
+            members = list(range(first, j - 1))
+            target = prepare_target(_union(np.array([estimates[m] for m in members]),
+                                           [self.map.cloud(m) for m in members], max_points=RELOCATE_TARGET_POINTS))
             if target is None:
                 continue
             ratio_j = self._inliers(j, estimates[j], target)
-            ratio_i = self._inliers(j - 1, estimates[j - 1], target)
+            ratio_i = self._inliers(j - 1, T_prev, target)
             if ratio_j >= g.relocate_trigger * ratio_i:
                 continue
             around = range(max(0, j - g.relocate_submap_keyframes), j)
@@ -818,14 +827,14 @@ class RefinerCore:
                 continue
             T_map_j, _, _, information, _ = best
             ratio = self._inliers(j, T_map_j, target)
-            agrees = self._heading_agrees(estimates[j - 1], T_cv, T_map_j)
+            agrees = self._heading_agrees(T_prev, T_cv, T_map_j)
             if ratio < max(g.relocate_min_factor * ratio_j, g.relocate_min_fraction * ratio_i) or not agrees:
                 self._event("relocate", f"keyframe {j}: inliers {ratio_j:.0%} against the keyframes "
                             f"before it (its predecessor {ratio_i:.0%}); a wide search found {ratio:.0%}"
                             f"{'' if agrees else ' away from where the keyframes before it were heading'}"
                             ", not re-localised")
                 continue
-            offset = self.graph.relocate(j - 1, j, invert(estimates[j - 1]) @ T_map_j, information)
+            offset = self.graph.relocate(j - 1, j, invert(T_prev) @ T_map_j, information)
             self.counters.relocations += 1
             self._event("relocate", f"keyframe {j}: the input jumped by {np.linalg.norm(offset[:3, 3]):.2f} m "
                         f"(inliers {ratio_j:.0%} -> {ratio:.0%}, its predecessor {ratio_i:.0%}); "

@@ -26,6 +26,7 @@ A loop that fails is removed again (``rejected_loops``), so one wrong closure ne
 """
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -200,7 +201,9 @@ class PoseGraph:
         self._segment_T: list[np.ndarray] = [np.eye(4)]  # latest estimate of each offset
         self.relocations: list[tuple[int, int, np.ndarray]] = []  # (i, j, offset the input got)
         self._white = False  # the input was recognised as drift-free
-        self._gated: dict[int, bool] = {}  # keyframe: whether the gate found its input fitting better
+        # the last 4 x anchor_white_min_samples keyframes, in order: whether the gate found the
+        # input fitting better than the registration
+        self._gated: collections.deque[bool] = collections.deque(maxlen=4 * config.anchor_white_min_samples)
         self._discrepancies: list[np.ndarray] = []  # odometry-vs-registration step errors (6,)
         self._discrepancy_next: list[bool] = []  # whether the next entry is the following step
         self._discrepancy_of: dict[int, int] = {}  # keyframe j: its step's entry in _discrepancies
@@ -290,10 +293,9 @@ class PoseGraph:
         return index
 
     def _add_anchor(self, index: int, T_input: np.ndarray, sigmas: np.ndarray, *, white: bool,
-                    segment: int = 0, graph=None) -> int:
-        """An anchor of keyframe ``index`` at its input pose ``T_input`` (in its segment's odom
-        frame), into ``graph`` (default: the buffer). Returns the factor's position in ``graph``
-        (in the buffer: the index iSAM2 will give it)."""
+                    segment: int = 0) -> None:
+        """Buffer an anchor of keyframe ``index`` at its input pose ``T_input`` (in its
+        segment's odom frame)."""
         gtsam = _gtsam()
         base = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
         # drifting input: an input that failed outright (a jump, a stall) is far outside the
@@ -307,13 +309,8 @@ class PoseGraph:
             factor = gtsam.PriorFactorPose3(key(index), pose3(T_input), noise)
         else:
             factor = gtsam.BetweenFactorPose3(segment_key(segment), key(index), pose3(T_input), noise)
-        if graph is None:
-            factor_index = self._add(factor)
-        else:
-            factor_index = graph.size()
-            graph.add(factor)
-        self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, k, factor_index, segment))
-        return factor_index
+        self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, k, self._add(factor),
+                              segment))
 
     def drift_rates(self) -> tuple[float, float]:
         """(translation fraction per metre, degrees per metre) the anchors loosen by.
@@ -365,8 +362,9 @@ class PoseGraph:
 
     def note_registration(self, j: int, *, gated: bool) -> None:
         """Record whether the quality gate found keyframe ``j``'s input pose fitting its window
-        better than the registration's (``graph.anchor_gated_fraction``)."""
-        self._gated[int(j)] = bool(gated)
+        better than the registration's (``graph.anchor_gated_fraction``); each new keyframe
+        once, in order."""
+        self._gated.append(bool(gated))
 
     def _gated_precise(self) -> bool:
         """Whether the gate found the input better than the registrations on at least
@@ -374,8 +372,8 @@ class PoseGraph:
         c = self.config
         if c.anchor_gated_fraction <= 0:
             return False
-        recent = [self._gated[k] for k in sorted(self._gated)[-4 * c.anchor_white_min_samples:]]
-        return len(recent) >= c.anchor_white_min_samples and float(np.mean(recent)) >= c.anchor_gated_fraction
+        return (len(self._gated) >= c.anchor_white_min_samples
+                and float(np.mean(self._gated)) >= c.anchor_gated_fraction)
 
     @property
     def input_jitter(self) -> tuple[float, float] | None:
@@ -517,6 +515,8 @@ class PoseGraph:
         by the offset the input jumped by, as are the anchors of keyframes still to come: the
         input is right again after its jump, only shifted. Returns that offset (4, 4)."""
         gtsam = _gtsam()
+        if self._graph.size() or self._values.size():
+            self.update()  # the buffer first: its factors' indices are counted from what iSAM2 holds
         info = clamp_information(information, self.config)
         T_i_j = np.asarray(T_i_j, dtype=np.float64)
         # where the scan measures the step only weakly (a corridor's axis: clamped to no
@@ -542,30 +542,22 @@ class PoseGraph:
             # the jump is not the input's jitter or drift: against the re-based input, the step
             # measured here has no error
             self._discrepancies[self._discrepancy_of[j]] = np.zeros(6)
-        graph = gtsam.NonlinearFactorGraph()
-        graph.add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), gtsam.noiseModel.Gaussian.Information(info)))
+        self._add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), gtsam.noiseModel.Gaussian.Information(info)))
         old = self._anchors
-        self._anchors = []
-        positions = []
-        for index, T_input, sigmas, k, factor_index, seg in old:
-            if index < j:
-                self._anchors.append((index, T_input, sigmas, k, factor_index, seg))
-                continue
-            remove.append(factor_index)
-            positions.append(len(self._anchors))
-            self._add_anchor(index, self._T_odom[index], sigmas, white=k == self.config.anchor_white_kernel_k,
-                             segment=segment, graph=graph)
-        # the new factors' indices: iSAM2 numbers them in order after the ones it holds
-        for position in positions:
-            entry = self._anchors[position]
-            self._anchors[position] = entry[:4] + (self._n_factors + entry[4],) + entry[5:]
+        self._anchors = [a for a in old if a[0] < j]
+        for index, _, sigmas, k, factor_index, _ in old:
+            if index >= j:
+                remove.append(factor_index)
+                self._add_anchor(index, self._T_odom[index], sigmas, white=k == self.config.anchor_white_kernel_k,
+                                 segment=segment)
         for index in range(j, len(self._segment)):
             self._segment[index] = segment
         self._segment_T.append(offset)
-        values = gtsam.Values()
-        values.insert(segment_key(segment), pose3(offset))
-        self._isam.update(graph, values, remove)
-        self._n_factors += graph.size()
+        self._values.insert(segment_key(segment), pose3(offset))
+        self._isam.update(self._graph, self._values, remove)
+        self._n_factors += self._graph.size()
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
         for _ in range(self.config.loop_iterations):
             self._isam.update()
         self._refresh()
