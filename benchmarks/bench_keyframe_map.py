@@ -95,6 +95,9 @@ def main() -> int:
     parser.add_argument("--no-old", action="store_true", help="skip the old sort-based map")
     parser.add_argument("--out", default=str(REPO / "docs" / "bench_keyframe_map"), help="path stem for .md/.json")
     args = parser.parse_args()
+    from dsmnet_ros.threads import limit_blas_threads
+
+    limit_blas_threads()  # as the refiner and dsmnet entry points do
     rows = []
     for n in args.sizes:
         for which in ("new",) if args.no_old else ("new", "old"):

@@ -58,6 +58,9 @@ def main() -> int:
     parser.add_argument("--param", action="append", default=[], help="extra -p name:=value for the node")
     parser.add_argument("--out", default=str(REPO / "docs" / "bench_long_run"), help="path stem for .md/.json")
     args = parser.parse_args()
+    from dsmnet_ros.threads import limit_blas_threads
+
+    limit_blas_threads()  # as the refiner and dsmnet entry points do
 
     import rclpy
     from ament_index_python.packages import get_package_prefix

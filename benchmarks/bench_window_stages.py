@@ -157,6 +157,9 @@ def main() -> int:
     parser.add_argument("--label", default="", help="a name for this configuration in the table")
     parser.add_argument("--out", default=str(REPO / "docs" / "bench_window_stages"), help="path stem for .md/.json")
     args = parser.parse_args()
+    from dsmnet_ros.threads import limit_blas_threads
+
+    limit_blas_threads()  # as the refiner and dsmnet entry points do
     import torch
 
     from dsmnet_ros.geometry.voxels import VoxelHashMap

@@ -24,5 +24,8 @@ os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 # One random domain per test session, so parallel sessions on one machine never cross-talk.
 os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(101, 200))
 os.environ.setdefault("PYTHONUNBUFFERED", "1")
+# numpy's OpenBLAS at one thread, as the refiner and dsmnet entry points set it (dsmnet_ros.threads):
+# its idle threads spin on the other core after every call, beside the node processes under test
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -192,7 +192,8 @@ def test_refine_bag_signal_leaves_no_partial_output(tmp_path, signum):
 # ---- the node's start-up errors ---------------------------------------------------------------
 
 @pytest.mark.parametrize("case", ["missing_params_file", "broken_params_file", "extra_argument",
-                                  "misspelled_parameter", "missing_weights", "corrupt_weights", "cuda_without_gpu"])
+                                  "misspelled_parameter", "missing_weights", "corrupt_weights", "cuda_without_gpu",
+                                  "bad_blas_threads"])
 def test_refiner_start_errors_are_one_line_exit_2(tmp_path, case):
     from ros_helpers import refiner_executable
 
@@ -212,15 +213,19 @@ def test_refiner_start_errors_are_one_line_exit_2(tmp_path, case):
             "misspelled_parameter": ["--ros-args", "-p", "window.sise:=3"],
             "missing_weights": [*dsmnet, "-p", f"backend.dsmnet.weights:={tmp_path / 'none.pt'}"],
             "corrupt_weights": [*dsmnet, "-p", f"backend.dsmnet.weights:={corrupt}"],
-            "cuda_without_gpu": [*dsmnet, "-p", "backend.dsmnet.device:=cuda"]}[case]
-    done = subprocess.run([str(refiner_executable()), *args], env=ros_env(), capture_output=True, timeout=120)
+            "cuda_without_gpu": [*dsmnet, "-p", "backend.dsmnet.device:=cuda"], "bad_blas_threads": []}[case]
+    env = ros_env()
+    if case == "bad_blas_threads":
+        env["DSMNET_BLAS_THREADS"] = "two"
+    done = subprocess.run([str(refiner_executable()), *args], env=env, capture_output=True, timeout=120)
     err = done.stderr.decode()
     assert done.returncode == 2, err
     lines = [line for line in err.splitlines() if line.strip() and "tf2_ros" not in line]
     assert len(lines) == 1 and "Traceback" not in err, err
     expected = {"missing_params_file": "does not exist", "broken_params_file": "not valid YAML",
                 "extra_argument": "surplus", "misspelled_parameter": "did you mean 'window.size'",
-                "missing_weights": "none.pt", "corrupt_weights": "corrupt.pt", "cuda_without_gpu": "cuda"}[case]
+                "missing_weights": "none.pt", "corrupt_weights": "corrupt.pt", "cuda_without_gpu": "cuda",
+                "bad_blas_threads": "DSMNET_BLAS_THREADS='two'"}[case]
     assert expected in lines[0], err
 
 

@@ -366,6 +366,21 @@ def test_relocation_splits_the_input_and_later_keyframes_follow_the_split():
     assert len(graph.relocations) == 1
     np.testing.assert_allclose(graph.T_input(19), est[19], atol=0.02)
     np.testing.assert_allclose(graph.T_input(5), odom[5], atol=1e-12)  # before the split: as given
+    # the anchors' share of the graph error (the loop test's baseline), vectorised, is gtsam's
+    # per-anchor sum, the anchors of the split-off segment included
+    import gtsam
+
+    from dsmnet_ros.pipeline.graph import key, matrix, pose3, segment_key
+
+    estimate = graph._isam.calculateEstimate()
+    expected = 0.0
+    for index, T_input, sigmas, k, _, segment in graph._anchors:
+        if segment:
+            T_input = matrix(estimate.atPose3(segment_key(segment))) @ T_input
+        xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ matrix(estimate.atPose3(key(index)))))).reshape(6)
+        expected += 0.5 * k * k * np.log1p(np.sum((xi / sigmas) ** 2) / (k * k))
+    assert any(a[5] for a in graph._anchors) and expected > 0.0
+    assert abs(graph._anchor_error(estimate) - expected) <= 1e-9 * expected
 
 
 def test_an_input_the_gate_prefers_on_most_keyframes_is_anchored_at_the_floor():

@@ -42,3 +42,24 @@ def test_zero_and_non_finite_quaternions_are_refused():
     for bad in ([0, 0, 0, 0], [np.nan, 0, 0, 1]):
         with pytest.raises(PoseError, match="zero or non-finite"):
             quat_to_R(bad)
+
+
+def test_batched_se3_log_matches_gtsam_from_zero_to_half_a_turn():
+    import gtsam
+
+    from dsmnet_ros.geometry.se3 import exp_se3, log_se3_batch
+
+    rng = np.random.default_rng(3)
+    xis = []
+    for angle in (0.0, 1e-9, 1e-5, 1e-3, 0.1, 1.0, 2.5, 3.1, np.pi - 1e-4, np.pi):
+        axis = rng.normal(size=3)
+        xis.append(np.r_[angle * axis / np.linalg.norm(axis), rng.normal(size=3) * 5.0])
+    T = np.stack([exp_se3(xi) for xi in xis])
+    expected = np.stack([np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(t[:3, :3]), t[:3, 3].copy())))
+                         .reshape(6) for t in T])
+    got = log_se3_batch(T)
+    np.testing.assert_allclose(got[:-2], expected[:-2], atol=1e-12)
+    # at pi the sign of the axis is a convention: the same rotation either way
+    for g, e in zip(got[-2:], expected[-2:]):
+        np.testing.assert_allclose(exp_se3(np.r_[g[:3], 0, 0, 0])[:3, :3], exp_se3(np.r_[e[:3], 0, 0, 0])[:3, :3],
+                                   atol=1e-9)

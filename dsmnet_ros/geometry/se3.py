@@ -141,3 +141,36 @@ def orthonormalize(T: np.ndarray) -> np.ndarray:
     out[:3, :3] = R
     out[:3, 3] = T[:3, 3]
     return out
+
+
+def log_se3_batch(T: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) poses -> (N, 6) tangent vectors ``[w, u]`` as gtsam's ``Pose3.Logmap`` gives them
+    (rotation first; ``u`` the translation through the inverse left Jacobian of SO(3)), in one
+    vectorised pass. Rotations within 1e-3 rad of pi, where the axis is ill-conditioned, are left
+    to gtsam one by one."""
+    T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    vee = 0.5 * np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    theta = np.arctan2(np.linalg.norm(vee, axis=1), cos)  # |vee| = sin(theta): accurate near 0
+    small = theta < 1e-4
+    # theta / sin(theta), with its series near 0
+    scale = np.where(small, 1.0 + theta ** 2 / 6.0, theta / np.where(small, 1.0, np.sin(theta)))
+    w = vee * scale[:, None]
+    # u = t - 0.5 [w]x t + (1 - theta / (2 tan(theta / 2))) / theta^2 [w]x^2 t
+    wt = np.cross(w, t)
+    wwt = np.cross(w, wt)
+    half = 0.5 * theta
+    coef = np.where(small, 1.0 / 12.0 + theta ** 2 / 720.0,
+                    (1.0 - half / np.where(small, 1.0, np.tan(np.where(small, 1.0, half))))
+                    / np.where(small, 1.0, theta ** 2))
+    u = t - 0.5 * wt + coef[:, None] * wwt
+    out = np.concatenate([w, u], axis=1)
+    near_pi = np.nonzero(theta > np.pi - 1e-3)[0]
+    if len(near_pi):
+        import gtsam
+
+        for i in near_pi:
+            out[i] = np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(gtsam.Rot3(orthonormalize(T[i])[:3, :3]), t[i].copy())),
+                                dtype=np.float64).reshape(6)
+    return out

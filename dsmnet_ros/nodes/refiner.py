@@ -53,7 +53,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from dsmnet_ros.config import RefinerConfig
-from dsmnet_ros.errors import DsmnetError
+from dsmnet_ros.errors import ConfigError, DsmnetError
 from dsmnet_ros.io.atomic import remove_temporaries
 from dsmnet_ros.io.ply import write_ply
 from dsmnet_ros.io.trajectory import write_tum
@@ -66,6 +66,7 @@ from dsmnet_ros.pipeline.core import WindowOutput
 from dsmnet_ros.pipeline.records import MalformedMessageError, cloud_record, odometry_record
 from dsmnet_ros.pipeline.session import NOTE, MapView, RefinerSession, SessionSnapshot
 from dsmnet_ros.pipeline.stream_time import StreamClock
+from dsmnet_ros.threads import limit_blas_threads
 
 NODE_NAME = "refiner"
 #: window latencies kept for the p50/p95 in /diagnostics
@@ -752,6 +753,11 @@ def main(argv: list[str] | None = None) -> int:
     """
     args = list(argv if argv is not None else sys.argv)
     logger = rclpy.logging.get_logger(NODE_NAME)
+    try:
+        limit_blas_threads()  # numpy's spinning BLAS threads would take the executor's core
+    except ConfigError as err:
+        print(f"{NODE_NAME}: error: {err}", file=sys.stderr)
+        return EXIT_CONFIG
     problem = _params_file_problem(args)
     if problem is not None:
         print(f"{NODE_NAME}: error: {problem}", file=sys.stderr)

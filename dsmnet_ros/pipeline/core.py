@@ -912,9 +912,20 @@ def _scaled_step(T: np.ndarray, factor: float) -> np.ndarray:
 
 
 def _union(T_world_sensor: np.ndarray, clouds: list[np.ndarray], max_points: int = 8000) -> np.ndarray:
-    """The clouds under their poses, evenly thinned to at most ``max_points``: (M, 3) float64."""
-    parts = [transform_points(T, c.astype(np.float64)) for T, c in zip(T_world_sensor, clouds)]
-    union = np.concatenate(parts) if parts else np.zeros((0, 3))
-    if len(union) > max_points:
-        union = union[np.linspace(0, len(union) - 1, max_points).round().astype(np.int64)]
-    return union
+    """The clouds under their poses, evenly thinned to at most ``max_points``: (M, 3) float64.
+
+    The points kept are those of thinning the whole union, but only they are moved (a window
+    of 4 street keyframes is 56k points, thinned to 8k)."""
+    sizes = [len(c) for c in clouds]
+    total = sum(sizes)
+    if total == 0:
+        return np.zeros((0, 3))
+    keep = (np.linspace(0, total - 1, max_points).round().astype(np.int64) if total > max_points
+            else np.arange(total))
+    starts = np.cumsum([0, *sizes])
+    parts = []
+    for T, c, lo, hi in zip(T_world_sensor, clouds, starts[:-1], starts[1:]):
+        rows = keep[(keep >= lo) & (keep < hi)] - lo
+        if len(rows):
+            parts.append(transform_points(T, c[rows].astype(np.float64)))
+    return np.concatenate(parts)

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dsmnet_ros.config import GraphConfig
-from dsmnet_ros.geometry.se3 import invert, orthonormalize, rotation_angle_deg
+from dsmnet_ros.geometry.se3 import invert, log_se3_batch, orthonormalize, rotation_angle_deg
 
 
 def _gtsam():
@@ -600,18 +600,51 @@ class PoseGraph:
         """Error of every factor except the input anchors (a loop may pull the poses away from a
         drifting input: that is what it is for; the test is whether it bends the odometry and
         the registrations)."""
-        gtsam = _gtsam()
         estimate = self._isam.calculateEstimate()
         total = float(self._isam.getFactorsUnsafe().error(estimate))
-        for index, T_input, sigmas, k, _, segment in self._anchors:
-            T_est = matrix(estimate.atPose3(key(index)))
-            if segment:
-                T_input = matrix(estimate.atPose3(segment_key(segment))) @ T_input
-            xi = np.asarray(gtsam.Pose3.Logmap(pose3(invert(T_input) @ T_est))).reshape(6)
-            r2 = float(np.sum((xi / sigmas) ** 2))
-            # the anchor's loss, as gtsam counts it (Cauchy of width k)
-            total -= 0.5 * k * k * float(np.log1p(r2 / (k * k)))
-        return total
+        return total - self._anchor_error(estimate)
+
+    def _anchor_error(self, estimate) -> float:
+        """The anchors' share of the graph error at ``estimate``, as gtsam counts it (Cauchy of
+        width k of each anchor's whitened residual), in one vectorised pass: one by one through
+        gtsam it cost 40 ms per call at 550 keyframes, twice per loop closure, and grew with
+        the map."""
+        if not self._anchors:
+            return 0.0
+        gtsam = _gtsam()
+        rows = np.asarray(gtsam.utilities.extractPose3(estimate), dtype=np.float64)
+        keys = np.fromiter(estimate.keys(), dtype=np.uint64, count=int(estimate.size()))
+        poses = np.zeros((len(rows), 4, 4))
+        poses[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
+        poses[:, :3, 3] = rows[:, 9:]
+        poses[:, 3, 3] = 1.0
+        order = np.argsort(keys)
+
+        def rows_of(wanted: np.ndarray) -> np.ndarray:
+            at = order[np.searchsorted(keys[order], wanted)]
+            if not np.array_equal(keys[at], wanted):
+                raise KeyError("an anchored keyframe or segment is not in the estimate")
+            return at
+
+        index = np.array([a[0] for a in self._anchors], dtype=np.uint64)
+        T_input = np.stack([a[1] for a in self._anchors])
+        segments = np.array([a[5] for a in self._anchors], dtype=np.int64)
+        if segments.any():
+            used = np.unique(segments[segments > 0])
+            offsets = dict(zip(used.tolist(), poses[rows_of(np.array([segment_key(m) for m in used],
+                                                                     dtype=np.uint64))]))
+            T_input = np.stack([offsets[m] @ T if m else T for m, T in zip(segments.tolist(), T_input)])
+        T_est = poses[rows_of(key(0) + index)]  # gtsam's symbol: the character in the top byte
+        R_in, t_in = T_input[:, :3, :3], T_input[:, :3, 3]
+        T_rel = np.zeros_like(T_est)
+        T_rel[:, :3, :3] = np.einsum("nji,njk->nik", R_in, T_est[:, :3, :3])
+        T_rel[:, :3, 3] = np.einsum("nji,nj->ni", R_in, T_est[:, :3, 3] - t_in)
+        T_rel[:, 3, 3] = 1.0
+        xi = log_se3_batch(T_rel)
+        sigmas = np.stack([a[2] for a in self._anchors])
+        k = np.array([a[3] for a in self._anchors], dtype=np.float64)
+        r2 = np.sum((xi / sigmas) ** 2, axis=1)
+        return float(np.sum(0.5 * k * k * np.log1p(r2 / (k * k))))
 
     def _add_loops(self) -> None:
         """Add the pending loop factors one by one. Each is Gaussian (a robust kernel would ignore

@@ -106,7 +106,9 @@ def prepare_target(points_world: np.ndarray) -> TargetSurface | None:
     pts = np.asarray(points_world, dtype=np.float64)
     if len(pts) < NORMAL_NEIGHBOURS + 1:
         return None
-    return TargetSurface(pts, cKDTree(pts))
+    # an unbalanced tree without compacted nodes builds about 2x faster (70k points: 18 -> 9 ms)
+    # and answers the same nearest neighbours: most targets are queried a few thousand times
+    return TargetSurface(pts, cKDTree(pts, balanced_tree=False, compact_nodes=False))
 
 
 def align(points_sensor: np.ndarray, T_world_sensor: np.ndarray, target: TargetSurface, *,

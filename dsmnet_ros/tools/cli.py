@@ -13,6 +13,7 @@ import signal
 import sys
 
 from dsmnet_ros.errors import DsmnetError
+from dsmnet_ros.threads import limit_blas_threads
 
 #: subcommand -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -82,6 +83,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        limit_blas_threads()  # numpy's BLAS threads spin on the other core after each call
+    except DsmnetError as err:
+        print(f"dsmnet: error: {err}", file=sys.stderr)
+        return 2
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
         parser = build_parser()
         if argv and argv[0] not in ("-h", "--help"):
