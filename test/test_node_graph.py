@@ -78,7 +78,9 @@ def test_loop_closure_republishes_a_corrected_path_and_map(tmp_path):
         assert ate_refined < 0.5 * ate_odom, (ate_refined, ate_odom)
         n_map = len(offline.map_points())
         assert driver.wait(lambda: maps and maps[-1].width * maps[-1].height == n_map, 10.0)
-        np.testing.assert_allclose(ma.read_xyz(maps[-1]), offline.map_points(), atol=1e-5)
+        # the same voxels (a read-out comes in the map's own order, not sorted by key)
+        published, expected = ma.read_xyz(maps[-1]), offline.map_points()
+        np.testing.assert_allclose(published[np.lexsort(published.T)], expected[np.lexsort(expected.T)], atol=1e-5)
         assert int(diag["graph.refused_keyframes"]) > 0, "a keyframe that moved was never re-fused"
         assert diag["graph.refused_keyframes"] == str(offline.counters.refused_keyframes)
     finally:

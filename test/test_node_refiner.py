@@ -99,7 +99,9 @@ def test_stream_is_refined_over_dds_and_matches_the_offline_core(tmp_path):
         assert maps[-1].header.frame_id == "map"
         n_map = len(offline.map_points())
         assert driver.wait(lambda: maps[-1].width * maps[-1].height == n_map, 5.0), "~/map is not periodic"
-        np.testing.assert_allclose(ma.read_xyz(maps[-1]), offline.map_points(), atol=1e-6)
+        # the same voxels (a read-out comes in the map's own order, not sorted by key)
+        published, expected = ma.read_xyz(maps[-1]), offline.map_points()
+        np.testing.assert_allclose(published[np.lexsort(published.T)], expected[np.lexsort(expected.T)], atol=1e-6)
 
         diag = driver.diagnostics()
         assert diag["frames_in"] == str(N_FRAMES) and diag["dropped"] == "0"

@@ -63,7 +63,11 @@ def test_surface_topic_carries_the_backend_surface_and_save_map_writes_it(tmp_pa
         last = surfaces[-1]
         assert last.header.frame_id == "map"
         got = ma.read_xyz(last)
-        np.testing.assert_allclose(got, expected, atol=1e-6)
+
+        def by_xyz(points: np.ndarray) -> np.ndarray:  # a read-out comes in the map's own order
+            return points[np.lexsort(points.T)]
+
+        np.testing.assert_allclose(by_xyz(got), by_xyz(expected), atol=1e-6)
         raw_map = offline.map_points()
         assert driver.wait(lambda: maps and maps[-1].width == len(raw_map), 5.0)
         assert not (len(got) == len(raw_map) and np.allclose(np.sort(got, axis=0), np.sort(raw_map, axis=0),
@@ -81,7 +85,7 @@ def test_surface_topic_carries_the_backend_surface_and_save_map_writes_it(tmp_pa
         assert response.success, response.message
         assert "surface.ply" in response.message
         saved = read_ply(tmp_path / "out" / "surface.ply")
-        np.testing.assert_allclose(saved["points"], expected, atol=1e-6)
+        np.testing.assert_allclose(by_xyz(saved["points"]), by_xyz(expected), atol=1e-6)
         assert saved["count"].min() >= 1
         assert len(read_ply(tmp_path / "out" / "map.ply")["points"]) == len(raw_map)
     finally:

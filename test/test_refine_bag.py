@@ -143,7 +143,8 @@ def test_refine_bag_writes_the_surface_ply_beside_the_map(tmp_path: Path) -> Non
     assert core.counters.windows >= 2
     ref = core.surface_points()
     assert surface["points"].shape == ref.shape
-    np.testing.assert_allclose(surface["points"], ref, atol=1e-6)
+    got = surface["points"]  # in the surface map's own order (a read-out does not sort by key)
+    np.testing.assert_allclose(got[np.lexsort(got.T)], ref[np.lexsort(ref.T)], atol=1e-6)
     # a second output, not a copy of the map: MLS moved the points (or the sets differ in size)
     same_size = len(surface["points"]) == len(raw_map["points"])
     assert not (same_size and np.allclose(np.sort(surface["points"], axis=0), np.sort(raw_map["points"], axis=0),

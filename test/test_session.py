@@ -218,7 +218,10 @@ def test_snapshot_and_map_view_follow_the_state():
     view = session.map_view()
     assert view.version != view0.version and view.version == snap.map_version
     assert session.map_view() is view and session.last_map_view is view  # not read out again
-    np.testing.assert_array_equal(view.points, session.map_points())
+    # the map's own order (O(voxels), no sort by key): the same voxels as the key-ordered points
+    keyed = session.map_points()
+    assert not np.array_equal(view.points, keyed)
+    np.testing.assert_array_equal(view.points[np.lexsort(view.points.T)], keyed[np.lexsort(keyed.T)])
     assert view.counts.dtype == np.uint32 and len(view.counts) == len(view.points) == snap.map_voxels
     np.testing.assert_array_equal(snap.stamps_ns, session.trajectory()[0])
     T = capture.T_odom_sensor[-1]

@@ -888,16 +888,18 @@ class RefinerCore:
         """(resets, id of the surface object, its version): changes whenever the surface does."""
         return (self.counters.resets, id(self.surface), self.surface.version)
 
-    def surface_readout(self):
-        """The surface's voxels read in one pass (``.points``, ``.counts``)."""
-        voxels = self.surface.voxels.read()
+    def surface_readout(self, *, by_key: bool = True):
+        """The surface's voxels read in one pass (``.points``, ``.counts``), in voxel-key order or
+        (``by_key=False``, O(voxels) instead of a sort) in the map's own deterministic order."""
+        voxels = self.surface.voxels.read(by_key=by_key)
         if self._shift() is None:
             return voxels
         return voxels._replace(points=self._points_out(voxels.points))
 
-    def map_readout(self) -> tuple[np.ndarray, np.ndarray]:
-        """The map's (M, 3) float32 points and (M,) counts, in voxel-key order, read in one pass."""
-        voxels = self.map.voxels.read()
+    def map_readout(self, *, by_key: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The map's (M, 3) float32 points and (M,) counts read in one pass, in voxel-key order or
+        (``by_key=False``) in the map's own order, which depends only on the sequence of inserts."""
+        voxels = self.map.voxels.read(by_key=by_key)
         return self._points_out(voxels.points), voxels.counts
 
 

@@ -241,11 +241,14 @@ class RefinerSession:
 
     def map_view(self) -> MapView:
         """The map read out (points and counts in one pass), again only when it changed:
-        O(voxels log voxels) when it did, O(1) when not. Owner thread."""
+        O(voxels) when it did, O(1) when not. Owner thread. The points come in the map's own
+        order (it depends only on the sequence of inserts, so the node and refine-bag agree),
+        not sorted by voxel key: the sort took 0.63 s of the 0.76 s a read-out cost at 2M voxels,
+        and the node reads the map out once per ``map.publish_period_s``."""
         version = self.map_version
         view = self._map_view
         if view is None or view.version != version:
-            points, counts = self._core.map_readout()
+            points, counts = self._core.map_readout(by_key=False)
             view = MapView(version, points, counts.astype(np.uint32))
             self._map_view = view
         return view
@@ -267,7 +270,7 @@ class RefinerSession:
         version = self.surface_version
         view = self._surface_view
         if view is None or view.version != version:
-            voxels = self._core.surface_readout()
+            voxels = self._core.surface_readout(by_key=False)
             view = MapView(version, voxels.points, voxels.counts.astype(np.uint32))
             self._surface_view = view
         return view
