@@ -115,6 +115,8 @@ refiner:
       loop_effective_points: 200.0
       loop_max_chi2: 30.0
       loop_iterations: 4
+      loop_agreed_skip_keyframes: 0
+      loop_agreed_error: 3.0
       relocate: true
       relocate_trigger: 0.7
       relocate_min_factor: 2.0

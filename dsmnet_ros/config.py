@@ -292,6 +292,14 @@ class GraphConfig:
                                  "error of the other factors by more than this (gtsam error units, "
                                  "half the chi-square)", lo=0.0, hi=1e9)
     loop_iterations: int = _leaf(4, "iSAM2 iterations after adding a loop factor", lo=1, hi=50)
+    loop_agreed_skip_keyframes: int = _leaf(
+        0, "after a loop that measured what the graph already held (graph.loop_agreed_error), the "
+        "revisit's next loop attempts are skipped for this many keyframes while they pair with the "
+        "same stretch of old keyframes: a drive that keeps revisiting closed, consistent loops "
+        "there over and over (0: never skip)", lo=0, hi=1_000_000)
+    loop_agreed_error: float = _leaf(
+        3.0, "... a loop counts as agreed when its measurement was within this whitened error "
+        "(sigmas of its own information) of the graph's estimate before it was added", lo=0.0, hi=1e6)
     relocate: bool = _leaf(True, "re-localise a keyframe whose input pose jumped (a jump or a stall "
                            "of the odometry stack): it is registered with a wide search against "
                            "the keyframes before it, and when that verifies, the odometry step "

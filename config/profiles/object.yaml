@@ -82,6 +82,7 @@ refiner:
       loop_inlier_distance_m: 0.01
       loop_min_inlier_ratio: 0.6
       loop_effective_points: 50.0
+      loop_agreed_skip_keyframes: 0
       # object scale: a window registration is no better than the odometry (~1 deg / 2-3 cm per
       # step), so any direction more than 2 odometry sigmas off must be preferred by the scan
       gate_support_sigma: 2.0

@@ -78,4 +78,5 @@ refiner:
       refuse_rotation_deg: 0.2
       refuse_max_keyframes: 12
       loop_effective_points: 200.0
+      loop_agreed_skip_keyframes: 15
       gate_support_sigma: 5.0

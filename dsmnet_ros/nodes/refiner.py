@@ -69,6 +69,8 @@ from dsmnet_ros.pipeline.stream_time import StreamClock
 from dsmnet_ros.threads import limit_blas_threads
 
 NODE_NAME = "refiner"
+#: ~/map's periodic read-outs take at most this share of the worker's time (see _read_map_periodic)
+MAP_READOUT_SHARE = 0.1
 #: window latencies kept for the p50/p95 in /diagnostics
 LATENCY_HISTORY = 200
 #: how long the worker holds clouds back in its queue while the core waits for odometry for
@@ -138,6 +140,7 @@ class RefinerNode(Node):
         self._snapshot: SessionSnapshot = self.session.snapshot(None)
         self._map_message: tuple[tuple[int, int, int], Any] | None = None  # (version, PointCloud2)
         self._map_wanted = False  # the map timer found the worker busy: the worker reads it out
+        self._map_read_at, self._map_read_cost_s = 0.0, 0.0  # the last read-out that re-read
         self._surface_sent: tuple[int, int, int] | None = None  # version of the last ~/surface sent
         self._path_cache = messages.PathCache()
         self._pending_config: RefinerConfig | None = None
@@ -410,7 +413,7 @@ class RefinerNode(Node):
                 self._map_wanted = False
                 try:
                     with self._core_lock:
-                        self._read_map()
+                        self._read_map_periodic()
                     self._send_map()
                 except Exception as err:  # noqa: BLE001 - the worker must survive anything
                     self.get_logger().error(f"map publication: {type(err).__name__}: {err}")
@@ -455,11 +458,32 @@ class RefinerNode(Node):
 
     def _read_map(self) -> MapView:
         """The map read out, again only if it changed since the last read (call with the core
-        lock held): O(voxels log voxels) when it did, O(1) when not; the surface likewise, when
+        lock held): O(voxels) when it did, O(1) when not; the surface likewise, when
         ``output.publish_surface``."""
+        versions = self._readout_versions()
+        t0 = time.monotonic()
         if self.config.output.publish_surface:
             self.session.surface_view()
-        return self.session.map_view()
+        view = self.session.map_view()
+        if self._readout_versions() != versions:  # read out again: note what it cost
+            self._map_read_at = time.monotonic()
+            self._map_read_cost_s = self._map_read_at - t0
+        return view
+
+    def _read_map_periodic(self) -> None:
+        """``~/map``'s read-out on its period (core lock held), skipped (the last read-out is
+        published again) until the previous read's cost is at most ``MAP_READOUT_SHARE`` of the
+        time since it: a 2M-voxel map and its surface take about 0.3 s to read out, and every
+        read holds the worker."""
+        if (self.session.last_map_view is not None
+                and (time.monotonic() - self._map_read_at) * MAP_READOUT_SHARE < self._map_read_cost_s):
+            return
+        self._read_map()
+
+    def _readout_versions(self) -> tuple:
+        surface = self.session.last_surface_view
+        view = self.session.last_map_view
+        return (None if view is None else view.version, None if surface is None else surface.version)
 
     def _surface_stale(self) -> bool:
         """~/surface is published and its last read-out is older than the snapshot's surface."""
@@ -475,7 +499,7 @@ class RefinerNode(Node):
         right after its current item and publishes it."""
         if self._core_lock.acquire(blocking=False):
             try:
-                self._read_map()
+                self._read_map_periodic()
             finally:
                 self._core_lock.release()
         elif ((readout := self.session.last_map_view) is None or readout.version != self._snapshot.map_version
@@ -533,6 +557,7 @@ class RefinerNode(Node):
             "graph.registration_factors": c.registration_factors, "graph.gate_rejected": c.gate_rejected,
             "graph.loop_closures": c.loop_closures, "graph.loops_rejected": c.loops_rejected,
             "graph.refused_keyframes": c.refused_keyframes, "graph.relocations": c.relocations,
+            "graph.loops_skipped": c.loops_skipped,
             "window_latency_p50_s": float(np.percentile(latencies, 50)) if len(latencies) else 0.0,
             "window_latency_p95_s": float(np.percentile(latencies, 95)) if len(latencies) else 0.0,
             "cloud_callback_p50_ms": float(np.percentile(callbacks_ms, 50)) if len(callbacks_ms) else 0.0,

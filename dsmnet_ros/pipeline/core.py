@@ -107,6 +107,8 @@ class Counters:
     refused_keyframes: int = 0
     #: keyframes re-localised after a jump or a stall of the input (graph.relocate)
     relocations: int = 0
+    #: loop attempts skipped after an agreed loop on the same stretch (graph.loop_agreed_skip_keyframes)
+    loops_skipped: int = 0
 
     @property
     def dropped(self) -> int:
@@ -116,7 +118,7 @@ class Counters:
         return Counters(self.frames_in, self.odom_in, self.keyframes, self.windows, self.resets,
                         self.clouds_with_nan, self.deskewed, dict(self.drops), self.gate_rejected,
                         self.registration_factors, self.loop_closures, self.loops_rejected,
-                        self.refused_keyframes, self.relocations)
+                        self.refused_keyframes, self.relocations, self.loops_skipped)
 
 
 @dataclass
@@ -863,13 +865,19 @@ class RefinerCore:
         if not self.config.graph.loop_closure:
             return
         for k in new_keyframes:
+            skipped = self.loops.skipped
             loop = self.loops.try_close(k.index, self.graph.estimates(), self.map.cloud, self.graph.T_input)
+            self.counters.loops_skipped += self.loops.skipped - skipped
             if loop is None:
                 continue
             self.graph.add_loop(loop.old, loop.new, loop.T_old_new, loop.information)
             self._event("loop", f"loop closure: keyframe {loop.new} -> {loop.old} "
                         f"({loop.inlier_ratio:.0%} inliers, residual {loop.residual_m * 1e3:.1f} mm)")
+            kept = len(self.graph.stats.loops)
             self.graph.update()
+            added = self.graph.stats.loops[kept:]
+            if added and added[-1].prior_error <= self.config.graph.loop_agreed_error:
+                self.loops.note_agreed(loop.old, loop.new)
 
     # ---- read-only accessors for RefinerSession (pipeline/session.py, issue 11) ------------------
     def counters_copy(self) -> Counters:

@@ -156,6 +156,11 @@ class LoopFactor:
     factor_index: int = -1
     whitened_error: float = float("nan")
     chi2_rise: float = float("nan")
+    #: whitened error of the measurement against the graph's estimate before it was added: a
+    #: loop under a few sigmas measured what the graph already held (``graph.loop_agreed_*``)
+    prior_error: float = float("nan")
+    #: the same as (translation m, rotation deg)
+    prior_offset: tuple[float, float] = (float("nan"), float("nan"))
 
 
 @dataclass
@@ -654,6 +659,11 @@ class PoseGraph:
         registrations beyond their uncertainty is removed again and counted."""
         gtsam = _gtsam()
         for loop in self._pending_loops:
+            estimate = self._isam.calculateEstimate()
+            T_est = invert(matrix(estimate.atPose3(key(loop.old)))) @ matrix(estimate.atPose3(key(loop.new)))
+            err = np.asarray(gtsam.Pose3.Logmap(pose3(invert(loop.T_old_new) @ T_est))).reshape(6)
+            loop.prior_error = float(np.sqrt(max(float(err @ loop.information @ err), 0.0)))
+            loop.prior_offset = (float(np.linalg.norm(err[3:])), float(np.degrees(np.linalg.norm(err[:3]))))
             before = self._graph_error()
             graph = gtsam.NonlinearFactorGraph()
             graph.add(gtsam.BetweenFactorPose3(key(loop.old), key(loop.new), pose3(loop.T_old_new),

@@ -50,11 +50,28 @@ class LoopDetector:
         self.attempts = 0
         self.verified = 0
         self.input_kept = 0  # verified loops that measured the input's relative pose (input test)
+        self.skipped = 0  # attempts skipped after an agreed loop (graph.loop_agreed_skip_keyframes)
+        self._agreed: list[tuple[int, int]] = []  # (new, old) of recent loops the graph agreed with
 
     def reset(self) -> None:
         self._path_m.clear()
         self._last_try = -10**9
-        self.attempts = self.verified = self.input_kept = 0
+        self.attempts = self.verified = self.input_kept = self.skipped = 0
+        self._agreed.clear()
+
+    def note_agreed(self, old: int, new: int) -> None:
+        """Loop ``new -> old`` measured what the graph already held: later attempts that pair with
+        the same stretch of old keyframes are skipped for ``graph.loop_agreed_skip_keyframes``."""
+        self._agreed.append((int(new), int(old)))
+        self._agreed = self._agreed[-8:]
+
+    def _pairs_with_agreed(self, query: int, old: int) -> bool:
+        """A loop ``query -> old`` continues a recent agreed loop: at most
+        ``loop_agreed_skip_keyframes`` later, with the old keyframe moved on by about as much."""
+        window = self.config.loop_agreed_skip_keyframes
+        return window > 0 and any(
+            0 < query - new <= window and abs((old - old_prev) - (query - new)) <= self.config.loop_submap_keyframes
+            for new, old_prev in self._agreed)
 
     def add_keyframe(self, T_map_sensor_prev: np.ndarray | None, T_map_sensor: np.ndarray) -> None:
         step = (0.0 if T_map_sensor_prev is None
@@ -105,6 +122,9 @@ class LoopDetector:
         if old is None:
             return None
         self._last_try = query
+        if self._pairs_with_agreed(query, old):
+            self.skipped += 1
+            return None
         self.attempts += 1
         c = self.config
         half = c.loop_submap_keyframes // 2
