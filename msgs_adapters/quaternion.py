@@ -57,8 +57,34 @@ def quaternion_from_rotation(rotation: np.ndarray) -> np.ndarray:
     else:
         s = 2.0 * np.sqrt(max(1.0 - m[0, 0] - m[1, 1] + m[2, 2], 0.0))
         q = np.array([(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s])
-    q /= np.linalg.norm(q)
+    q /= np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])  # as the batched version sums
     return -q if q[3] < 0.0 else q
+
+
+def quaternions_from_rotations(rotations: np.ndarray) -> np.ndarray:
+    """(N, 4) unit quaternions (x, y, z, w), w >= 0, of (N, 3, 3) rotations: exactly what
+    :func:`quaternion_from_rotation` gives for each, in one vectorised pass."""
+    m = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    m00, m01, m02 = m[:, 0, 0], m[:, 0, 1], m[:, 0, 2]
+    m10, m11, m12 = m[:, 1, 0], m[:, 1, 1], m[:, 1, 2]
+    m20, m21, m22 = m[:, 2, 0], m[:, 2, 1], m[:, 2, 2]
+    trace = m00 + m11 + m22
+    best = np.argmax(np.stack([trace, m00, m11, m22], axis=1), axis=1)
+    q = np.empty((len(m), 4))
+    with np.errstate(divide="ignore", invalid="ignore"):  # the rows another case takes
+        s = 2.0 * np.sqrt(np.maximum(1.0 + trace, 0.0))
+        cases = [np.stack([(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s], axis=1)]
+        s = 2.0 * np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 0.0))
+        cases.append(np.stack([0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s], axis=1))
+        s = 2.0 * np.sqrt(np.maximum(1.0 - m00 + m11 - m22, 0.0))
+        cases.append(np.stack([(m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s], axis=1))
+        s = 2.0 * np.sqrt(np.maximum(1.0 - m00 - m11 + m22, 0.0))
+        cases.append(np.stack([(m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s], axis=1))
+    for k, case in enumerate(cases):
+        q[best == k] = case[best == k]
+    q /= np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])[:, None]
+    q[q[:, 3] < 0.0] *= -1.0
+    return q
 
 
 def checked_transform(T: np.ndarray, name: str = "T") -> np.ndarray:

@@ -195,3 +195,30 @@ def test_header_stamps(flavour):
     bad.stamp.nanosec = 1_000_000_000
     with pytest.raises(ma.HeaderStampError, match=r"stamp.nanosec=1000000000 is outside \[0, 1e9\)"):
         ma.stamp_ns_from_header(bad)
+
+
+def test_batched_quaternions_and_pose_stamped_list_equal_the_one_by_one_ones():
+    from geometry_msgs.msg import PoseStamped
+
+    from msgs_adapters.errors import PoseMessageError
+    from msgs_adapters.quaternion import quaternion_from_rotation, quaternions_from_rotations
+
+    rng = np.random.default_rng(7)
+    rotations = [rotation_about(rng.normal(size=3), rng.uniform(0.0, math.pi)) for _ in range(200)]
+    rotations += [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0]), np.eye(3)]
+    R = np.stack(rotations)
+    one_by_one = np.stack([quaternion_from_rotation(r) for r in R])
+    assert np.array_equal(quaternions_from_rotations(R), one_by_one)  # bit for bit, 180 deg included
+    T = np.tile(np.eye(4), (len(R), 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = R, rng.normal(size=(len(R), 3))
+    stamps = 10**18 + 123 + np.arange(len(T), dtype=np.int64) * 10**8
+    batch = ma.pose_stamped_list_from_T(T, stamps, frame_id="map", msg_cls=PoseStamped)
+    assert batch == [ma.pose_stamped_from_T(t, stamp_ns=int(s), frame_id="map", msg_cls=PoseStamped)
+                     for t, s in zip(T, stamps)]
+    assert ma.pose_stamped_list_from_T(T[:0], stamps[:0], frame_id="map", msg_cls=PoseStamped) == []
+    bad = T.copy()
+    bad[3, :3, :3] *= 1.1  # not a rotation: the one-by-one error, naming the pose
+    with pytest.raises(PoseMessageError, match="is not a rotation"):
+        ma.pose_stamped_list_from_T(bad, stamps, frame_id="map", msg_cls=PoseStamped)
+    with pytest.raises(PoseMessageError, match="shape"):
+        ma.pose_stamped_list_from_T(T[:, :3], stamps, frame_id="map", msg_cls=PoseStamped)

@@ -17,7 +17,7 @@ from msgs_adapters import (
     create_cloud_xyz32,
     header_from,
     path_from_poses,
-    pose_stamped_from_T,
+    pose_stamped_list_from_T,
     read_point_times,
     read_xyz,
     set_header_stamp,
@@ -46,10 +46,13 @@ class PathCache:
     """Builds the nav_msgs/Path of the whole trajectory, reusing the PoseStamped of every pose
     that did not change since the last build (same stamp, bit-identical pose).
 
-    A Path of N poses costs about 0.3 ms per pose to build from scratch in rclpy (1.7 s for 6,000
-    keyframes on this machine), and the node publishes one per window; iSAM2 leaves the estimates
-    of keyframes far from the new factors untouched, so most PoseStamped are reused. The message
-    is the one :func:`path_message` gives for the same input.
+    A Path of N poses cost about 0.3 ms per pose to build from scratch in rclpy one by one (1.7 s
+    for 6,000 keyframes on this machine), and the node publishes one per window; iSAM2 leaves the
+    estimates of keyframes far from the new factors untouched, so most PoseStamped are reused.
+    After a loop closure nearly every pose moves: the changed ones are built in one batch
+    (``msgs_adapters.pose_stamped_list_from_T``, 6-7x faster: 2,000 poses 0.50 -> 0.075 s; in a
+    10-minute lapping drive the one-by-one rebuilds were 29% of the worker's samples). The
+    message is the one :func:`path_message` gives for the same input.
     """
 
     def __init__(self) -> None:
@@ -69,9 +72,10 @@ class PathCache:
         same = np.zeros(n, dtype=bool)
         same[:m] = (stamps_ns[:m] == self._stamps[:m]) & np.all(poses[:m] == self._poses[:m], axis=(1, 2))
         stamped = self._stamped[:m] + [None] * (n - m)
-        for i in np.flatnonzero(~same):
-            stamped[i] = pose_stamped_from_T(poses[i], stamp_ns=int(stamps_ns[i]), frame_id=frame_id,
-                                             msg_cls=path_cls)
+        changed = np.flatnonzero(~same)
+        for i, msg in zip(changed, pose_stamped_list_from_T(poses[changed], stamps_ns[changed], frame_id=frame_id,
+                                                             msg_cls=path_cls)):
+            stamped[i] = msg
         self._stamps, self._poses, self._stamped, self._frame_id = stamps_ns.copy(), poses.copy(), stamped, frame_id
         msg = path_cls()
         msg.header = header_from(frame_id, int(stamp_ns), path_cls)
