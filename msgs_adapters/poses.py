@@ -133,8 +133,8 @@ def pose_stamped_list_from_T(T_frame_body: np.ndarray, stamps_ns: Iterable[int],
     stamped_cls, pose_cls, point_cls, quaternion_cls, header_cls, time_cls = (resolver.get(n) for n in names)
     header_from(frame_id, stamps[0], msg_cls, typestore=typestore)  # frame_id and stamp checks, once
     out = []
-    for (x, y, z), (qx, qy, qz, qw), stamp in zip(T[:, :3, 3].tolist(), quaternions_from_rotations(T[:, :3, :3]).tolist(),
-                                                  stamps):
+    quaternions = quaternions_from_rotations(T[:, :3, :3]).tolist()
+    for (x, y, z), (qx, qy, qz, qw), stamp in zip(T[:, :3, 3].tolist(), quaternions, stamps):
         sec, nanosec = split_stamp_ns(stamp)
         out.append(stamped_cls(
             header=header_cls(stamp=time_cls(sec=sec, nanosec=nanosec), frame_id=frame_id),
