@@ -401,3 +401,37 @@ def test_an_input_the_gate_prefers_on_most_keyframes_is_anchored_at_the_floor():
     assert white_on and not white_off
     assert sig_on[3] == GraphConfig().anchor_white_min_m
     assert sig_off[3] > 10 * sig_on[3]  # 31 m of path at the drift caps
+
+
+def test_an_agreed_revisit_skips_the_same_revisits_next_attempts_but_never_a_local_loop():
+    from dsmnet_ros.pipeline.loops import LoopDetector
+
+    # two laps of a 63 m circle, a keyframe per metre: from keyframe 63 on every attempt is a
+    # revisit of the first lap (63 m of path back, within the loop radius)
+    config = GraphConfig(loop_agreed_skip_keyframes=15, loop_every_keyframes=3, loop_radius_m=7.0)
+    angles = np.arange(130) * (2.0 * np.pi / 63.0)
+    poses = np.array([exp_se3(np.array([0.0, 0.0, a, 10.0 * np.cos(a), 10.0 * np.sin(a), 0.0])) for a in angles])
+    detector = LoopDetector(config)
+    for k, T in enumerate(poses):
+        detector.add_keyframe(poses[k - 1] if k else None, T)
+    asked = []
+
+    def clouds(i):  # too few points to register: an attempt that runs asks for clouds and stops
+        asked.append(i)
+        return np.zeros((4, 3))
+
+    def attempt(query: int) -> bool:
+        """Whether the attempt for ``query`` ran (asked for clouds) rather than being skipped."""
+        before = len(asked)
+        detector._last_try = -10**9
+        assert detector.try_close(query, poses, clouds) is None
+        return len(asked) > before
+
+    assert detector.candidate(70, poses) == 7  # a revisit comes first
+    assert detector.candidate(20, poses) == 14  # first lap: a local loop, 6 m back
+    detector.note_agreed(14, 20)  # an agreed local loop never starts a skip
+    assert attempt(23) and attempt(26)
+    assert attempt(73)
+    detector.note_agreed(7, 70)  # the revisit agreed with the graph
+    assert not attempt(73) and not attempt(82) and detector.skipped == 2
+    assert attempt(88)  # 18 keyframes later: tried again

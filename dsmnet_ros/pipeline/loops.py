@@ -60,8 +60,13 @@ class LoopDetector:
         self._agreed.clear()
 
     def note_agreed(self, old: int, new: int) -> None:
-        """Loop ``new -> old`` measured what the graph already held: later attempts that pair with
-        the same stretch of old keyframes are skipped for ``graph.loop_agreed_skip_keyframes``."""
+        """Loop ``new -> old`` measured what the graph already held: when it is a revisit (at
+        least ``loop_coarse_min_path_m`` of path apart), later revisit attempts that pair with the
+        same stretch of old keyframes are skipped for ``graph.loop_agreed_skip_keyframes``. Local
+        loops a few metres back are never skipped: they tie each keyframe to the map just behind
+        it (skipping them took held-out corridor gt+drift from 0.034 to 0.109 m)."""
+        if self._path_m[new] - self._path_m[old] < self.config.loop_coarse_min_path_m:
+            return
         self._agreed.append((int(new), int(old)))
         self._agreed = self._agreed[-8:]
 
@@ -122,7 +127,8 @@ class LoopDetector:
         if old is None:
             return None
         self._last_try = query
-        if self._pairs_with_agreed(query, old):
+        coarse = self._path_m[query] - self._path_m[old] >= self.config.loop_coarse_min_path_m
+        if coarse and self._pairs_with_agreed(query, old):  # only revisits: local loops always run
             self.skipped += 1
             return None
         self.attempts += 1
@@ -133,7 +139,6 @@ class LoopDetector:
         source = clouds(query).astype(np.float64)
         if len(submap) < 20 or len(source) < 20:
             return None
-        coarse = self._path_m[query] - self._path_m[old] >= c.loop_coarse_min_path_m
         # a revisit is also tried from the old keyframe's place (the query's estimated heading):
         # after a drift of several metres, the vehicle is back where it was, not where the
         # drifted estimate puts it
