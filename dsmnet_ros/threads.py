@@ -50,16 +50,22 @@ def _loaded_openblas() -> list[str]:
     return sorted(p for p in paths if ".so" in os.path.basename(p))
 
 
+def _openblas_functions(names: tuple[str, ...]):
+    """(library path, its first function of ``names``) of each OpenBLAS loaded in this process
+    that has one."""
+    for path in _loaded_openblas():
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        found = next((getattr(lib, name) for name in names if hasattr(lib, name)), None)
+        if found is not None:
+            yield path, found
+
+
 def openblas_threads() -> dict[str, int]:
     """{library path: its current thread count} of the OpenBLAS libraries loaded in this process."""
-    out = {}
-    for path in _loaded_openblas():
-        lib = ctypes.CDLL(path)
-        for name in _GETTERS:
-            if hasattr(lib, name):
-                out[path] = int(getattr(lib, name)())
-                break
-    return out
+    return {path: int(get()) for path, get in _openblas_functions(_GETTERS)}
 
 
 def limit_blas_threads(count: int | None = None) -> int:
@@ -69,14 +75,7 @@ def limit_blas_threads(count: int | None = None) -> int:
     count = blas_threads_wanted() if count is None else int(count)
     os.environ.setdefault("OPENBLAS_NUM_THREADS", str(count))
     capped = 0
-    for path in _loaded_openblas():
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for name in _SETTERS:
-            if hasattr(lib, name):
-                getattr(lib, name)(ctypes.c_int(count))
-                capped += 1
-                break
+    for _, set_threads in _openblas_functions(_SETTERS):
+        set_threads(ctypes.c_int(count))
+        capped += 1
     return capped

@@ -118,15 +118,19 @@ def pose_stamped_list_from_T(T_frame_body: np.ndarray, stamps_ns: Iterable[int],
     ``frame_id``: the messages :func:`pose_stamped_from_T` gives one by one, built about 10x
     faster (the poses checked in one vectorised pass, the classes resolved once). A bad pose is
     refused with :func:`pose_stamped_from_T`'s own error."""
-    T = np.asarray(T_frame_body, dtype=np.float64)
+    poses = list(T_frame_body)
     stamps = [int(s) for s in stamps_ns]
-    if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) != len(stamps) or not _all_rigid(T):
-        if T.ndim == 3 and len(T) == len(stamps):
-            for pose, stamp in zip(T, stamps):  # the first bad one raises, as one by one would
-                pose_stamped_from_T(pose, stamp_ns=stamp, frame_id=frame_id, msg_cls=msg_cls, typestore=typestore)
-        raise PoseMessageError(f"T_frame_body has shape {T.shape} for {len(stamps)} stamps; expected (N, 4, 4)")
-    if not stamps:
+    if not poses and not stamps:
         return []
+    try:
+        T = np.asarray(poses, dtype=np.float64)
+    except ValueError:  # poses of different shapes
+        T = np.zeros((0,))
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) != len(stamps) or not _all_rigid(T):
+        if len(poses) == len(stamps):
+            for pose, stamp in zip(poses, stamps):  # the first bad one raises, as one by one would
+                pose_stamped_from_T(pose, stamp_ns=stamp, frame_id=frame_id, msg_cls=msg_cls, typestore=typestore)
+        raise PoseMessageError(f"{len(poses)} poses for {len(stamps)} stamps; expected one (4, 4) per stamp")
     resolver = ClassResolver(msg_cls, typestore)
     names = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/Pose", "geometry_msgs/msg/Point",
              "geometry_msgs/msg/Quaternion", "std_msgs/msg/Header", "builtin_interfaces/msg/Time")
@@ -275,8 +279,9 @@ def path_from_poses(poses: Iterable[tuple[int, np.ndarray]], *, frame_id: str, m
         stamp_ns: the Path's own stamp; default: the last pose's (0 for an empty path).
     """
     resolver = ClassResolver(msg_cls, typestore)
-    stamped = [pose_stamped_from_T(T, stamp_ns=int(pose_stamp_ns), frame_id=frame_id, msg_cls=msg_cls,
-                                   typestore=typestore) for pose_stamp_ns, T in poses]
+    pairs = list(poses)
+    stamped = pose_stamped_list_from_T([T for _, T in pairs], [s for s, _ in pairs], frame_id=frame_id,
+                                       msg_cls=msg_cls, typestore=typestore)
     if stamp_ns is None:
         stamp_ns = stamp_ns_from_header(stamped[-1].header) if stamped else 0
     return resolver.make("nav_msgs/msg/Path", header=header_from(frame_id, stamp_ns, msg_cls, typestore=typestore),

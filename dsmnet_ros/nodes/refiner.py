@@ -460,12 +460,12 @@ class RefinerNode(Node):
         """The map read out, again only if it changed since the last read (call with the core
         lock held): O(voxels) when it did, O(1) when not; the surface likewise, when
         ``output.publish_surface``."""
-        versions = self._readout_versions()
+        before = (self.session.last_map_view, self.session.last_surface_view)
         t0 = time.monotonic()
         if self.config.output.publish_surface:
             self.session.surface_view()
         view = self.session.map_view()
-        if self._readout_versions() != versions:  # read out again: note what it cost
+        if view is not before[0] or self.session.last_surface_view is not before[1]:  # read out again
             self._map_read_at = time.monotonic()
             self._map_read_cost_s = self._map_read_at - t0
         return view
@@ -479,11 +479,6 @@ class RefinerNode(Node):
                 and (time.monotonic() - self._map_read_at) * MAP_READOUT_SHARE < self._map_read_cost_s):
             return
         self._read_map()
-
-    def _readout_versions(self) -> tuple:
-        surface = self.session.last_surface_view
-        view = self.session.last_map_view
-        return (None if view is None else view.version, None if surface is None else surface.version)
 
     def _surface_stale(self) -> bool:
         """~/surface is published and its last read-out is older than the snapshot's surface."""

@@ -159,8 +159,6 @@ class LoopFactor:
     #: whitened error of the measurement against the graph's estimate before it was added: a
     #: loop under a few sigmas measured what the graph already held (``graph.loop_agreed_*``)
     prior_error: float = float("nan")
-    #: the same as (translation m, rotation deg)
-    prior_offset: tuple[float, float] = (float("nan"), float("nan"))
 
 
 @dataclass
@@ -601,13 +599,20 @@ class PoseGraph:
         self.stats.updates += 1
         self.stats.last_update_s = time.perf_counter() - t0
 
-    def _graph_error(self) -> float:
-        """Error of every factor except the input anchors (a loop may pull the poses away from a
-        drifting input: that is what it is for; the test is whether it bends the odometry and
-        the registrations)."""
-        estimate = self._isam.calculateEstimate()
+    def _graph_error(self, estimate) -> float:
+        """Error of every factor except the input anchors at ``estimate`` (a loop may pull the
+        poses away from a drifting input: that is what it is for; the test is whether it bends
+        the odometry and the registrations)."""
         total = float(self._isam.getFactorsUnsafe().error(estimate))
         return total - self._anchor_error(estimate)
+
+    @staticmethod
+    def _loop_residual(loop: LoopFactor, estimate) -> np.ndarray:
+        """(6,) tangent error ``[rot, trans]`` of ``loop``'s measurement against ``estimate``."""
+        gtsam = _gtsam()
+        T_old = matrix(estimate.atPose3(key(loop.old)))
+        T_new = matrix(estimate.atPose3(key(loop.new)))
+        return np.asarray(gtsam.Pose3.Logmap(pose3(invert(loop.T_old_new) @ invert(T_old) @ T_new))).reshape(6)
 
     def _anchor_error(self, estimate) -> float:
         """The anchors' share of the graph error at ``estimate``, as gtsam counts it (Cauchy of
@@ -660,11 +665,9 @@ class PoseGraph:
         gtsam = _gtsam()
         for loop in self._pending_loops:
             estimate = self._isam.calculateEstimate()
-            T_est = invert(matrix(estimate.atPose3(key(loop.old)))) @ matrix(estimate.atPose3(key(loop.new)))
-            err = np.asarray(gtsam.Pose3.Logmap(pose3(invert(loop.T_old_new) @ T_est))).reshape(6)
+            err = self._loop_residual(loop, estimate)
             loop.prior_error = float(np.sqrt(max(float(err @ loop.information @ err), 0.0)))
-            loop.prior_offset = (float(np.linalg.norm(err[3:])), float(np.degrees(np.linalg.norm(err[:3]))))
-            before = self._graph_error()
+            before = self._graph_error(estimate)
             graph = gtsam.NonlinearFactorGraph()
             graph.add(gtsam.BetweenFactorPose3(key(loop.old), key(loop.new), pose3(loop.T_old_new),
                                                gtsam.noiseModel.Gaussian.Information(loop.information)))
@@ -674,12 +677,10 @@ class PoseGraph:
             for _ in range(self.config.loop_iterations):
                 self._isam.update()
             estimate = self._isam.calculateEstimate()
-            T_old = matrix(estimate.atPose3(key(loop.old)))
-            T_new = matrix(estimate.atPose3(key(loop.new)))
-            err = np.asarray(gtsam.Pose3.Logmap(pose3(invert(loop.T_old_new) @ invert(T_old) @ T_new))).reshape(6)
+            err = self._loop_residual(loop, estimate)
             loop_error = 0.5 * float(max(err @ loop.information @ err, 0.0))
             loop.whitened_error = float(np.sqrt(2.0 * loop_error))
-            rise = self._graph_error() - loop_error - before
+            rise = self._graph_error(estimate) - loop_error - before
             loop.chi2_rise = rise
             if rise > self.config.loop_max_chi2:
                 self._isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [loop.factor_index])
