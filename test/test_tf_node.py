@@ -101,20 +101,30 @@ def test_map_odom_on_tf_and_velodyne_clouds_through_tf_static(tmp_path):
             (len(got["odometry"]), len(tf_msgs), len(got["path"]), driver.diagnostics())
         diag = driver.diagnostics()
         assert diag["drops.frame"] == "1" and diag["frames_in"] == str(N_FRAMES + 1), diag
+        # one more odometry message once every window is done: its /tf must carry the last
+        # window's correction (during the drive the worker may still lag, so the messages above
+        # may all carry identity on a slow machine)
+        extra_stamp = int(capture.stamps_ns[-1]) + 1_000_000
+        driver.pub_odom.publish(odometry(capture.T_odom_sensor[-1], extra_stamp, child="base_link"))
+        assert driver.wait(lambda: len(tf_msgs) >= N_FRAMES + 1 and len(got["odometry"]) >= N_FRAMES + 1, 10.0), \
+            (len(tf_msgs), len(got["odometry"]))
 
         # /tf: one map->odom per odometry message, stamped with it, equal to the node's T_map_odom
         # (what ~/odometry applied to that same input message)
         transforms = [t for m in tf_msgs for t in m.transforms]
         assert {(t.header.frame_id, t.child_frame_id) for t in transforms} == {("map", "odom")}
         tf_stamps = [ma.stamp_ns_from_header(t.header) for t in transforms]
-        assert tf_stamps == capture.stamps_ns.tolist()
-        for t, out, T_odom_base in zip(transforms, got["odometry"], capture.T_odom_sensor):
+        assert tf_stamps == capture.stamps_ns.tolist() + [extra_stamp]
+        T_odom_inputs = list(capture.T_odom_sensor) + [capture.T_odom_sensor[-1]]
+        for t, out, T_odom_base in zip(transforms, got["odometry"], T_odom_inputs):
             T_map_odom_tf = ma.T_from_transform(t.transform)
             T_map_odom_odometry = ma.T_from_odometry(out) @ invert(T_odom_base)
             np.testing.assert_allclose(T_map_odom_tf, T_map_odom_odometry, atol=1e-6)
         corrections = [np.eye(4)] + [o.T_map_odom for o in offline_outputs]
+        for t in transforms[:-1]:  # each carries the correction of some window so far (or none yet)
+            assert min(np.abs(ma.T_from_transform(t.transform) - C).max() for C in corrections) < 1e-3
         last = ma.T_from_transform(transforms[-1].transform)
-        assert min(np.abs(last - C).max() for C in corrections) < 1e-3
+        assert np.abs(last - offline_outputs[-1].T_map_odom).max() < 1e-3
         assert np.abs(last - np.eye(4)).max() > 1e-4, "the correction never left identity"
 
         # velodyne clouds + base_link->velodyne give the map of base_link clouds (float32 round trip)
