@@ -84,3 +84,15 @@ def test_held_clouds_let_odometry_overtake_them_only_while_it_goes_forward():
     # after the loop, holding works again: odometry 1 overtakes cloud 0 of the new pass
     assert order[8:] == [("odom", 1)]
     assert queues.get(timeout_s=0.0, hold_clouds=False).payload == ("cloud", 0)
+
+
+def test_dropped_items_are_reported_once_with_their_stamps():
+    queues = InputQueues(cloud_capacity=2, odom_capacity=10)
+    for i in range(5):
+        queues.put(QueueItem("cloud", i, stamp_ns=100 + i))
+    queues.put(QueueItem("odom", "o", stamp_ns=200))
+    item = queues.get(timeout_s=0.0)
+    assert item.payload == 3  # the oldest left; 0, 1, 2 were dropped before it could be taken
+    assert queues.take_skipped() == [("cloud", 100), ("cloud", 101), ("cloud", 102)]
+    assert queues.take_skipped() == []
+    assert queues.dropped["cloud"] == 3

@@ -121,3 +121,41 @@ def test_malformed_input_is_dropped_counted_and_outputs_continue(tmp_path):
     log = log_path.read_text(errors="replace")
     assert rc == 0, log
     assert "malformed PointCloud2" in log and "state reset" in log
+
+
+def test_a_full_queue_counts_its_drops_once_not_again_as_transport_gaps(tmp_path):
+    """Clouds in a burst overflow a one-cloud queue: each dropped cloud is a queue_full drop,
+    and the gap it leaves in the stamps is not a transport loss too (it was, counted twice)."""
+    n, paced = 60, 15
+    capture = make_capture(n, seed=3)
+    log_path = tmp_path / "refiner.log"
+    proc = start_refiner("-p", "input.reliability:=reliable", "-p", "input.qos_depth:=200",
+                         "-p", "input.cloud_queue_size:=1", "-p", "backend.name:=gicp",
+                         "-p", "keyframes.min_translation_m:=0.05", "-p", "output.diagnostics_period_s:=0.1",
+                         log_path=log_path)
+    driver = Driver()
+    try:
+        assert driver.wait_connected()
+        s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
+        for i in range(n):  # all the odometry first (its queue holds it), then the clouds at once
+            driver.pub_odom.publish(odometry(T[i], s[i]))
+        driver.pace(0.3)
+        for i in range(n):  # paced at first (the core learns the stream's period), then a burst
+            driver.pub_points.publish(cloud_xyz(clouds[i], s[i]))
+            if i < paced:
+                driver.pace(0.1)
+
+        def settled() -> bool:
+            diag = driver.diagnostics()
+            return (int(diag.get("frames_in", 0)) == n and diag.get("queue_depth_clouds") == "0"
+                    and int(diag.get("frames_processed", 0)) + int(diag.get("drops.queue_full", 0)) == n)
+
+        assert driver.wait(settled, 30.0), driver.diagnostics()
+        diag = driver.diagnostics()
+        assert int(diag["drops.queue_full"]) >= 5, diag  # the burst did overflow the queue
+        assert diag["drops.transport_gap"] == "0", diag
+    finally:
+        driver.close()
+        rc, _ = interrupt(proc, timeout_s=10.0)
+        proc.communicate()
+    assert rc == 0, log_path.read_text(errors="replace")

@@ -71,3 +71,41 @@ def test_core_loop_with_the_other_stream_lagging_resets_once():
     assert core.counters.resets == 1, core.drain_events()
     assert core.counters.drops["out_of_order"] == 10
     assert core.trajectory()[0][0] == s[0]
+
+
+def test_clouds_the_transport_dropped_itself_are_not_counted_again_as_transport_gaps():
+    """The node's full queue drops the oldest cloud and counts it (queue_full); the gap it leaves
+    in the cloud stream must not be counted a second time as a transport loss. A gap nobody
+    noted still is one."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from pipeline_scene import make_capture
+
+    from dsmnet_ros.config import RefinerConfig
+    from dsmnet_ros.pipeline.core import RefinerCore
+
+    capture = make_capture(40, points_per_frame=400)
+    s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
+    config = RefinerConfig()
+    config.backend.name = "passthrough"
+    core = RefinerCore(config)
+    for i in range(40):
+        core.add_odometry(s[i], T[i])
+    noted, unnoted = {15, 16, 17}, {30}
+    for i in range(40):
+        if i in noted:
+            core.note_skipped("cloud", s[i])
+        if i in noted or i in unnoted:
+            continue
+        core.add_cloud(s[i], clouds[i])
+    drops = core.counters.drops
+    assert drops.get("transport_gap", 0) == 1, drops  # cloud 30 only
+    assert core._skipped_ns["cloud"] == []  # consumed, not kept for later gaps
+    try:
+        core.note_skipped("points", s[0])
+    except ValueError as err:
+        assert "'points'" in str(err)
+    else:
+        raise AssertionError("an unknown stream name was accepted")

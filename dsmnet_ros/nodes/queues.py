@@ -48,6 +48,9 @@ class InputQueues:
         self._closed = False
         self._merge_skew_ns: int | None = None
         self._newest_odom_out_ns: int | None = None  # the newest odometry stamp handed out
+        # (kind, stamp) of the items dropped to make room, until the consumer takes them: the
+        # core must not read the gaps they leave in a stream as messages lost in transport
+        self._skipped: list[tuple[str, int]] = []
 
     def set_capacity(self, cloud_capacity: int, odom_capacity: int) -> None:
         with self._cond:
@@ -71,6 +74,8 @@ class InputQueues:
             while len(queue) > self._capacity[item.kind]:
                 dropped = queue.popleft()
                 self.dropped[item.kind] += 1
+                if dropped.stamp_ns is not None:
+                    self._skipped.append((dropped.kind, int(dropped.stamp_ns)))
             self._cond.notify()
             return dropped
 
@@ -118,6 +123,14 @@ class InputQueues:
         if a.stamp_ns is None or b.stamp_ns is None or abs(a.stamp_ns - b.stamp_ns) > self._merge_skew_ns:
             return first
         return min((a, b), key=lambda it: (it.stamp_ns, _TIE_RANK[it.kind]))
+
+    def take_skipped(self) -> list[tuple[str, int]]:
+        """(kind, stamp) of every item dropped since the last call, oldest first. Called after
+        :meth:`get`, it holds every drop older than the item just handed out: an item is dropped
+        (under the lock) before any newer item of its kind can be handed out."""
+        with self._cond:
+            skipped, self._skipped = self._skipped, []
+            return skipped
 
     def depth(self) -> dict[str, int]:
         with self._cond:

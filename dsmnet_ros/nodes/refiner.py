@@ -399,7 +399,7 @@ class RefinerNode(Node):
                 continue
             self._worker_busy = True
             try:
-                self._handle(item)
+                self._handle(item, self._queues.take_skipped())
             except Exception as err:  # noqa: BLE001 - the worker must survive anything
                 self._count_drop("worker_error")
                 self.get_logger().error(f"worker: {type(err).__name__}: {err}")
@@ -418,8 +418,12 @@ class RefinerNode(Node):
                 except Exception as err:  # noqa: BLE001 - the worker must survive anything
                     self.get_logger().error(f"map publication: {type(err).__name__}: {err}")
 
-    def _handle(self, item: QueueItem) -> None:
+    def _handle(self, item: QueueItem, skipped: list[tuple[str, int]] | None = None) -> None:
+        """One queued item into the session; ``skipped``: (kind, stamp) of the items the queue
+        dropped before it (counted as ``queue_full`` already, not as transport gaps)."""
         with self._core_lock:
+            if skipped:
+                self.session.note_skipped(skipped)
             if item.kind == "command":
                 if item.payload == "config" and self._pending_config is not None:
                     config, self._pending_config = self._pending_config, None

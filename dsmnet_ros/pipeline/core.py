@@ -171,6 +171,9 @@ class RefinerCore:
         jump_ns = int(self.config.sync.time_jump_back_s * 1e9)
         self._stream_clocks = {"cloud": StreamClock(jump_ns), "odometry": StreamClock(jump_ns)}
         self._newest_before_loop: dict[str, int | None] = {}
+        # stamps a transport dropped on purpose (the node's full queue), per stream: the gap
+        # each leaves is not a message lost in transport (note_skipped)
+        self._skipped_ns: dict[str, list[int]] = {"cloud": [], "odometry": []}
         self._events: collections.deque[tuple[str, str]] = collections.deque(maxlen=1000)
         self._build_state()
 
@@ -229,6 +232,15 @@ class RefinerCore:
             self.window.config = config.window
 
     # ---- inputs ------------------------------------------------------------------------------
+    def note_skipped(self, what: str, stamp_ns: int) -> None:
+        """A ``what`` ('cloud' or 'odometry') message at ``stamp_ns`` that the transport dropped
+        and counted itself (the node's full queue, ``queue_full``): the gap it leaves in the
+        stream is not counted again as ``transport_gap``. Call before the next message of that
+        stream comes in."""
+        if what not in self._skipped_ns:
+            raise ValueError(f"note_skipped: stream {what!r} must be 'cloud' or 'odometry'")
+        self._skipped_ns[what].append(int(stamp_ns))
+
     def add_odometry(self, stamp_ns: int, T_odom_sensor: np.ndarray, *,
                      covariance: np.ndarray | None = None) -> list[WindowOutput]:
         """Add one odometry pose (4, 4) float64 at ``stamp_ns``; returns the windows it completed.
@@ -460,12 +472,19 @@ class RefinerCore:
                 self._drop("out_of_order", f"{what} at {stamp_ns} ns is from before the loop "
                            f"({ahead_ns / 1e9:.3f} s ahead of the other stream)")
                 return False
+        skipped = self._skipped_ns[what]
+        missing = verdict.missing
+        if skipped:
+            if verdict.kind == "ok" and missing and newest_ns is not None:
+                # the transport's own drops in this gap are counted already (e.g. queue_full)
+                missing = max(missing - sum(1 for s in skipped if newest_ns < s < stamp_ns), 0)
+            skipped[:] = [s for s in skipped if s > stamp_ns] if verdict.kind != "loop" else []
         if verdict.kind == "loop":
             self._newest_before_loop = {"cloud": self._newest_cloud_ns, "odometry": self._newest_odom_ns}
             self.reset(f"{what} time jumped back {verdict.behind_ns / 1e9:.3f} s: a loop")
-        elif verdict.missing:
-            self.counters.drops["transport_gap"] += verdict.missing
-            self._event("transport_gap", f"{what} stream: about {verdict.missing} message(s) lost in "
+        elif missing:
+            self.counters.drops["transport_gap"] += missing
+            self._event("transport_gap", f"{what} stream: about {missing} message(s) lost in "
                         f"transport before {stamp_ns} ns (a {(stamp_ns - (newest_ns or 0)) / 1e9:.3f} s step, "
                         f"period {verdict.period_ns / 1e6:.1f} ms)")
         return True

@@ -175,6 +175,13 @@ class RefinerSession:
             if message is not None:
                 self._events.append((reason, message))
 
+    def note_skipped(self, skipped: list[tuple[str, int]]) -> None:
+        """(kind, stamp) of messages the transport dropped and counted (``queue_full``; kind
+        'cloud' or 'odom'), oldest first: the gaps they leave are not lost in transport. Worker
+        thread, before the next message of each stream."""
+        for kind, stamp_ns in skipped:
+            self._core.note_skipped("odometry" if kind == "odom" else kind, stamp_ns)
+
     def flush(self) -> list[WindowOutput]:
         """End of input: clouds still waiting for a first odometry are dropped (``no_odom``);
         the core resolves its pending clouds and runs the last partial window."""
