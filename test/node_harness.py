@@ -83,6 +83,17 @@ class Driver:
         while time.monotonic() < deadline:
             self.spin(0.002)
 
+    def odometry_then_cloud_burst(self, capture, n: int, *, paced: int = 0) -> None:
+        """All ``n`` odometry messages of a capture, then its clouds at once (the first ``paced``
+        at 10 Hz, so that the node learns the stream's period): the worker falls behind."""
+        for i in range(n):
+            self.pub_odom.publish(odometry(capture.T_odom_sensor[i], capture.stamps_ns[i]))
+        self.pace(0.3)
+        for i in range(n):
+            self.pub_points.publish(cloud_xyz(capture.clouds_sensor[i], capture.stamps_ns[i]))
+            if i < paced:
+                self.pace(0.1)
+
     def call(self, client, timeout_s: float = 10.0) -> Trigger.Response:
         if not client.wait_for_service(timeout_sec=timeout_s):
             raise TimeoutError(f"service {client.srv_name} not available")

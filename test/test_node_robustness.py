@@ -136,14 +136,7 @@ def test_a_full_queue_counts_its_drops_once_not_again_as_transport_gaps(tmp_path
     driver = Driver()
     try:
         assert driver.wait_connected()
-        s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
-        for i in range(n):  # all the odometry first (its queue holds it), then the clouds at once
-            driver.pub_odom.publish(odometry(T[i], s[i]))
-        driver.pace(0.3)
-        for i in range(n):  # paced at first (the core learns the stream's period), then a burst
-            driver.pub_points.publish(cloud_xyz(clouds[i], s[i]))
-            if i < paced:
-                driver.pace(0.1)
+        driver.odometry_then_cloud_burst(capture, n, paced=paced)
 
         def settled() -> bool:
             diag = driver.diagnostics()

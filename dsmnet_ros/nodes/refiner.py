@@ -396,6 +396,7 @@ class RefinerNode(Node):
         while not self._stop.is_set():
             item = self._queues.get(timeout_s=0.1, hold_clouds=self._hold_clouds())
             if item is None:
+                self._catch_up_map()
                 continue
             self._worker_busy = True
             try:
@@ -418,12 +419,28 @@ class RefinerNode(Node):
                 except Exception as err:  # noqa: BLE001 - the worker must survive anything
                     self.get_logger().error(f"map publication: {type(err).__name__}: {err}")
 
+    def _catch_up_map(self) -> None:
+        """Idle worker: the map re-fusions that windows left for later while behind."""
+        try:
+            with self._core_lock:
+                if self.session.catch_up_map():
+                    self._snapshot = self.session.snapshot(self._snapshot)
+        except Exception as err:  # noqa: BLE001 - the worker must survive anything
+            self.get_logger().error(f"map upkeep: {type(err).__name__}: {err}")
+
+    def _behind(self) -> bool:
+        """Half the cloud queue or more is waiting: windows defer map upkeep
+        (``graph.refuse_max_keyframes_behind``) so that registration keeps pace."""
+        return self._queues.depth()["cloud"] >= max(1, self.config.input.cloud_queue_size // 2)
+
     def _handle(self, item: QueueItem, skipped: list[tuple[str, int]] | None = None) -> None:
         """One queued item into the session; ``skipped``: (kind, stamp) of the items the queue
         dropped before it (counted as ``queue_full`` already, not as transport gaps)."""
+        behind = self._behind()
         with self._core_lock:
             if skipped:
                 self.session.note_skipped(skipped)
+            self.session.set_behind(behind)
             if item.kind == "command":
                 if item.payload == "config" and self._pending_config is not None:
                     config, self._pending_config = self._pending_config, None
@@ -556,6 +573,8 @@ class RefinerNode(Node):
             "graph.registration_factors": c.registration_factors, "graph.gate_rejected": c.gate_rejected,
             "graph.loop_closures": c.loop_closures, "graph.loops_rejected": c.loops_rejected,
             "graph.refused_keyframes": c.refused_keyframes, "graph.relocations": c.relocations,
+            "graph.refuse_deferred_windows": c.refuse_deferred_windows,
+            "graph.refused_when_idle": c.refused_when_idle,
             "graph.loops_skipped": c.loops_skipped,
             "window_latency_p50_s": float(np.percentile(latencies, 50)) if len(latencies) else 0.0,
             "window_latency_p95_s": float(np.percentile(latencies, 95)) if len(latencies) else 0.0,

@@ -109,6 +109,10 @@ class Counters:
     relocations: int = 0
     #: loop attempts skipped after an agreed loop on the same stretch (graph.loop_agreed_skip_keyframes)
     loops_skipped: int = 0
+    #: windows that left moved keyframes for later because the worker was behind
+    #: (graph.refuse_max_keyframes_behind), and keyframes re-fused later, when it was idle
+    refuse_deferred_windows: int = 0
+    refused_when_idle: int = 0
 
     @property
     def dropped(self) -> int:
@@ -118,7 +122,8 @@ class Counters:
         return Counters(self.frames_in, self.odom_in, self.keyframes, self.windows, self.resets,
                         self.clouds_with_nan, self.deskewed, dict(self.drops), self.gate_rejected,
                         self.registration_factors, self.loop_closures, self.loops_rejected,
-                        self.refused_keyframes, self.relocations, self.loops_skipped)
+                        self.refused_keyframes, self.relocations, self.loops_skipped,
+                        self.refuse_deferred_windows, self.refused_when_idle)
 
 
 @dataclass
@@ -175,6 +180,9 @@ class RefinerCore:
         # each leaves is not a message lost in transport (note_skipped)
         self._skipped_ns: dict[str, list[int]] = {"cloud": [], "odometry": []}
         self._events: collections.deque[tuple[str, str]] = collections.deque(maxlen=1000)
+        #: set by a live transport (the node) while its worker is behind the input: windows then
+        #: re-fuse at most graph.refuse_max_keyframes_behind moved keyframes (poses unaffected)
+        self.behind = False
         self._build_state()
 
     # ---- state -------------------------------------------------------------------------------
@@ -206,6 +214,7 @@ class RefinerCore:
         self._newest_cloud_ns: int | None = None
         self._newest_odom_ns: int | None = None
         self._window_index = 0
+        self._upkeep_deferred = False  # moved keyframes left unfused while behind (catch_up_map)
 
     def reset(self, reason: str = "request") -> None:
         """Forget odometry, keyframes, trajectory, map and correction (counters are kept)."""
@@ -321,6 +330,22 @@ class RefinerCore:
         self.settle_map()
         return outputs
 
+    def catch_up_map(self) -> int:
+        """Re-fuse up to ``graph.refuse_max_keyframes`` of the moved keyframes that windows left
+        for later while the worker was :attr:`behind`; returns how many (0 when nothing was
+        deferred: the map then stays exactly as the windows left it). For an idle worker."""
+        if not self._upkeep_deferred or self._fused_upto == 0:
+            return 0
+        before = self.map.refused
+        self.map.update(self.graph.estimates(), upto=self._fused_upto,
+                        max_refuse=self.config.graph.refuse_max_keyframes)
+        done = self.map.refused - before
+        self.counters.refused_keyframes += done
+        self.counters.refused_when_idle += done
+        if not self.map.pending_refuse:
+            self._upkeep_deferred = False
+        return done
+
     def settle_map(self) -> None:
         """Re-fuse every refined keyframe that moved (the per-window budget,
         ``graph.refuse_max_keyframes``, may have left some for later): the map then matches the
@@ -331,6 +356,7 @@ class RefinerCore:
         estimates = self.graph.estimates()
         self.map.update(estimates, upto=self._fused_upto)
         self.counters.refused_keyframes += self.map.refused - before
+        self._upkeep_deferred = False
         if self._surface_anchors:
             self.surface.update(estimates[np.asarray(self._surface_anchors)])
 
@@ -631,8 +657,16 @@ class RefinerCore:
         estimates = self.graph.estimates()
         before = self.map.refused
         self._fused_upto = keyframes[-1].index + 1
-        self.map.update(estimates, upto=self._fused_upto, max_refuse=self.config.graph.refuse_max_keyframes)
+        budget = self.config.graph.refuse_max_keyframes
+        behind_budget = self.config.graph.refuse_max_keyframes_behind
+        shed = self.behind and (budget == 0 or behind_budget < budget)
+        if shed:  # 0 means 'all' for the normal budget, 'none' (-1 to the map) while behind
+            budget = behind_budget if behind_budget > 0 else -1
+        self.map.update(estimates, upto=self._fused_upto, max_refuse=budget)
         self.counters.refused_keyframes += self.map.refused - before
+        if shed and self.map.pending_refuse:
+            self._upkeep_deferred = True
+            self.counters.refuse_deferred_windows += 1
         stats = self.graph.stats  # this window's factors, added to the counters (which survive resets)
         self.counters.registration_factors += stats.registration_factors - stats_before[0]
         self.counters.loop_closures += stats.loop_factors - stats_before[1]

@@ -175,6 +175,16 @@ class RefinerSession:
             if message is not None:
                 self._events.append((reason, message))
 
+    def set_behind(self, behind: bool) -> None:
+        """The transport's worker is (or no longer is) behind its input: see
+        :attr:`RefinerCore.behind` and ``graph.refuse_max_keyframes_behind``. Worker thread."""
+        self._core.behind = bool(behind)
+
+    def catch_up_map(self) -> int:
+        """Map upkeep left for later while behind, for an idle worker
+        (:meth:`RefinerCore.catch_up_map`); returns keyframes re-fused. Worker thread."""
+        return self._core.catch_up_map()
+
     def note_skipped(self, skipped: list[tuple[str, int]]) -> None:
         """(kind, stamp) of messages the transport dropped and counted (``queue_full``; kind
         'cloud' or 'odom'), oldest first: the gaps they leave are not lost in transport. Worker
