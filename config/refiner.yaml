@@ -129,7 +129,7 @@ refiner:
       refuse_translation_m: 0.02
       refuse_rotation_deg: 0.2
       refuse_max_keyframes: 12
-      refuse_max_keyframes_behind: 1   # node only: while half the cloud queue waits
+      refuse_max_keyframes_behind: 1   # node only: from half the cloud queue waiting down to one
     backend:
       # gicp by default. dsmnet (the trained model in dsmnet_ros/model/weights) is opt-in:
       # with the shipped weights it makes maps worse than the raw odometry on our benchmark

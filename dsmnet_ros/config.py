@@ -336,7 +336,8 @@ class GraphConfig:
         "windows instead of stalling one; the end of input (refine-bag, save_map) re-fuses the rest",
         lo=0, hi=1_000_000)
     refuse_max_keyframes_behind: int = _leaf(
-        1, "while the node's worker is behind (half its cloud queue or more waiting), at most this "
+        1, "while the node's worker is behind (half its cloud queue or more waiting, until it is "
+        "down to one cloud), at most this "
         "many moved keyframes are re-fused per window (0: none), so that registration keeps pace "
         "with the input; the map catches up when the worker is idle, and at a save. Poses are not "
         "affected. Offline (refine-bag, the benchmark) nothing is ever behind", lo=0, hi=1_000_000)

@@ -142,6 +142,7 @@ class RefinerNode(Node):
         self._map_wanted = False  # the map timer found the worker busy: the worker reads it out
         self._map_read_at, self._map_read_cost_s = 0.0, 0.0  # the last read-out that re-read
         self._surface_sent: tuple[int, int, int] | None = None  # version of the last ~/surface sent
+        self._shedding = False  # the worker is behind (_behind): map upkeep deferred
         self._path_cache = messages.PathCache()
         self._pending_config: RefinerConfig | None = None
         self._throttle = _Throttle(self.config.output.log_throttle_s)
@@ -429,9 +430,15 @@ class RefinerNode(Node):
             self.get_logger().error(f"map upkeep: {type(err).__name__}: {err}")
 
     def _behind(self) -> bool:
-        """Half the cloud queue or more is waiting: windows defer map upkeep
-        (``graph.refuse_max_keyframes_behind``) so that registration keeps pace."""
-        return self._queues.depth()["cloud"] >= max(1, self.config.input.cloud_queue_size // 2)
+        """Behind from the moment half the cloud queue or more is waiting until at most one cloud
+        is (hysteresis: the queue drains instead of hovering at half full): windows defer map
+        upkeep meanwhile (``graph.refuse_max_keyframes_behind``) so that registration keeps pace."""
+        waiting = self._queues.depth()["cloud"]
+        if waiting >= max(1, self.config.input.cloud_queue_size // 2):
+            self._shedding = True
+        elif waiting <= 1:
+            self._shedding = False
+        return self._shedding
 
     def _handle(self, item: QueueItem, skipped: list[tuple[str, int]] | None = None) -> None:
         """One queued item into the session; ``skipped``: (kind, stamp) of the items the queue
