@@ -62,6 +62,13 @@ def interrupt(proc: subprocess.Popen, timeout_s: float = 5.0) -> tuple[int | Non
     return rc, time.monotonic() - t0
 
 
+def stop_refiner(proc: subprocess.Popen, log_path: Path, timeout_s: float = 10.0) -> tuple[int | None, str]:
+    """SIGINT a refiner started with ``log_path``; (exit status, its log)."""
+    rc, _ = interrupt(proc, timeout_s=timeout_s)
+    proc.communicate()
+    return rc, log_path.read_text(errors="replace")
+
+
 class GraphProbe:
     """A throw-away rclpy context + node for looking at the ROS graph from a test."""
 

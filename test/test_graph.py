@@ -435,3 +435,32 @@ def test_an_agreed_revisit_skips_the_same_revisits_next_attempts_but_never_a_loc
     detector.note_agreed(7, 70)  # the revisit agreed with the graph
     assert not attempt(73) and not attempt(82) and detector.skipped == 2
     assert attempt(88)  # 18 keyframes later: tried again
+
+
+def test_a_reported_covariance_near_zero_is_floored_not_a_broken_solve():
+    """A stack that reports 1e-30 pose covariance (zero plus rounding) would give information
+    near 1e30: iSAM2 threw IndeterminateSystemException out of the window. The sigmas are
+    floored at MIN_COVARIANCE_SIGMA and the refiner keeps going."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from pipeline_scene import make_capture
+
+    from dsmnet_ros.config import RefinerConfig
+    from dsmnet_ros.pipeline.core import RefinerCore
+    from dsmnet_ros.pipeline.graph import MIN_COVARIANCE_SIGMA, sigmas_from_covariances
+
+    sig = sigmas_from_covariances(None, np.eye(6) * 1e-30)
+    assert sig is not None and np.all(sig == MIN_COVARIANCE_SIGMA)
+    capture = make_capture(30, points_per_frame=2000, seed=2)
+    config = RefinerConfig()
+    config.backend.name = "gicp"
+    core = RefinerCore(config)
+    for i in range(30):
+        core.add_odometry(capture.stamps_ns[i], capture.T_odom_sensor[i], covariance=np.eye(6) * 1e-30)
+        core.add_cloud(capture.stamps_ns[i], capture.clouds_sensor[i])
+    core.flush()
+    stamps, T = core.trajectory()
+    assert len(stamps) >= 5 and np.all(np.isfinite(T))
+    assert core.counters.windows >= 2

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from node_harness import Driver
 from pipeline_scene import make_capture
-from ros_helpers import interrupt, start_refiner
+from ros_helpers import start_refiner, stop_refiner
 from scipy.spatial import cKDTree
 
 from dsmnet_ros.config import RefinerConfig, apply_flat
@@ -79,6 +79,5 @@ def test_the_node_defers_map_upkeep_under_a_burst_and_catches_up_when_idle(tmp_p
         assert diag["drops.queue_full"] == "0", diag
     finally:
         driver.close()
-        rc, _ = interrupt(proc, timeout_s=10.0)
-        proc.communicate()
-    assert rc == 0, log_path.read_text(errors="replace")
+        rc, log = stop_refiner(proc, log_path)
+    assert rc == 0, log

@@ -7,7 +7,7 @@ from node_harness import Driver, cloud_xyz, odometry
 from pipeline_scene import make_capture
 from rcl_interfaces.srv import DescribeParameters, SetParameters
 from rclpy.parameter import Parameter
-from ros_helpers import interrupt, start_refiner
+from ros_helpers import interrupt, start_refiner, stop_refiner
 
 import msgs_adapters as ma
 
@@ -149,6 +149,34 @@ def test_a_full_queue_counts_its_drops_once_not_again_as_transport_gaps(tmp_path
         assert diag["drops.transport_gap"] == "0", diag
     finally:
         driver.close()
-        rc, _ = interrupt(proc, timeout_s=10.0)
-        proc.communicate()
-    assert rc == 0, log_path.read_text(errors="replace")
+        rc, log = stop_refiner(proc, log_path)
+    assert rc == 0, log
+
+
+def test_a_malformed_cloud_in_its_slot_is_counted_once_not_also_as_a_transport_gap(tmp_path):
+    n, bad = 30, {12, 20}
+    capture = make_capture(n, seed=6)
+    log_path = tmp_path / "refiner.log"
+    proc = start_refiner("-p", "input.reliability:=reliable", "-p", "input.qos_depth:=100",
+                         "-p", "input.cloud_queue_size:=100", "-p", "backend.name:=passthrough",
+                         "-p", "output.diagnostics_period_s:=0.1", log_path=log_path)
+    driver = Driver()
+    try:
+        assert driver.wait_connected()
+        s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
+        for i in range(n):
+            driver.pub_odom.publish(odometry(T[i], s[i]))
+            msg = cloud_xyz(clouds[i], s[i])
+            if i in bad:  # the driver sent a broken cloud in this slot
+                msg.data = msg.data[:-7]
+            driver.pub_points.publish(msg)
+            driver.pace(0.02)
+        assert driver.wait(lambda: driver.diagnostics().get("frames_processed") == str(n - len(bad))
+                           and driver.diagnostics().get("queue_depth_clouds") == "0", 20.0), driver.diagnostics()
+        diag = driver.diagnostics()
+        assert diag["drops.malformed"] == str(len(bad)), diag
+        assert diag["drops.transport_gap"] == "0", diag
+    finally:
+        driver.close()
+        rc, log = stop_refiner(proc, log_path)
+    assert rc == 0, log

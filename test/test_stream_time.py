@@ -1,9 +1,21 @@
 """pipeline.stream_time: the per-stream stamp rules the core and the node share (issue 12)."""
 from __future__ import annotations
 
+import numpy as np
+from pipeline_scene import make_capture
+
+from dsmnet_ros.config import RefinerConfig
+from dsmnet_ros.pipeline.core import RefinerCore
 from dsmnet_ros.pipeline.stream_time import StreamClock
 
 MS = 1_000_000
+
+
+def _passthrough_core(n_frames: int, points_per_frame: int):
+    """A passthrough core and a synthetic capture for it (the stamp rules, not the poses)."""
+    config = RefinerConfig()
+    config.backend.name = "passthrough"
+    return RefinerCore(config), make_capture(n_frames, points_per_frame=points_per_frame)
 
 
 def _feed(clock: StreamClock, stamps) -> list[str]:
@@ -43,20 +55,8 @@ def test_short_loop_and_jump_back_by_periods_reset_jitter_does_not():
 def test_core_loop_with_the_other_stream_lagging_resets_once():
     """The odometry loops first while clouds of the old pass are still queued (a slow cloud
     callback): those stale clouds are dropped, the new pass goes on, one reset only."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from pipeline_scene import make_capture
-
-    from dsmnet_ros.config import RefinerConfig
-    from dsmnet_ros.pipeline.core import RefinerCore
-
-    capture = make_capture(30, points_per_frame=600)
+    core, capture = _passthrough_core(30, 600)
     s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
-    config = RefinerConfig()
-    config.backend.name = "passthrough"
-    core = RefinerCore(config)
     for i in range(20):
         core.add_odometry(s[i], T[i])
         core.add_cloud(s[i], clouds[i])
@@ -77,20 +77,8 @@ def test_clouds_the_transport_dropped_itself_are_not_counted_again_as_transport_
     """The node's full queue drops the oldest cloud and counts it (queue_full); the gap it leaves
     in the cloud stream must not be counted a second time as a transport loss. A gap nobody
     noted still is one."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from pipeline_scene import make_capture
-
-    from dsmnet_ros.config import RefinerConfig
-    from dsmnet_ros.pipeline.core import RefinerCore
-
-    capture = make_capture(40, points_per_frame=400)
+    core, capture = _passthrough_core(40, 400)
     s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
-    config = RefinerConfig()
-    config.backend.name = "passthrough"
-    core = RefinerCore(config)
     for i in range(40):
         core.add_odometry(s[i], T[i])
     noted, unnoted = {15, 16, 17}, {30}
@@ -109,3 +97,24 @@ def test_clouds_the_transport_dropped_itself_are_not_counted_again_as_transport_
         assert "'points'" in str(err)
     else:
         raise AssertionError("an unknown stream name was accepted")
+
+
+def test_content_drops_leave_no_transport_gap_and_odometry_must_be_a_rigid_pose():
+    """A cloud with no finite points, an odometry pose with NaNs or with a block that is not a
+    rotation: each is dropped for what it holds and counted once, not again as a gap."""
+    core, capture = _passthrough_core(40, 400)
+    s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
+    for i in range(40):
+        pose = T[i].copy()
+        if i == 20:
+            pose[0, 0] = np.nan
+        if i == 25:
+            pose[:3, :3] *= 1.3  # a scaled rotation
+        if i == 26:
+            pose[:3, :3] = -pose[:3, :3]  # a reflection
+        core.add_odometry(s[i], pose)
+        cloud = np.full_like(clouds[i], np.nan) if i in (15, 30) else clouds[i]
+        core.add_cloud(s[i], cloud)
+    drops = core.counters.drops
+    assert drops["empty"] == 2 and drops["malformed"] == 3, drops
+    assert drops["transport_gap"] == 0, drops

@@ -31,6 +31,8 @@ class QueueItem:
     #: the message stamp (clouds and odometry), for :meth:`InputQueues.merge_by_stamp`
     stamp_ns: int | None = None
 
+#: dropped stamps held for the worker at most (a flood of malformed messages cannot grow it)
+MAX_SKIPPED = 10_000
 #: on a stamp tie, odometry goes first (it lets a cloud of the same stamp resolve)
 _TIE_RANK = {"command": 0, "odom": 1, "cloud": 2}
 
@@ -50,7 +52,7 @@ class InputQueues:
         self._newest_odom_out_ns: int | None = None  # the newest odometry stamp handed out
         # (kind, stamp) of the items dropped to make room, until the consumer takes them: the
         # core must not read the gaps they leave in a stream as messages lost in transport
-        self._skipped: list[tuple[str, int]] = []
+        self._skipped: collections.deque[tuple[str, int]] = collections.deque(maxlen=MAX_SKIPPED)
 
     def set_capacity(self, cloud_capacity: int, odom_capacity: int) -> None:
         with self._cond:
@@ -124,12 +126,19 @@ class InputQueues:
             return first
         return min((a, b), key=lambda it: (it.stamp_ns, _TIE_RANK[it.kind]))
 
+    def note_skipped(self, kind: str, stamp_ns: int) -> None:
+        """A message of ``kind`` the transport dropped before queueing it (malformed): reported
+        with the queue's own drops by :meth:`take_skipped`."""
+        with self._cond:
+            self._skipped.append((kind, int(stamp_ns)))
+
     def take_skipped(self) -> list[tuple[str, int]]:
         """(kind, stamp) of every item dropped since the last call, oldest first. Called after
         :meth:`get`, it holds every drop older than the item just handed out: an item is dropped
         (under the lock) before any newer item of its kind can be handed out."""
         with self._cond:
-            skipped, self._skipped = self._skipped, []
+            skipped = list(self._skipped)
+            self._skipped.clear()
             return skipped
 
     def depth(self) -> dict[str, int]:

@@ -296,10 +296,21 @@ class RefinerNode(Node):
             record = cloud_record(msg, point_times=self.session.wants_point_times)
         except MalformedMessageError as err:
             self._count_drop("malformed")
+            self._note_dropped_stamp("cloud", msg)
             self._warn("malformed", f"dropped a {err} on 'points'")
             return
         self._enqueue(QueueItem("cloud", record, stamp_ns=record.stamp_ns), "cloud",
                       self.config.input.cloud_queue_size)
+
+    def _note_dropped_stamp(self, kind: str, msg: Any) -> None:
+        """A message dropped here (malformed) leaves a gap in its stream's stamps: noted with the
+        queue, so that the core does not count it again as lost in transport."""
+        try:
+            stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        except (AttributeError, TypeError, ValueError):
+            return
+        if stamp_ns > 0:
+            self._queues.note_skipped(kind, stamp_ns)
 
     def _enqueue(self, item: QueueItem, what: str, capacity: int) -> None:
         if self._queues.put(item) is not None:
@@ -326,6 +337,7 @@ class RefinerNode(Node):
             record = odometry_record(msg)
         except MalformedMessageError as err:
             self._count_drop("malformed")
+            self._note_dropped_stamp("odom", msg)
             self._warn("malformed", f"dropped a {err} on 'odom'")
             return
         self._odom_frame_seen = record.frame_id

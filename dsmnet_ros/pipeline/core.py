@@ -87,6 +87,12 @@ DROP_REASONS = ("malformed", "empty", "no_odom", "odom_gap", "out_of_order", "pe
                 "backend_error", "queue_full", "bad_stamp", "transport_gap", "frame")
 
 
+#: an odometry pose whose 3x3 block is further than this from orthonormal is malformed
+ROTATION_TOLERANCE = 1e-3
+#: dropped-message stamps kept per stream for the transport-gap count (RefinerCore.note_skipped)
+MAX_SKIPPED_NOTES = 1000
+
+
 @dataclass
 class Counters:
     """Running counts (never reset by :meth:`RefinerCore.reset`, so drops stay visible)."""
@@ -248,7 +254,7 @@ class RefinerCore:
         stream comes in."""
         if what not in self._skipped_ns:
             raise ValueError(f"note_skipped: stream {what!r} must be 'cloud' or 'odometry'")
-        self._skipped_ns[what].append(int(stamp_ns))
+        self._note(what, stamp_ns)
 
     def add_odometry(self, stamp_ns: int, T_odom_sensor: np.ndarray, *,
                      covariance: np.ndarray | None = None) -> list[WindowOutput]:
@@ -261,7 +267,13 @@ class RefinerCore:
         stamp_ns = int(stamp_ns)
         T = np.asarray(T_odom_sensor, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            self._drop("malformed", f"odometry at {stamp_ns} ns is not a finite 4x4 pose")
+            self._drop_content("odometry", stamp_ns, "malformed",
+                               f"odometry at {stamp_ns} ns is not a finite 4x4 pose")
+            return []
+        R = T[:3, :3]
+        if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
+            self._drop_content("odometry", stamp_ns, "malformed",
+                               f"odometry at {stamp_ns} ns: its 3x3 block is not a rotation")
             return []
         if not self._check_time(stamp_ns, self._newest_odom_ns, "odometry"):
             return []
@@ -283,13 +295,16 @@ class RefinerCore:
         try:
             points = np.asarray(points, dtype=np.float32)
         except (TypeError, ValueError):
-            self._drop("malformed", f"cloud at {stamp_ns} ns: points are not numbers")
+            self._drop_content("cloud", stamp_ns, "malformed",
+                               f"cloud at {stamp_ns} ns: points are not numbers")
             return []
         if points.ndim != 2 or points.shape[1] != 3:
-            self._drop("malformed", f"cloud at {stamp_ns} ns: points shape {points.shape}, expected (N, 3)")
+            self._drop_content("cloud", stamp_ns, "malformed",
+                               f"cloud at {stamp_ns} ns: points shape {points.shape}, expected (N, 3)")
             return []
         if frame not in ("sensor", "odom"):
-            self._drop("malformed", f"cloud at {stamp_ns} ns: frame={frame!r}, expected 'sensor' or 'odom'")
+            self._drop_content("cloud", stamp_ns, "malformed",
+                               f"cloud at {stamp_ns} ns: frame={frame!r}, expected 'sensor' or 'odom'")
             return []
         if point_times_s is not None:
             point_times_s = np.asarray(point_times_s, dtype=np.float64)
@@ -307,7 +322,8 @@ class RefinerCore:
         if point_times_s is not None and not np.all(np.isfinite(point_times_s)):
             point_times_s = None
         if len(points) < MIN_POINTS:
-            self._drop("empty", f"cloud at {stamp_ns} ns has {len(points)} finite points")
+            self._drop_content("cloud", stamp_ns, "empty",
+                               f"cloud at {stamp_ns} ns has {len(points)} finite points")
             return []
         if not self._check_time(stamp_ns, self._newest_cloud_ns, "cloud"):
             return []
@@ -465,6 +481,18 @@ class RefinerCore:
     def _drop(self, reason: str, message: str) -> None:
         self.counters.drops[reason] = self.counters.drops.get(reason, 0) + 1
         self._event(reason, message)
+
+    def _drop_content(self, what: str, stamp_ns: int, reason: str, message: str) -> None:
+        """Drop a message for what it holds (malformed, empty), before its stamp is judged: its
+        stamp is noted, so the gap it leaves in the stream is not also a transport gap."""
+        self._drop(reason, message)
+        self._note(what, stamp_ns)
+
+    def _note(self, what: str, stamp_ns: int) -> None:
+        skipped = self._skipped_ns[what]
+        skipped.append(int(stamp_ns))
+        if len(skipped) > MAX_SKIPPED_NOTES:  # stamps far ahead of the stream (garbage) never leave
+            del skipped[0]
 
     def _check_time(self, stamp_ns: int, newest_ns: int | None, what: str) -> bool:
         """False when the message is dropped (stamp 0 or out of order); counts transport gaps;

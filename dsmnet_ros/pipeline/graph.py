@@ -72,13 +72,20 @@ def odometry_sigmas(T_prev_curr: np.ndarray, config: GraphConfig) -> np.ndarray:
     return np.array([sigma_r] * 3 + [sigma_t] * 3, dtype=np.float64)
 
 
+#: the least sigma (m, rad) a reported pose covariance may give an odometry step: the bottom of
+#: graph.odom_sigma_trans_m's range. A stack that reports 1e-20 (or 0 plus rounding) would give
+#: information near 1e40, and iSAM2 fails on the system (IndeterminateSystemException).
+MIN_COVARIANCE_SIGMA = 1e-6
+
+
 def sigmas_from_covariances(cov_prev: np.ndarray | None, cov_curr: np.ndarray | None) -> np.ndarray | None:
     """(6,) gtsam-order sigmas of one step from two ROS pose covariances (6x6, ``[x y z rx ry rz]``).
 
     Dead-reckoning stacks report a covariance that grows along the path; its growth between two
     keyframes is the step's uncertainty. A stack that reports a constant covariance gives no
     growth; its per-message covariance is then taken as the step's. ``None`` when neither is
-    usable (all zero, negative or non-finite), so the configured model applies.
+    usable (all zero, negative or non-finite), so the configured model applies. No sigma is
+    below :data:`MIN_COVARIANCE_SIGMA`.
     """
     if cov_curr is None:
         return None
@@ -91,7 +98,7 @@ def sigmas_from_covariances(cov_prev: np.ndarray | None, cov_curr: np.ndarray | 
         growth = diag_curr - diag_prev
         if np.all(np.isfinite(growth)) and np.all(growth > 0):
             variances = growth
-    ros_sigmas = np.sqrt(variances)
+    ros_sigmas = np.maximum(np.sqrt(variances), MIN_COVARIANCE_SIGMA)
     return np.concatenate([ros_sigmas[3:], ros_sigmas[:3]])
 
 
