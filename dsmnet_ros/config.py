@@ -399,6 +399,7 @@ class RefinerConfig:
         from dsmnet_ros.pipeline.frames import parse_xyz_rpy  # no import cycle: frames is config-free
 
         parse_xyz_rpy(self.frames.cloud_extrinsic)
+        _check_frames(self)
         if self.input.min_range_m >= self.input.max_range_m:
             raise ConfigError(f"input.min_range_m={self.input.min_range_m} must be below "
                               f"input.max_range_m={self.input.max_range_m}")
@@ -411,6 +412,25 @@ class RefinerConfig:
         for name in sorted({self.backend.name, *self.backend.options}):
             self.backend.options_for(name)
         return self
+
+
+def _check_frames(config: RefinerConfig) -> None:
+    """Frame ids tf2 accepts: no whitespace, no leading '/' (ROS 1 style), a non-empty map frame,
+    and (with /tf on) a map frame that is not the odometry frame: /tf carries map -> odom."""
+    f = config.frames
+    for name in ("map_frame", "odom_frame", "sensor_frame"):
+        value = getattr(f, name)
+        if value.startswith("/"):
+            raise ConfigError(f"frames.{name}={value!r}: tf2 frame ids cannot start with '/' "
+                              f"(use {value.lstrip('/')!r})")
+        if any(c.isspace() for c in value):
+            raise ConfigError(f"frames.{name}={value!r}: a frame id cannot contain whitespace")
+    if not f.map_frame:
+        raise ConfigError("frames.map_frame is empty: the refined outputs need a frame (e.g. 'map')")
+    if config.output.publish_tf and f.map_frame == f.odom_frame:
+        raise ConfigError(f"frames.map_frame and frames.odom_frame are both {f.map_frame!r}: /tf "
+                          "carries map_frame -> odom_frame, so they must differ (or set "
+                          "output.publish_tf false)")
 
 
 #: the sections: the dataclass-valued fields of RefinerConfig (``backend`` among them)

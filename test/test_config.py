@@ -62,10 +62,19 @@ def test_int_is_accepted_for_a_float_field():
     ({"backend.gicp.no_such_option": 1}, "no_such_option"),
     ({"window.colour": 1}, "window.colour"),
     ({"nosection.x": 1}, "nosection.x"),
+    ({"frames.map_frame": "/map"}, "frames.map_frame='/map'"),
+    ({"frames.odom_frame": "odom frame"}, "frames.odom_frame='odom frame'"),
+    ({"frames.map_frame": ""}, "frames.map_frame is empty"),
+    ({"frames.map_frame": "odom"}, "frames.map_frame and frames.odom_frame are both 'odom'"),
 ])
 def test_invalid_values_raise_config_error_naming_the_field(values, needle):
     with pytest.raises(ConfigError, match=needle.replace("(", r"\(").replace(".", r"\.")):
         config_from_dict(values)
+
+
+def test_one_frame_for_map_and_odom_is_fine_without_tf():
+    config = config_from_dict({"frames.map_frame": "odom", "output.publish_tf": False})
+    assert config.frames.map_frame == config.frames.odom_frame == "odom"
 
 
 def test_missing_and_broken_files_raise_input_file_error(tmp_path):
