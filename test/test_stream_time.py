@@ -118,3 +118,37 @@ def test_content_drops_leave_no_transport_gap_and_odometry_must_be_a_rigid_pose(
     drops = core.counters.drops
     assert drops["empty"] == 2 and drops["malformed"] == 3, drops
     assert drops["transport_gap"] == 0, drops
+
+
+def test_one_stamp_far_ahead_is_dropped_but_a_stream_that_goes_on_from_it_is_a_jump():
+    clock = StreamClock(jump_back_ns=1000 * MS)
+    stamps = [1000 * MS + 100 * MS * i for i in range(12)]
+    assert _feed(clock, stamps) == ["first"] + ["ok"] * 11
+    # a driver's garbage time, 11 days ahead, then the stream as before: dropped, no reset
+    assert clock.judge(stamps[-1] + 10**15).kind == "ahead"
+    verdict = clock.judge(stamps[-1] + 100 * MS)
+    assert verdict.kind == "ok" and verdict.missing == 0
+    assert clock.newest_ns == stamps[-1] + 100 * MS
+    # a real jump: 30 s of silence, then the stream goes on from there: one message is lost
+    resumed = stamps[-1] + 30_000 * MS
+    assert clock.judge(resumed).kind == "ahead"
+    verdict = clock.judge(resumed + 100 * MS)
+    assert verdict.kind == "ok" and verdict.missing == 0  # a pause is not 300 lost messages
+    assert clock.judge(resumed + 200 * MS).kind == "ok"
+    # a short gap stays a transport gap
+    assert clock.judge(resumed + 600 * MS).missing == 3
+
+
+def test_the_core_keeps_its_map_through_one_garbage_stamp():
+    core, capture = _passthrough_core(40, 400)
+    s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
+    for i in range(40):
+        core.add_odometry(s[i], T[i])
+        core.add_cloud(s[i], clouds[i])
+        if i == 20:
+            core.add_odometry(int(s[i]) + 10**15, T[i])  # 11 days ahead
+            core.add_cloud(int(s[i]) + 10**15, clouds[i])
+    core.flush()
+    assert core.counters.resets == 0, "one bad stamp reset the state"
+    assert core.counters.drops["bad_stamp"] == 2 and core.counters.drops["transport_gap"] == 0
+    assert core.counters.frames_in == 41 and len(core.trajectory()[0]) == core.counters.keyframes

@@ -501,6 +501,11 @@ class RefinerCore:
         clock = self._stream_clocks[what]
         clock.jump_back_ns = int(self.config.sync.time_jump_back_s * 1e9)
         verdict = clock.judge(stamp_ns, newest_ns, use_own_newest=False)
+        if verdict.kind == "ahead":
+            self._drop("bad_stamp", f"{what} with stamp {stamp_ns} ns dropped: "
+                       f"{(stamp_ns - (newest_ns or 0)) / 1e9:.3f} s ahead of the stream (taken as a "
+                       "time jump only if the next message follows it)")
+            return False
         if verdict.kind == "bad_stamp":
             self._drop("bad_stamp", f"{what} with stamp {stamp_ns} ns (unset or negative) dropped")
             return False

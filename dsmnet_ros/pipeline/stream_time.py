@@ -19,6 +19,10 @@ GAP_PERIODS = 1.5
 #: stamp steps kept for the period estimate (median), and the least needed before judging gaps
 PERIOD_HISTORY = 32
 MIN_PERIOD_SAMPLES = 8
+#: a forward step longer than the jump-back threshold and this many periods is held for one
+#: message: one stamp far ahead (a driver's garbage time) is dropped instead of becoming the
+#: newest, which made every later message 'behind' and reset the state (a 'loop')
+AHEAD_PERIODS = 20
 
 
 @dataclass(frozen=True)
@@ -26,7 +30,8 @@ class StampVerdict:
     """What to do with one stamp.
 
     kind: 'ok' (newer than the newest), 'first' (first of the stream since a reset), 'loop'
-    (jumped back: reset, then take it), 'out_of_order' (drop), 'bad_stamp' (drop).
+    (jumped back: reset, then take it), 'out_of_order' (drop), 'bad_stamp' (drop), 'ahead'
+    (drop: far ahead of the stream; taken as a time jump if the next message follows it).
     missing: messages estimated lost in transport just before an 'ok' stamp (0 if none).
     behind_ns: how far a 'loop' / 'out_of_order' stamp is behind the newest one.
     period_ns: the stream's estimated period (0 while unknown).
@@ -47,6 +52,7 @@ class StreamClock:
         self.newest_ns: int | None = None
         self._steps_ns: collections.deque[int] = collections.deque(maxlen=PERIOD_HISTORY)
         self._taken_since_start = 0
+        self._ahead_ns: int | None = None  # a stamp held as 'ahead', waiting for the next one
 
     @property
     def period_ns(self) -> int:
@@ -67,12 +73,23 @@ class StreamClock:
         period = self.period_ns
         if stamp_ns <= MIN_VALID_STAMP_NS:
             return StampVerdict("bad_stamp", period_ns=period)
+        ahead, self._ahead_ns = self._ahead_ns, None
         if newest is None or self.start_ns is None:
             self.start_ns = self.newest_ns = stamp_ns
             self._taken_since_start = 1
             return StampVerdict("first", period_ns=period)
         if stamp_ns > newest:
             step = stamp_ns - newest
+            far = self.jump_back_ns > 0 and period > 0 and step > max(self.jump_back_ns, AHEAD_PERIODS * period)
+            if far:
+                if ahead is not None and ahead <= stamp_ns <= ahead + max(self.jump_back_ns, AHEAD_PERIODS * period):
+                    # the stream goes on from the stamp held before: a real jump ahead (a pause,
+                    # a clock set forward), not messages lost in transport
+                    self.newest_ns = stamp_ns
+                    self._taken_since_start += 1
+                    return StampVerdict("ok", period_ns=period)
+                self._ahead_ns = stamp_ns
+                return StampVerdict("ahead", period_ns=period)
             missing = 0
             if period > 0 and step > GAP_PERIODS * period:
                 missing = max(int(round(step / period)) - 1, 0)
