@@ -123,6 +123,7 @@ refiner:
       relocate_min_fraction: 0.4
       relocate_velocity_tolerance: 0.3
       relocate_step_sigma: 10.0
+      relocate_spike_keyframes: 3
       relocate_submap_keyframes: 5
       relinearize_threshold: 0.01
       extra_iterations: 1

@@ -323,6 +323,10 @@ class GraphConfig:
         "median and 1.4826 x MAD, at least half the odometry sigma) is re-localised by that "
         "registration when it lies where the keyframes before it were heading: the backend bridged "
         "a jump of the input (0 disables)", lo=0.0, hi=1e6)
+    relocate_spike_keyframes: int = _leaf(
+        3, "a re-localisation that undoes one at most this many keyframes before (the input jumped "
+        "away and came back: a glitch) rejoins the input segment from before the glitch instead of "
+        "starting a new one (0: never)", lo=0, hi=1000)
     relocate_submap_keyframes: int = _leaf(5, "the keyframes before it a keyframe is re-localised "
                                            "against", lo=1, hi=100)
     relinearize_threshold: float = _leaf(0.01, "iSAM2 relinearisation threshold", lo=1e-6, hi=10.0)

@@ -464,3 +464,37 @@ def test_a_reported_covariance_near_zero_is_floored_not_a_broken_solve():
     stamps, T = core.trajectory()
     assert len(stamps) >= 5 and np.all(np.isfinite(T))
     assert core.counters.windows >= 2
+
+
+def test_a_spike_of_the_input_is_relocated_away_and_back_into_the_segment_before_it():
+    """A good input that glitches at one keyframe (0.5 m / 5 deg off, then right again): the
+    jump away and the jump back are both re-localised, and the keyframes after the glitch rejoin
+    the input segment from before it (pinned by all its anchors), not a new one hanging on one
+    registered step (train street: 0.3 m off by the end of the drive)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from pipeline_scene import make_capture
+
+    from dsmnet_ros.config import RefinerConfig, apply_flat
+    from dsmnet_ros.geometry.se3 import exp_se3
+    from dsmnet_ros.pipeline.core import RefinerCore
+
+    capture = make_capture(70, seed=3, drift_yaw_deg_per_m=0.0, drift_xy_per_m=0.0)
+    T = capture.T_odom_sensor.copy()
+    T[30] = exp_se3(np.array([0.0, 0.0, np.radians(5.0), 0.5, -0.3, 0.1])) @ T[30]
+    core = RefinerCore(apply_flat(RefinerConfig(), {"backend.name": "gicp",
+                                                    "keyframes.min_translation_m": 0.1}).validate())
+    for i in range(70):
+        core.add_odometry(capture.stamps_ns[i], T[i])
+        core.add_cloud(capture.stamps_ns[i], capture.clouds_sensor[i])
+    core.flush()
+    assert core.counters.relocations == 2
+    graph = core.graph
+    assert len(graph._segment_T) == 2, "the return from the spike started a segment of its own"
+    assert graph._segment[29] == 0 and graph._segment[30] == 1 and graph._segment[31:] == [0] * 39
+    stamps, T_out = core.trajectory()
+    idx = np.searchsorted(capture.stamps_ns, stamps)
+    err = np.linalg.norm(T_out[:, :3, 3] - capture.T_world_sensor_gt[idx][:, :3, 3], axis=1)
+    assert err[idx > 30].max() < 1.5 * err[idx < 30].max() + 1e-4, (err[idx > 30].max(), err[idx < 30].max())

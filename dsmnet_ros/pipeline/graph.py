@@ -257,7 +257,8 @@ class PoseGraph:
         gtsam = _gtsam()
         T_odom_sensor = np.asarray(T_odom_sensor, dtype=np.float64)
         index = len(self._estimates)
-        segment = len(self._segment_T) - 1
+        # the input segment of the keyframe before (a re-localisation may rejoin an older one)
+        segment = self._segment[-1] if self._segment else 0
         sig = None
         if index == 0:
             T_init = T_odom_sensor.copy()
@@ -515,6 +516,32 @@ class PoseGraph:
         spread = np.maximum(1.4826 * np.median(np.abs(before - median), axis=0), 0.5 * odom_sigmas)
         return T_i_j.copy(), info.copy(), float(np.max(np.abs(xi - median) / spread))
 
+    def _spike_base(self, j: int, offset: np.ndarray) -> int | None:
+        """The segment to rejoin when re-localising ``j`` at ``offset`` undoes a re-localisation
+        at most ``graph.relocate_spike_keyframes`` keyframes before: the input jumped away and
+        came back. The offsets must agree within a quarter of that jump (plus 5 cm / 0.5 deg)."""
+        n = self.config.relocate_spike_keyframes
+        if n <= 0 or not self.relocations:
+            return None
+        i_prev, j_prev, jump = self.relocations[-1]
+        if not 0 < j - j_prev <= n:
+            return None
+        base = self._segment[i_prev]
+        if base >= len(self._segment_T):
+            return None
+        # compared where the keyframes are, not at the odometry frame's origin (a rotation of an
+        # offset moves its origin by the lever arm): j's input pose under the base segment and
+        # under the new offset, and j_prev's under its segment before and after its jump
+        T_j = self._T_odom[j]
+        d = invert(self._segment_T[base] @ T_j) @ offset @ T_j
+        T_prev = self._T_odom[j_prev]
+        jump = invert(T_prev) @ jump @ T_prev
+        jump_m, jump_deg = float(np.linalg.norm(jump[:3, 3])), rotation_angle_deg(jump[:3, :3])
+        if (float(np.linalg.norm(d[:3, 3])) <= 0.25 * jump_m + 0.05
+                and rotation_angle_deg(d[:3, :3]) <= 0.25 * jump_deg + 0.5):
+            return base
+        return None
+
     def relocate(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> np.ndarray:
         """Re-localise keyframe ``j`` (already handed to iSAM2): the input jumped between ``i``
         and ``j`` (a jump or a stall of the odometry stack), and a wide registration measured
@@ -545,6 +572,13 @@ class PoseGraph:
         # (from one step alone it would carry that step's input noise into every later anchor)
         segment = len(self._segment_T)
         offset = orthonormalize(self.T_input(i) @ T_i_j @ invert(self._T_odom[j]))
+        back = self._spike_base(j, offset)
+        if back is not None:
+            # the input came back from a spike (a glitch of a keyframe or a few): j and what
+            # follows rejoin the segment before it, whose offset all its anchors pin. A segment
+            # of its own would hang on this one registered step alone, and that step's small
+            # rotation error swung the rest of the path (train street spikes: 0.3 m by the end)
+            segment = back
         remove = ([] if self._odom_factor[j] < 0 else [self._odom_factor[j]]) + self._step_factors.pop(j, [])
         self._step_measured.pop(j, None)
         self._odom_factor[j] = -1
@@ -562,8 +596,9 @@ class PoseGraph:
                                  segment=segment)
         for index in range(j, len(self._segment)):
             self._segment[index] = segment
-        self._segment_T.append(offset)
-        self._values.insert(segment_key(segment), pose3(offset))
+        if back is None:
+            self._segment_T.append(offset)
+            self._values.insert(segment_key(segment), pose3(offset))
         self._isam.update(self._graph, self._values, remove)
         self._n_factors += self._graph.size()
         self._graph = gtsam.NonlinearFactorGraph()
