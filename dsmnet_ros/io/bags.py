@@ -171,8 +171,13 @@ class BagReader:
         try:
             reader.open()
         except Exception as err:  # noqa: BLE001 - parsers of corrupt files raise anything
+            hint = ""
+            if self._resolved.suffix == ".mcap":
+                repaired = self._resolved.with_name(self._resolved.stem + "_repaired.mcap")
+                hint = (f"; if the recording was cut off, 'dsmnet repair-bag {self._resolved} {repaired}' "
+                        "recovers what came before the cut")
             raise BagError(f"bag {str(self.path)!r} cannot be read (corrupt or truncated?): "
-                           f"{_one_line(err)}") from err
+                           f"{_one_line(err).rstrip('.')}{hint}") from err
         self._reader = reader
         self._add_missing_types()
         # kept past close(), so BagMessages read earlier can still be decoded

@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("dsmnet_ros.tools.replay", "publish a rosbag2 / MCAP / ROS 1 bag into ROS 2 topics"),
     "refine-bag": ("dsmnet_ros.tools.refine_bag", "refine a bag offline with the refiner pipeline"),
     "refine-bags": ("dsmnet_ros.tools.refine_bags", "refine many bags in parallel on Ray (local or a cluster)"),
+    "repair-bag": ("dsmnet_ros.tools.repair_bag", "recover the messages of an MCAP recording that was cut off"),
     "convert-kitti": ("dsmnet_ros.tools.convert_kitti", "convert a KITTI odometry sequence to a rosbag2 MCAP"),
     "convert-frames": ("dsmnet_ros.tools.convert_frames", "convert PCD/PLY/NPY frames plus a poses file to a bag"),
     "train": ("dsmnet_ros.tools.train", "train the DSMNet model on simulated training sets"),
