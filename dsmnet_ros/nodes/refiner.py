@@ -67,6 +67,7 @@ from dsmnet_ros.pipeline.records import MalformedMessageError, cloud_record, odo
 from dsmnet_ros.pipeline.session import NOTE, MapView, RefinerSession, SessionSnapshot
 from dsmnet_ros.pipeline.stream_time import StreamClock
 from dsmnet_ros.threads import limit_blas_threads
+from msgs_adapters import MsgsAdapterError, stamp_ns_from_header
 
 NODE_NAME = "refiner"
 #: ~/map's periodic read-outs take at most this share of the worker's time (see _read_map_periodic)
@@ -306,8 +307,8 @@ class RefinerNode(Node):
         """A message dropped here (malformed) leaves a gap in its stream's stamps: noted with the
         queue, so that the core does not count it again as lost in transport."""
         try:
-            stamp_ns = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-        except (AttributeError, TypeError, ValueError):
+            stamp_ns = stamp_ns_from_header(msg.header)
+        except (AttributeError, MsgsAdapterError):  # no header, or a stamp that is not one
             return
         if stamp_ns > 0:
             self._queues.note_skipped(kind, stamp_ns)

@@ -80,9 +80,9 @@ class StreamClock:
             return StampVerdict("first", period_ns=period)
         if stamp_ns > newest:
             step = stamp_ns - newest
-            far = self.jump_back_ns > 0 and period > 0 and step > max(self.jump_back_ns, AHEAD_PERIODS * period)
-            if far:
-                if ahead is not None and ahead <= stamp_ns <= ahead + max(self.jump_back_ns, AHEAD_PERIODS * period):
+            far_ns = max(self.jump_back_ns, AHEAD_PERIODS * period)
+            if self.jump_back_ns > 0 and period > 0 and step > far_ns:
+                if ahead is not None and ahead <= stamp_ns <= ahead + far_ns:
                     # the stream goes on from the stamp held before: a real jump ahead (a pause,
                     # a clock set forward), not messages lost in transport
                     self.newest_ns = stamp_ns
