@@ -163,8 +163,16 @@ def test_stamps_loops_gaps_and_diagnostics_levels(tmp_path):
 
         # 4. a loop shorter than sync.time_jump_back_s (0.8 s of stream, replayed): reset, go on
         windows_before = diag_int("windows")
+        clouds_before, odom_before = diag_int("frames_processed"), diag_int("odom_in")
         for i in range(8):
             frame(i)
+        # the node has the first pass before the second starts: pass 1's late odometry must not
+        # cross pass 2's first clouds on the wire (clouds and odometry are two topics; under
+        # load the cloud stream then loops first, the odometry second, and the state resets
+        # twice: the path began at the fifth frame, as CI saw once)
+        assert driver.wait(lambda: diag_int("frames_processed") >= clouds_before + 8
+                           and diag_int("odom_in") >= odom_before + 8 and diag_int("resets") >= 1, 20.0), \
+            driver.diagnostics()
         for i in range(8):
             frame(i)
         assert driver.wait(lambda: diag_int("resets") >= 2 and diag_int("windows") >= windows_before + 8, 30.0), \
