@@ -23,7 +23,12 @@ class PCRConfig:
     refined prior. max_correction_deg: refined corrections rotating more are discarded (the
     prior is kept); raise it to 180 for global registration (the large-rotation evaluation).
     horizons: neighbourhood sizes k of the local encoder (one cross-attention per horizon);
-    n_centres/centre_k: the global set abstraction."""
+    n_centres/centre_k: the global set abstraction.
+    global_*: the classical coarse stage (:mod:`dsmnet_ros.geometry.features`: FPFH matches +
+    RANSAC, no prior needed), whose ``global_models`` best distinct models join the prior and the
+    learned RANSAC model as refinement candidates whenever ``max_correction_deg`` is at least
+    ``global_min_correction_deg`` (so never with the refiner's default 10 deg); radii and
+    distances in normalised units, deterministic for ``global_seed``."""
 
     n_points: int = 512
     feat_dim: int = 32
@@ -42,6 +47,15 @@ class PCRConfig:
     refine_max_distance_later: float = 0.25
     refine_min_distance: float = 0.1
     d_map_samples: int = 4
+    global_min_correction_deg: float = 30.0
+    global_models: int = 1
+    global_normal_radius: float = 0.3
+    global_feature_radius: float = 0.75
+    global_hypotheses: int = 4000
+    global_edge_ratio: float = 0.9
+    global_inlier_distance: float = 0.1
+    global_points: int = 1024
+    global_seed: int = 0
 
 
 @dataclass

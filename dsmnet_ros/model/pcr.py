@@ -22,6 +22,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from dsmnet_ros.geometry.features import GlobalRegistrationParams, global_registration
 from dsmnet_ros.geometry.fps import farthest_point_sample
 from dsmnet_ros.geometry.knn import NeighbourIndex, gather_points, knn_points
 from dsmnet_ros.geometry.ransac import ransac_rigid, weighted_svd
@@ -222,13 +223,38 @@ class PCRNet(nn.Module):
         sigma2 = self.config.ransac_threshold ** 2
         return float((weights * torch.exp(-d2 / (2 * sigma2))).sum() / weights.sum().clamp_min(1e-12))
 
+    @property
+    def global_stage(self) -> bool:
+        """Whether the classical coarse stage proposes candidates (max_correction_deg at least
+        global_min_correction_deg)."""
+        return self.config.max_correction_deg >= self.config.global_min_correction_deg
+
+    def global_params(self) -> GlobalRegistrationParams:
+        cfg = self.config
+        return GlobalRegistrationParams(
+            normal_radius=cfg.global_normal_radius, feature_radius=cfg.global_feature_radius,
+            n_points=cfg.global_points, hypotheses=cfg.global_hypotheses, edge_ratio=cfg.global_edge_ratio,
+            inlier_distance=cfg.global_inlier_distance, n_models=cfg.global_models)
+
+    def global_candidates(self, source: torch.Tensor, target: torch.Tensor) -> list[torch.Tensor]:
+        """The coarse stage's models T_target_source (4, 4) for source (N, 3) / target (M, 3)
+        normalised clouds (the source already placed by its prior), in their dtype and device."""
+        results = global_registration(source.detach().double().cpu().numpy(),
+                                      target.detach().double().cpu().numpy(), self.global_params(),
+                                      seed=self.config.global_seed)
+        return [torch.from_numpy(r.T_target_source).to(source.dtype).to(source.device)
+                for r in results if r.n_valid > 0]
+
     def refine_best(self, candidates: list[torch.Tensor], source: torch.Tensor, target: torch.Tensor,
                     weights: torch.Tensor, target_index: NeighbourIndex | None = None,
                     max_distance: float | None = None) -> tuple[torch.Tensor, float]:
         """Refine the candidates T (the prior first, then RANSAC, ...) and keep the one whose refined pose
         aligns best (:meth:`alignment_score`): a wrong RANSAC model can score well before
-        refinement and still end far from the surface. Returns (T, inlier fraction)."""
+        refinement and still end far from the surface. With :attr:`global_stage` the coarse
+        stage's models (:meth:`global_candidates`) are candidates too. Returns (T, inlier fraction)."""
         index = target_index if target_index is not None else NeighbourIndex(target)
+        if self.global_stage:
+            candidates = list(candidates) + self.global_candidates(source, target)
         if len(candidates) > 1:  # skip refining alternatives that start far behind; the first (the prior) always runs
             pre = [self.alignment_score(source, target, T0, weights, target_index=index) for T0 in candidates]
             candidates = [candidates[0]] + [T0 for T0, score in zip(candidates[1:], pre[1:]) if score >= 0.5 * max(pre)]
