@@ -2,7 +2,11 @@
 
 * PCR: each held-out pair (target = frame 0, source = frame 1, both with identity priors) is
   refined by the inference API; the corrected pose of frame 1 is the estimate of
-  T_target_source. Baselines: identity, point-to-point ICP and GICP (small_gicp).
+  T_target_source. Baselines: identity, point-to-point ICP and GICP (small_gicp). When DSMNet's
+  classical coarse stage is on (``pcr.max_correction_deg >= pcr.global_min_correction_deg``, the
+  large regime), that stage is also reported on its own: ``fpfh_ransac`` (FPFH matches + RANSAC,
+  :func:`dsmnet_ros.geometry.features.global_registration` with PCR's settings, on the clouds
+  normalised as PCR normalises them) and ``fpfh_ransac_icp`` (small_gicp ICP started from it).
 * PCS: each held-out sampling set (a stacked noisy union) is reduced to the size of the clean
   target by DSMNet's PCS, FPS, a voxel grid (voxel size bisected to give about that many
   points) and uniform random sampling; F-score@1% and Chamfer against the clean target.
@@ -34,15 +38,33 @@ def _unique(points: np.ndarray) -> np.ndarray:
 
 def small_gicp_align(source: np.ndarray, target: np.ndarray, registration_type: str, *,
                      downsampling_m: float = 0.01, max_correspondence_m: float = 0.3,
-                     max_iterations: int = 50) -> np.ndarray:
-    """T_target_source by small_gicp ('ICP' point-to-point or 'GICP'), identity initial guess."""
+                     max_iterations: int = 50, init: np.ndarray | None = None) -> np.ndarray:
+    """T_target_source by small_gicp ('ICP' point-to-point or 'GICP'), from ``init`` (default identity)."""
     import small_gicp
 
-    result = small_gicp.align(target, source, np.eye(4), registration_type=registration_type,
+    guess = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
+    result = small_gicp.align(target, source, guess, registration_type=registration_type,
                               downsampling_resolution=downsampling_m,
                               max_correspondence_distance=max_correspondence_m, num_threads=1,
                               max_iterations=max_iterations)
     return np.asarray(result.T_target_source)
+
+
+def fpfh_ransac_align(model: DSMNetInference, source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """T_target_source (metres) by DSMNet's classical coarse stage alone: the clouds centred on the
+    target's centroid and divided by its RMS radius (as PCR normalises them), then
+    :func:`~dsmnet_ros.geometry.features.global_registration` with PCR's settings, best model."""
+    from dsmnet_ros.geometry.features import global_registration
+
+    pcr = model.model.pcr
+    centre = target.mean(0)
+    scale = max(float(np.sqrt(((target - centre) ** 2).sum(1).mean())), 1e-6)
+    T_n = global_registration((source - centre) / scale, (target - centre) / scale, pcr.global_params(),
+                              seed=pcr.config.global_seed)[0].T_target_source
+    T = np.eye(4)
+    T[:3, :3] = T_n[:3, :3]
+    T[:3, 3] = centre - T_n[:3, :3] @ centre + scale * T_n[:3, 3]
+    return T
 
 
 def evaluate_registration(model: DSMNetInference, data: RegistrationData, *, limit: int | None = None,
@@ -50,9 +72,14 @@ def evaluate_registration(model: DSMNetInference, data: RegistrationData, *, lim
     """Per-method E_R (deg) / E_t (m) summaries over the pairs.
 
     Set ``model.model.config.pcr.max_correction_deg`` beforehand for global registration (the
-    default 10 deg keeps DSMNet a refiner of its prior)."""
+    default 10 deg keeps DSMNet a refiner of its prior); when that turns PCR's coarse stage on,
+    the rows ``fpfh_ransac`` and ``fpfh_ransac_icp`` report that stage alone."""
     n = len(data) if limit is None else min(limit, len(data))
-    methods: dict[str, list[tuple[float, float]]] = {"identity": [], "icp": [], "gicp": [], "dsmnet": []}
+    names = ["identity", "icp", "gicp"]
+    global_rows = model.model.pcr.global_stage
+    if global_rows:
+        names += ["fpfh_ransac", "fpfh_ransac_icp"]
+    methods: dict[str, list[tuple[float, float]]] = {name: [] for name in names + ["dsmnet"]}
     times: dict[str, list[float]] = {k: [] for k in methods}
     eye2 = np.repeat(np.eye(4)[None], 2, axis=0)
     for i in range(n):
@@ -64,6 +91,12 @@ def evaluate_registration(model: DSMNetInference, data: RegistrationData, *, lim
             t0 = time.perf_counter()
             estimates[name] = small_gicp_align(src, tgt, kind)
             times[name].append(time.perf_counter() - t0)
+        if global_rows:
+            t0 = time.perf_counter()
+            estimates["fpfh_ransac"] = fpfh_ransac_align(model, src, tgt)
+            times["fpfh_ransac"].append(time.perf_counter() - t0)
+            estimates["fpfh_ransac_icp"] = small_gicp_align(src, tgt, "ICP", init=estimates["fpfh_ransac"])
+            times["fpfh_ransac_icp"].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         out = model.refine([tgt.astype(np.float32), src.astype(np.float32)], eye2, n_fixed=1)
         times["dsmnet"].append(time.perf_counter() - t0)

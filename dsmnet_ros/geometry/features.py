@@ -229,8 +229,8 @@ def ransac_global(source: np.ndarray, target: np.ndarray, matches: np.ndarray, p
     H = params.hypotheses
     sets = np.stack([rng.choice(C, 3, replace=False) for _ in range(H)]) if C < 8 else \
         rng.integers(0, C, size=(H, 3))
-    distinct = (sets[:, 0] != sets[:, 1]) & (sets[:, 1] != sets[:, 2]) & (sets[:, 0] != sets[:, 2])
-    sets = sets[distinct]
+    three = (sets[:, 0] != sets[:, 1]) & (sets[:, 1] != sets[:, 2]) & (sets[:, 0] != sets[:, 2])
+    sets = sets[three]
     ps = src[matches[sets, 0]]  # (H, 3, 3)
     qs = tgt[matches[sets, 1]]
     ok = np.ones(len(sets), dtype=bool)
