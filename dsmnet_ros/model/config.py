@@ -48,10 +48,10 @@ class PCRConfig:
     refine_min_distance: float = 0.1
     d_map_samples: int = 4
     global_min_correction_deg: float = 30.0
-    global_models: int = 1
+    global_models: int = 3
     global_normal_radius: float = 0.3
     global_feature_radius: float = 0.75
-    global_hypotheses: int = 4000
+    global_hypotheses: int = 10000
     global_edge_ratio: float = 0.9
     global_inlier_distance: float = 0.1
     global_points: int = 1024

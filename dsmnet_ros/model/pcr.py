@@ -12,7 +12,11 @@ Pipeline for a source/target pair, both (B, N, 3) in normalised units:
 4. Fused, L2-normalised point features F; similarity matrix M = softmax_j(F_s F_t^T / tau).
 5. Significance map R(p_i) = sum of the top-5 entries of row i of M.
 6. Rigid estimate: differentiable weighted SVD on soft correspondences (training), RANSAC on
-   hard correspondences + weighted-SVD refinement on nearest neighbours (inference).
+   hard correspondences + weighted-SVD refinement on nearest neighbours (inference). When a
+   correction of any size is allowed (``max_correction_deg >= global_min_correction_deg``) a
+   classical coarse stage (:mod:`dsmnet_ros.geometry.features`: FPFH matches + RANSAC) adds
+   its best distinct models to the refinement candidates: the learned features are not
+   rotation invariant, so far-off priors need it.
 """
 from __future__ import annotations
 
@@ -253,11 +257,11 @@ class PCRNet(nn.Module):
         refinement and still end far from the surface. With :attr:`global_stage` the coarse
         stage's models (:meth:`global_candidates`) are candidates too. Returns (T, inlier fraction)."""
         index = target_index if target_index is not None else NeighbourIndex(target)
-        if self.global_stage:
-            candidates = list(candidates) + self.global_candidates(source, target)
         if len(candidates) > 1:  # skip refining alternatives that start far behind; the first (the prior) always runs
             pre = [self.alignment_score(source, target, T0, weights, target_index=index) for T0 in candidates]
             candidates = [candidates[0]] + [T0 for T0, score in zip(candidates[1:], pre[1:]) if score >= 0.5 * max(pre)]
+        if self.global_stage:  # always refined: a coarse model some degrees off scores low before refinement
+            candidates = list(candidates) + self.global_candidates(source, target)
         best, best_score = None, -1.0
         max_cos = math.cos(math.radians(self.config.max_correction_deg))
         for i, T0 in enumerate(candidates):
