@@ -17,7 +17,7 @@ one more hypothesis, found without the prior.
 * :func:`match_descriptors` - mutual nearest neighbours in descriptor space (L2).
 * :func:`ransac_global` - minimal sets of 3 matches that pass an edge-length test, rigid
   models by Kabsch, scored by the share of source points that land within a distance of the
-  target (a k-d tree), the best model refitted on its matched inliers.
+  target (a k-d tree); the best distinct models refitted on the matches they explain.
 * :func:`global_registration` - all of the above on two clouds; deterministic for a seed.
 
 Everything is numpy (float64) and scipy's k-d tree; lengths are in the clouds' units (PCR calls
@@ -42,7 +42,7 @@ class FeatureError(DsmnetError):
 class GlobalRegistrationParams:
     """normal_radius / feature_radius: neighbourhoods of the normals and of the histograms;
     max_neighbours: nearest neighbours searched within those radii; bins: per angle;
-    n_points: FPS-free subsampling cap of each cloud (a deterministic random subset);
+    n_points: at most this many points of each cloud are used (a seeded random subset);
     hypotheses: minimal sets drawn; edge_ratio: the edge-length test (shorter / longer edge of
     each of the three pairs must reach it); inlier_distance: the score's and the refit's
     distance; score_points: source points scored per hypothesis; n_models: how many distinct
