@@ -52,6 +52,7 @@ resets the state (``counters.resets``) and is then processed.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -61,7 +62,7 @@ from dsmnet_ros.config import RefinerConfig
 from dsmnet_ros.geometry.se3 import invert, orthonormalize, rotation_angle_deg, transform_points
 from dsmnet_ros.pipeline import stream_time
 from dsmnet_ros.pipeline.backend import Backend, Window, make_backend
-from dsmnet_ros.pipeline.graph import GraphStats, PoseGraph
+from dsmnet_ros.pipeline.graph import GraphStats, PoseGraph, odometry_sigmas
 from dsmnet_ros.pipeline.information import align, prepare_target
 from dsmnet_ros.pipeline.keyframe_map import KeyframeMap
 from dsmnet_ros.pipeline.keyframes import Keyframe, KeyframeSelector, preprocess_cloud
@@ -83,6 +84,16 @@ LOCAL_ORIGIN_BEYOND_M = 1000.0
 LOCAL_ORIGIN_GRID_M = 1000.0
 #: points of the target a keyframe's inliers are counted against, for the re-localisation test
 RELOCATE_TARGET_POINTS = 20000
+#: with the motion choosing a glitch's return, the scan at the returned pose need fit only this
+#: fraction of its inliers at the estimate (along a corridor's axis both fit alike)
+RETURN_MIN_FACTOR = 0.9
+#: a glitch's dropped input is held by the motion across it, with this many times the odometry
+#: sigmas of the step across (the interpolation by time is a guess, the scan decides within it)
+GLITCH_SIGMA_FACTOR = 3.0
+#: the least deviation of a keyframe's input from the motion before it that may be a glitch: a
+#: walker's heading sways by a degree or so between keyframes (train corridors: 1.0-1.1 deg)
+GLITCH_MIN_M = 0.2
+GLITCH_MIN_DEG = 3.0
 DROP_REASONS = ("malformed", "empty", "no_odom", "odom_gap", "out_of_order", "pending_overflow",
                 "backend_error", "queue_full", "bad_stamp", "transport_gap", "frame")
 
@@ -113,6 +124,9 @@ class Counters:
     refused_keyframes: int = 0
     #: keyframes re-localised after a jump or a stall of the input (graph.relocate)
     relocations: int = 0
+    #: keyframes whose input was a glitch (out and back within one keyframe), dropped for the motion
+    #: across it
+    glitches_dropped: int = 0
     #: loop attempts skipped after an agreed loop on the same stretch (graph.loop_agreed_skip_keyframes)
     loops_skipped: int = 0
     #: windows that left moved keyframes for later because the worker was behind
@@ -125,11 +139,8 @@ class Counters:
         return sum(self.drops.values())
 
     def copy(self) -> Counters:
-        return Counters(self.frames_in, self.odom_in, self.keyframes, self.windows, self.resets,
-                        self.clouds_with_nan, self.deskewed, dict(self.drops), self.gate_rejected,
-                        self.registration_factors, self.loop_closures, self.loops_rejected,
-                        self.refused_keyframes, self.relocations, self.loops_skipped,
-                        self.refuse_deferred_windows, self.refused_when_idle)
+        # every field by name (a positional copy silently shifted them when a field was added)
+        return dataclasses.replace(self, drops=dict(self.drops))
 
 
 @dataclass
@@ -860,15 +871,26 @@ class RefinerCore:
         g = self.config.graph
         if not g.relocate:
             return
+        relocated = False  # a keyframe of this pass was re-localised
         for k in new_keyframes:
             j = k.index
             if j < 3:
+                continue
+            if relocated:
+                # the keyframes after a re-localised one were registered, and their steps judged,
+                # against its pose before it moved: a glitch's return looked "registered in full"
+                # and then kept the glitch's offset (train corridor glitches: 1.7 m for good)
+                registered_whole.discard(j)
+            if self._odometry_glitch(j):
+                relocated = True
                 continue
             # a registration of the step that the gate and the support test let through, yet many
             # spreads off the steps before: the backend bridged the jump itself
             step = self.graph.registered_step(j)
             bridged = step is not None and g.relocate_step_sigma > 0 and step[2] > g.relocate_step_sigma
-            if not bridged and j in registered_whole:
+            # a re-localisation just before: the input may have come back from a glitch
+            back = self.graph.return_hypothesis(j)
+            if not bridged and back is None and j in registered_whole:
                 continue  # registered in full: the scan and the odometry agreed
             # constant velocity, by time: a stall missed the motion of every frame it held
             dt_prev = self._traj_stamps[j - 1] - self._traj_stamps[j - 2]
@@ -877,12 +899,23 @@ class RefinerCore:
                 continue
             T_prev = self.graph.estimate(j - 1)
             T_cv = T_prev @ _scaled_step(invert(self.graph.estimate(j - 2)) @ T_prev, dt / dt_prev)
-            if bridged:
+            # the motion says it came back: the constant-velocity prediction lies at its pose under
+            # the segment from before, not under the glitch's. Along a corridor's axis the scan
+            # cannot tell the two apart, and the return would keep the glitch's offset for good
+            # (predicted from before the glitch: the glitch's own pose, re-localised where the
+            # axis left it free, would carry its error into the prediction)
+            T_cv_before = None if back is None else self._predict_from(self.graph.relocations[-1][0], j)
+            came_back = (back is not None and T_cv_before is not None
+                         and _came_back(T_cv_before, back, self.graph.T_input(j)))
+            if not bridged and not came_back and j in registered_whole:
+                continue
+            if bridged and not came_back:
                 assert step is not None  # for the type checker
                 T_i_j, information, off_sigma = step
                 if self._heading_agrees(T_prev, T_cv, T_prev @ T_i_j):
                     offset = self.graph.relocate(j - 1, j, T_i_j, information)
                     self.counters.relocations += 1
+                    relocated = True
                     self._event("relocate", f"keyframe {j}: the input jumped by {np.linalg.norm(offset[:3, 3]):.2f} m "
                                 f"(the step error of its registration is {off_sigma:.0f} spreads off the "
                                 "steps' before); re-localised, the input after it re-based")
@@ -900,7 +933,13 @@ class RefinerCore:
                 continue
             ratio_j = self._inliers(j, estimates[j], target)
             ratio_i = self._inliers(j - 1, T_prev, target)
+            if came_back and self._relocate_return(k, T_prev, T_cv, target, ratio_i, ratio_j, motion=True):
+                relocated = True
+                continue
             if ratio_j >= g.relocate_trigger * ratio_i:
+                continue
+            if self._relocate_return(k, T_prev, T_cv, target, ratio_i, ratio_j):
+                relocated = True
                 continue
             around = range(max(0, j - g.relocate_submap_keyframes), j)
             submap = np.concatenate([transform_points(estimates[m], self.map.cloud(m).astype(np.float64))
@@ -924,9 +963,141 @@ class RefinerCore:
                 continue
             offset = self.graph.relocate(j - 1, j, invert(T_prev) @ T_map_j, information)
             self.counters.relocations += 1
+            relocated = True
             self._event("relocate", f"keyframe {j}: the input jumped by {np.linalg.norm(offset[:3, 3]):.2f} m "
                         f"(inliers {ratio_j:.0%} -> {ratio:.0%}, its predecessor {ratio_i:.0%}); "
                         "re-localised, the input after it re-based")
+
+    def _relocate_return(self, k: Keyframe, T_prev: np.ndarray, T_cv: np.ndarray, target, ratio_i: float,
+                         ratio_j: float, *, motion: bool = False) -> bool:
+        """Re-localise keyframe ``k`` at its own input pose under the segment from before the
+        latest re-localisation, when that is where its scan fits: the input came back from a
+        glitch (one keyframe, or a few, far off), and the odometry itself says where. The wide
+        search is not needed then, and where a corridor's axis leaves it free, its GICP slides
+        and does not converge (train corridor glitches: the return kept the glitch's offset,
+        1.7 m). The same inlier and heading tests as the wide search's result; with ``motion``
+        (the constant-velocity prediction already chose the return, :func:`_came_back`), the scan
+        there need only fit about as well as at the estimate."""
+        g = self.config.graph
+        j = k.index
+        back = self.graph.return_hypothesis(j)
+        if back is None:
+            return self._relocate_past_glitch(k, target, ratio_i, ratio_j)
+        if not self._heading_agrees(T_prev, T_cv, back):
+            return False
+        a = align(self.map.cloud(j).astype(np.float64), back, target, max_distance_m=g.loop_inlier_distance_m,
+                  point_sigma_m=g.registration_point_sigma_m, effective_points=g.loop_effective_points,
+                  max_points=g.registration_max_points)
+        factor = RETURN_MIN_FACTOR if motion else g.relocate_min_factor
+        if a.inlier_ratio < max(factor * ratio_j, g.relocate_min_fraction * ratio_i):
+            return False
+        i_spike, j_spike, jump = self.graph.relocations[-1]
+        # a glitch of one keyframe: the return is measured from the keyframe before it (the
+        # glitch's pose is about to be dropped, and would carry j along wherever it goes)
+        one = j_spike == j - 1 and i_spike == j - 2
+        i = j - 2 if one else j - 1
+        self.graph.relocate(i, j, invert(self.graph.estimate(i)) @ back, a.information)
+        self.counters.relocations += 1
+        self._event("relocate", f"keyframe {j}: the input came back from a glitch of "
+                    f"{np.linalg.norm(jump[:3, 3]):.2f} m (inliers {ratio_j:.0%} -> {a.inlier_ratio:.0%} "
+                    f"at its own pose from before the glitch, its predecessor {ratio_i:.0%}); re-localised there")
+        if one:
+            # its own re-localisation held the glitch, where its scan leaves it free, at the
+            # glitch's value; the motion across it holds it there instead
+            self._drop_glitch(j - 1)
+        return True
+
+    def _drop_glitch(self, m: int) -> None:
+        """Drop keyframe ``m``'s input (a glitch between two keyframes whose input is right): it is
+        held by the motion from ``m - 1`` to ``m + 1`` (graph estimates), interpolated by time."""
+        t = self._traj_stamps
+        if not t[m - 1] < t[m] < t[m + 1]:
+            return
+        across = invert(self.graph.estimate(m - 1)) @ self.graph.estimate(m + 1)
+        self.graph.drop_input(m, m - 1, _scaled_step(across, (t[m] - t[m - 1]) / (t[m + 1] - t[m - 1])),
+                              GLITCH_SIGMA_FACTOR * odometry_sigmas(across, self.config.graph))
+        self.counters.glitches_dropped += 1
+
+    def _relocate_past_glitch(self, k: Keyframe, target, ratio_i: float, ratio_j: float) -> bool:
+        """The predecessor of keyframe ``k`` was a glitch of the input that nothing re-localised
+        (along a corridor's axis its scan fitted there too), and ``k``, where the input is right
+        again, fits badly under the glitch's step back. The odometry from the keyframe before the
+        glitch, ``j - 2``, puts ``k`` where the motion before the glitch was heading
+        (:func:`_came_back`), and its scan fits there: the glitch's input is dropped
+        (:meth:`PoseGraph.drop_input`; it is held by the motion across it, interpolated by time,
+        and by its scan), and ``k``'s odometry factor comes from ``j - 2``
+        (:meth:`PoseGraph.bridge_odometry`)."""
+        g = self.config.graph
+        j = k.index
+        if j < 4:
+            return False
+        t = self._traj_stamps
+        if not t[j - 2] < t[j - 1] < t[j]:
+            return False
+        T_base = self.graph.estimate(j - 2)
+        T_skip = T_base @ invert(self.graph.T_odom(j - 2)) @ self.graph.T_odom(j)
+        T_cv = self._predict_from(j - 2, j)
+        if T_cv is None or not _came_back(T_cv, T_skip, self.graph.estimate(j)):
+            return False
+        a = align(self.map.cloud(j).astype(np.float64), T_skip, target, max_distance_m=g.loop_inlier_distance_m,
+                  point_sigma_m=g.registration_point_sigma_m, effective_points=g.loop_effective_points,
+                  max_points=g.registration_max_points)
+        if a.inlier_ratio < max(g.relocate_min_factor * ratio_j, g.relocate_min_fraction * ratio_i):
+            return False
+        # j's input is right, in the segment it is in: only its odometry step, out of the glitch, is not
+        self.graph.bridge_odometry(j - 2, j)
+        self._drop_glitch(j - 1)
+        self._event("relocate", f"keyframe {j - 1}: a glitch of the input (keyframe {j} fits at its input's "
+                    f"step from keyframe {j - 2}: inliers {ratio_j:.0%} -> {a.inlier_ratio:.0%}, "
+                    f"its predecessor {ratio_i:.0%}); its input dropped, keyframe {j} bridged to {j - 2}")
+        return True
+
+    def _odometry_glitch(self, j: int) -> bool:
+        """The input alone says keyframe ``j - 1`` was a glitch: its pose is off the motion of the
+        two keyframes before it (constant velocity by time, input poses only) by more than
+        ``GLITCH_MIN_M`` or ``GLITCH_MIN_DEG``, and ``j``'s pose is back on that motion (within a
+        quarter of the glitch, plus 5 cm / 1 deg; a vehicle braking hard leaves the line further
+        at ``j`` than at ``j - 1``). Nothing moves out and back within one keyframe's time that
+        way, and where the scan leaves a direction free (a corridor's axis), nothing else would
+        see it (train corridor glitches: the glitch kept 0.5 m). The glitch's input is dropped and ``j``'s
+        odometry bridged from ``j - 2``. Only where nothing re-localised ``j - 1`` (then the
+        return is the re-localisation's, :meth:`_relocate_return`)."""
+        m = j - 1
+        if m < 3 or m in self.graph.dropped or not self.graph.same_segment(m - 2, j):
+            return False
+        t = self._traj_stamps
+        if not t[m - 2] < t[m - 1] < t[m] < t[j]:
+            return False
+        T_a, T_b = self.graph.T_odom(m - 2), self.graph.T_odom(m - 1)
+        motion = invert(T_a) @ T_b
+        dt = t[m - 1] - t[m - 2]
+        off_m = invert(T_b @ _scaled_step(motion, (t[m] - t[m - 1]) / dt)) @ self.graph.T_odom(m)
+        off_j = invert(T_b @ _scaled_step(motion, (t[j] - t[m - 1]) / dt)) @ self.graph.T_odom(j)
+        glitch_m, glitch_deg = float(np.linalg.norm(off_m[:3, 3])), rotation_angle_deg(off_m[:3, :3])
+        back_m, back_deg = float(np.linalg.norm(off_j[:3, 3])), rotation_angle_deg(off_j[:3, :3])
+        if not (glitch_m > GLITCH_MIN_M or glitch_deg > GLITCH_MIN_DEG):
+            return False
+        if back_m > 0.25 * glitch_m + 0.05 or back_deg > 0.25 * glitch_deg + 1.0:
+            return False
+        self.graph.bridge_odometry(m - 1, j)
+        self._drop_glitch(m)
+        self._event("relocate", f"keyframe {m}: a glitch of the input ({glitch_m:.2f} m / {glitch_deg:.1f} deg off "
+                    f"the motion before it, keyframe {j} back on it within {back_m:.2f} m / {back_deg:.1f} deg); "
+                    f"its input dropped, keyframe {j} bridged to {m - 1}")
+        return True
+
+    def _predict_from(self, i: int, j: int) -> np.ndarray | None:
+        """Keyframe ``j``'s pose as the motion from keyframe ``i - 1`` to ``i`` (graph estimates)
+        goes on to ``j``'s stamp at constant velocity; None without two earlier keyframes or with
+        stamps out of order."""
+        if i < 1 or j <= i:
+            return None
+        t = self._traj_stamps
+        dt_before, dt = t[i] - t[i - 1], t[j] - t[i]
+        if dt_before <= 0 or dt <= 0:
+            return None
+        T_i = self.graph.estimate(i)
+        return T_i @ _scaled_step(invert(self.graph.estimate(i - 1)) @ T_i, dt / dt_before)
 
     def _heading_agrees(self, T_prev: np.ndarray, T_cv: np.ndarray, T_found: np.ndarray) -> bool:
         """Whether ``T_found`` lies where the constant-velocity prediction ``T_cv`` from the
@@ -995,6 +1166,27 @@ class RefinerCore:
         (``by_key=False``) in the map's own order, which depends only on the sequence of inserts."""
         voxels = self.map.voxels.read(by_key=by_key)
         return self._points_out(voxels.points), voxels.counts
+
+
+def _came_back(T_cv: np.ndarray, T_back: np.ndarray, T_now: np.ndarray) -> bool:
+    """Whether the constant-velocity prediction ``T_cv`` puts a keyframe at ``T_back`` (its input
+    pose if the input came back from a glitch) rather than at ``T_now`` (where it is under the
+    glitch's offset). Where the two are at least 10 cm apart, by translation: ``T_cv`` within a
+    quarter of that distance of ``T_back`` (plus 5 cm, as :meth:`PoseGraph._spike_base` compares
+    offsets) and nearer it than ``T_now``, and not more than 1 deg further from it in rotation
+    (a walker's heading sways more than a prediction over a few frames keeps). Otherwise, where
+    they are at least 1 deg apart, by rotation alike (plus 0.5 deg). Closer than that, the
+    prediction's own error would decide: False."""
+    apart = invert(T_now) @ T_back
+    apart_m, apart_deg = float(np.linalg.norm(apart[:3, 3])), rotation_angle_deg(apart[:3, :3])
+    to_back, to_now = invert(T_cv) @ T_back, invert(T_cv) @ T_now
+    back_m, back_deg = float(np.linalg.norm(to_back[:3, 3])), rotation_angle_deg(to_back[:3, :3])
+    now_m, now_deg = float(np.linalg.norm(to_now[:3, 3])), rotation_angle_deg(to_now[:3, :3])
+    if apart_m > 0.1:
+        return bool(back_m <= 0.25 * apart_m + 0.05 and back_m < now_m and back_deg <= now_deg + 1.0)
+    if apart_deg > 1.0:
+        return bool(back_deg <= 0.25 * apart_deg + 0.5 and back_deg < now_deg)
+    return False
 
 
 def _scaled_step(T: np.ndarray, factor: float) -> np.ndarray:

@@ -210,6 +210,9 @@ class PoseGraph:
         self._segment: list[int] = []  # per keyframe
         self._segment_T: list[np.ndarray] = [np.eye(4)]  # latest estimate of each offset
         self.relocations: list[tuple[int, int, np.ndarray]] = []  # (i, j, offset the input got)
+        self._dropped: set[int] = set()  # keyframes whose input was dropped as a glitch (drop_input)
+        # keyframe j: (factor index, i, T_i_j, the scan's own clamped information) of its relocation
+        self._relocation_factor: dict[int, tuple[int, int, np.ndarray, np.ndarray]] = {}
         self._white = False  # the input was recognised as drift-free
         # the last 4 x anchor_white_min_samples keyframes, in order: whether the gate found the
         # input fitting better than the registration
@@ -290,7 +293,7 @@ class PoseGraph:
                     # the input was just recognised as drift-free: anchor the keyframes before
                     # too, so that what the registrations walked off early comes back
                     self._white = True
-                    for earlier in range(1, index):
+                    for earlier in (e for e in range(1, index) if e not in self._dropped):
                         self._add_anchor(earlier, self._T_odom[earlier], anchor, white=True,
                                          segment=self._segment[earlier])
                 self._add_anchor(index, T_odom_sensor, anchor, white=white, segment=segment)
@@ -542,6 +545,78 @@ class PoseGraph:
             return base
         return None
 
+    def return_hypothesis(self, j: int) -> np.ndarray | None:
+        """Keyframe ``j``'s input pose (map frame) if the input came back to the segment it
+        jumped away from at the latest re-localisation, at most ``graph.relocate_spike_keyframes``
+        keyframes before; None when there is none, or ``j`` is in that segment already."""
+        n = self.config.relocate_spike_keyframes
+        if n <= 0 or not self.relocations:
+            return None
+        i_prev, j_prev, _ = self.relocations[-1]
+        base = self._segment[i_prev]
+        if not 0 < j - j_prev <= n or self._segment[j] == base or base >= len(self._segment_T):
+            return None
+        return self._segment_T[base] @ self._T_odom[j]
+
+    def drop_input(self, m: int, i: int, T_i_m: np.ndarray, sigmas: np.ndarray) -> None:
+        """Keyframe ``m``'s input was a glitch: its odometry factor, its anchor and its step's
+        registration factors (found from the glitched prior) are removed, and a Gaussian factor
+        from keyframe ``i`` at ``T_i_m`` (the motion across the glitch, interpolated) with
+        ``sigmas`` (6,) holds it, beside its other registrations and loops."""
+        gtsam = _gtsam()
+        if self._graph.size() or self._values.size():
+            self.update()  # the buffer first: its factors' indices are counted from what iSAM2 holds
+        remove = ([] if self._odom_factor[m] < 0 else [self._odom_factor[m]]) + self._step_factors.pop(m, [])
+        self._step_measured.pop(m, None)
+        self._odom_factor[m] = -1
+        if m in self._discrepancy_of:
+            self._discrepancies[self._discrepancy_of[m]] = np.zeros(6)
+        remove += [a[4] for a in self._anchors if a[0] == m]
+        self._anchors = [a for a in self._anchors if a[0] != m]
+        self._dropped.add(m)
+        segment = self._segment[m]
+        if segment and not any(a[5] == segment for a in self._anchors):
+            # m alone was in its segment (a glitch re-localised, then the input came back): a loose
+            # prior keeps the offset variable in iSAM2 (with no factor left, iSAM2 removes it)
+            self._add(gtsam.PriorFactorPose3(segment_key(segment), pose3(self._segment_T[segment]),
+                                             gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
+        if m in self._relocation_factor:
+            # its re-localisation filled the directions its scan leaves free with the odometry's
+            # value, which was the glitch: only what the scan measured stays
+            index, i_r, T_r, scan_info = self._relocation_factor.pop(m)
+            remove.append(index)
+            if float(np.linalg.eigvalsh(0.5 * (scan_info + scan_info.T)).max()) > 0:
+                self._add(gtsam.BetweenFactorPose3(key(i_r), key(m), pose3(T_r),
+                                                   gtsam.noiseModel.Gaussian.Information(scan_info)))
+        self._add(gtsam.BetweenFactorPose3(key(i), key(m), pose3(np.asarray(T_i_m, dtype=np.float64)),
+                                           gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))))
+        self._isam.update(self._graph, self._values, remove)
+        self._n_factors += self._graph.size()
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        for _ in range(self.config.loop_iterations):
+            self._isam.update()
+        self._refresh()
+
+    def bridge_odometry(self, i: int, j: int) -> None:
+        """Replace the odometry factor into keyframe ``j`` by one from keyframe ``i`` (its input's
+        step from there, with the configured sigmas of that step): the keyframe between was a
+        glitch of the input, and the step out of it carries the glitch back."""
+        gtsam = _gtsam()
+        if self._graph.size() or self._values.size():
+            self.update()
+        remove = [] if self._odom_factor[j] < 0 else [self._odom_factor[j]]
+        step = invert(self._T_odom[i]) @ self._T_odom[j]
+        sig = odometry_sigmas(step, self.config)
+        noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(sig), self._odometry_kernel)
+        self._odom_factor[j] = self._add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(step), noise))
+        self._odom_sigmas[j] = sig
+        self._isam.update(self._graph, self._values, remove)
+        self._n_factors += self._graph.size()
+        self._graph = gtsam.NonlinearFactorGraph()
+        self._values = gtsam.Values()
+        self._refresh()
+
     def relocate(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> np.ndarray:
         """Re-localise keyframe ``j`` (already handed to iSAM2): the input jumped between ``i``
         and ``j`` (a jump or a stall of the odometry stack), and a wide registration measured
@@ -555,6 +630,7 @@ class PoseGraph:
         if self._graph.size() or self._values.size():
             self.update()  # the buffer first: its factors' indices are counted from what iSAM2 holds
         info = clamp_information(information, self.config)
+        scan_info = info.copy()
         T_i_j = np.asarray(T_i_j, dtype=np.float64)
         # where the scan measures the step only weakly (a corridor's axis: clamped to no
         # information), the found step gets the odometry's information: nothing else would hold
@@ -586,7 +662,8 @@ class PoseGraph:
             # the jump is not the input's jitter or drift: against the re-based input, the step
             # measured here has no error
             self._discrepancies[self._discrepancy_of[j]] = np.zeros(6)
-        self._add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), gtsam.noiseModel.Gaussian.Information(info)))
+        factor = gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), gtsam.noiseModel.Gaussian.Information(info))
+        self._relocation_factor[j] = (self._add(factor), i, T_i_j.copy(), scan_info)
         old = self._anchors
         self._anchors = [a for a in old if a[0] < j]
         for index, _, sigmas, k, factor_index, _ in old:
@@ -765,6 +842,16 @@ class PoseGraph:
         if not self._estimates:
             return np.zeros((0, 4, 4))
         return np.array(self._estimates)
+
+    @property
+    def dropped(self) -> set[int]:
+        """Keyframes whose input was dropped as a glitch (:meth:`drop_input`)."""
+        return set(self._dropped)
+
+    def same_segment(self, i: int, j: int) -> bool:
+        """Whether keyframes ``i`` to ``j`` all lie in one input segment (no re-localisation
+        between them)."""
+        return len(set(self._segment[i:j + 1])) == 1
 
     def T_odom(self, index: int) -> np.ndarray:
         return self._T_odom[index].copy()

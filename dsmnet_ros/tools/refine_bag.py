@@ -359,7 +359,8 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
     summary.graph = {"registration_factors": counters.registration_factors,
                      "gate_rejected": counters.gate_rejected, "loop_closures": counters.loop_closures,
                      "loops_rejected": counters.loops_rejected, "refused_keyframes": counters.refused_keyframes,
-                     "relocations": counters.relocations, "loops_skipped": counters.loops_skipped}
+                     "relocations": counters.relocations, "loops_skipped": counters.loops_skipped,
+                     "glitches_dropped": counters.glitches_dropped}
     summary.bad_point_times = session.bad_point_times
     summary.deskewed = counters.deskewed
     choice = session.profile_choice
@@ -493,7 +494,8 @@ def run(args: argparse.Namespace) -> int:
               f"({g['gate_rejected']} refused by the quality gate), {g['loop_closures']} loop closures "
               f"({g['loops_rejected']} removed as inconsistent, {g['loops_skipped']} attempts skipped on "
               f"agreed stretches), {g['refused_keyframes']} keyframes re-fused, "
-              f"{g['relocations']} re-localised after a jump of the input")
+              f"{g['relocations']} re-localised after a jump of the input, "
+              f"{g.get('glitches_dropped', 0)} glitches of the input dropped")
     if summary.bad_point_times:
         print(f"refine-bag: {summary.bad_point_times} clouds with an unusable per-point time field: kept, "
               "not deskewed")

@@ -1,0 +1,56 @@
+"""A glitch of the input in a corridor: one frame in 50 is 0.5 m / 5 deg off, then the input is
+right again. The corridor's axis leaves the scan unable to say where along it a keyframe is, so
+the return from a glitch must be recognised from the motion and the odometry itself
+(``RefinerCore._relocate_return``, ``_relocate_past_glitch``, ``_odometry_glitch``), and the
+glitch's own input dropped (``PoseGraph.drop_input``). Before that, the return kept the glitch's
+offset for the rest of the walk (train corridor#1 1.7 m, #3 0.5 m; ATE 0.37 -> 0.63 / 1.09 m)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dsmnet_ros.eval import suite
+from dsmnet_ros.geometry.se3 import exp_se3
+from dsmnet_ros.odometry.drift import PoseNoiseModel, noisy_poses
+
+
+def glitched(capture, seed: int):
+    T = noisy_poses(capture.T_world_sensor_gt, seed=seed + 77, model=PoseNoiseModel(0.01, 0.1))
+    glitches = list(range(25, len(T), 50))
+    for k in glitches:
+        T[k] = exp_se3(np.array([0.0, 0.0, np.radians(5.0), 0.5, -0.3, 0.1])) @ T[k]
+    capture.T_world_sensor_odom = T
+    return capture, glitches
+
+
+@pytest.mark.parametrize("seed", [1, 3])  # 1: a return inside the glitch's window; 3: along the axis
+def test_the_keyframes_after_a_corridor_glitch_come_back_to_the_input(seed):
+    from dsmnet_ros.pipeline.records import CloudRecord, OdometryRecord
+    from dsmnet_ros.pipeline.session import RefinerSession
+
+    capture, _ = suite.simulate_scene("corridor", seed, "train", "gt")
+    capture, glitches = glitched(capture, seed)
+    session = RefinerSession(suite.suite_config("corridor", "gicp"))
+    for k, stamp in enumerate(capture.stamps_ns):
+        session.add_odometry(OdometryRecord(int(stamp), capture.T_world_sensor_odom[k], frame_id="odom",
+                                            child_frame_id="sensor"))
+        session.add_cloud(CloudRecord(int(stamp), capture.points_sensor[k], frame_id="sensor"))
+    session.flush()
+    events = [text for kind, text in session.drain_events() if kind == "relocate"]
+    assert any("came back from a glitch" in text for text in events), events
+    # seed 1: the glitch at frame 25 moved along the axis only, seen from the odometry alone
+    assert session.counters().glitches_dropped >= 2, events
+    stamps, T_out = session.trajectory()
+    frame = np.searchsorted(capture.stamps_ns, stamps)
+    gt, prior = capture.T_world_sensor_gt[frame], capture.T_world_sensor_odom[frame]
+    err_out = np.linalg.norm(T_out[:, :3, 3] - gt[:, :3, 3], axis=1)
+    err_in = np.linalg.norm(prior[:, :3, 3] - gt[:, :3, 3], axis=1)
+    # every keyframe that is not a glitch: the input is within about 3 cm there, and the refined
+    # pose must stay near it (before the fix: 0.5-1.8 m for every keyframe after a glitch)
+    clean = ~np.isin(frame, glitches)
+    assert err_in[clean].max() < 0.1
+    assert err_out[clean].max() < 0.1, (frame[clean][np.argmax(err_out[clean])], err_out[clean].max())
+    # the glitches themselves (0.6-1.7 m off) are held by the motion across them and their scans
+    assert err_out[~clean].max() < 0.15, err_out[~clean]
+    ate_in, ate_out = np.sqrt(np.mean(err_in ** 2)), np.sqrt(np.mean(err_out ** 2))
+    assert ate_out < 0.25 * ate_in, (ate_out, ate_in)
