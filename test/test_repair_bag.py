@@ -270,3 +270,68 @@ def test_an_existing_output_and_inputs_that_are_not_bags_are_refused_by_name(tmp
     assert dsmnet_main(["repair-bag", str(rec), str(tmp_path / "out"), "--overwrite"]) == 0
     assert dsmnet_main(["repair-bag", str(rec), str(rec), "--overwrite"]) == 2
     assert "is the input bag" in capsys.readouterr().err and _messages(rec) == _messages(tmp_path / "out")
+
+
+def test_split_mcap_files_are_repaired_in_rosbag2_order_and_an_empty_last_one_is_dropped(tmp_path, capsys):
+    from dsmnet_ros.io.bags import default_typestore
+
+    String = default_typestore().types["std_msgs/msg/String"]
+    cut = tmp_path / "rec"
+    cut.mkdir()
+    rng = np.random.default_rng(5)
+    for index in (0, 1, 2, 10):  # the files of a split recording; numeric order, not text order
+        with BagWriter(cut / f"rec_{index}.mcap") as bag:
+            bag.add_topic("/points", CLOUD)
+            bag.add_topic("/note", "std_msgs/msg/String")
+            frames, points = (40, 20_000) if index == 10 else (10, 5_000)  # the last: several 1 MB chunks
+            for i in range(frames):
+                stamp = 1_700_000_000_000_000_000 + (index * 10 + i) * 100_000_000
+                bag.write("/points", stamp, make_cloud(stamp, rng.normal(size=(points, 3))))
+                bag.write("/note", stamp + 1, String(data=f"{index} {i}"))
+    whole = [m for index in (0, 1, 2, 10) for m in _messages(cut / f"rec_{index}.mcap")]
+    last = cut / "rec_10.mcap"
+    data = last.read_bytes()
+    last.write_bytes(data[: int(0.55 * len(data))])  # the file being written at the cut
+    (cut / "rec_11.mcap").write_bytes(b"")  # opened by the recorder, nothing written yet
+    fixed = tmp_path / "fixed"
+    assert dsmnet_main(["repair-bag", str(cut), str(fixed)]) == 0
+    out = capsys.readouterr().out
+    assert "rec_11.mcap: dropped" in out and "rec_10.mcap: cut off" in out and "rec_2.mcap: complete" in out, out
+    info = _info(fixed)
+    assert info["relative_file_paths"] == ["rec_0.mcap", "rec_1.mcap", "rec_2.mcap", "rec_10.mcap"]
+    assert [f["message_count"] for f in info["files"]][:3] == [20, 20, 20]
+    repaired = _messages(fixed)
+    assert 60 + 0.2 * 80 < len(repaired) < 60 + 0.55 * 80, len(repaired)
+    assert repaired == whole[:len(repaired)]  # all of the first three files, then the part before the cut
+    _check_metadata_matches(fixed, repaired)
+
+
+def test_a_leftover_rollback_journal_is_rolled_back_in_the_copy(tmp_path, capsys):
+    import shutil
+    import sqlite3
+
+    rec, cut = tmp_path / "rec", tmp_path / "cut"
+    _write_dir(rec, "sqlite3", points=2_000)
+    original = _messages(rec)
+    (db,) = rec.glob("*.db3")
+    cut.mkdir()
+    con = sqlite3.connect(db, isolation_level=None)
+    con.execute("PRAGMA cache_size=5")  # spill pages of the open transaction into the database file
+    con.execute("BEGIN")
+    con.execute("INSERT INTO messages (topic_id, timestamp, data) SELECT topic_id, timestamp + 4000000000, data "
+                "FROM messages")
+    con.execute("DELETE FROM messages WHERE timestamp < 1700000001000000000")
+    journal = rec / (db.name + "-journal")
+    assert journal.stat().st_size > 0
+    for name in (db.name, journal.name):  # killed with the transaction open
+        shutil.copyfile(rec / name, cut / name)
+    con.execute("ROLLBACK")
+    con.close()
+    fixed = tmp_path / "fixed"
+    assert dsmnet_main(["repair-bag", str(cut), str(fixed)]) == 0
+    out = capsys.readouterr().out
+    assert f"{journal.name}: a rollback journal was left behind" in out, out
+    assert sorted(p.name for p in fixed.iterdir()) == sorted([db.name, "metadata.yaml"])
+    assert _messages(fixed) == original  # the committed state, before the unfinished transaction
+    _check_metadata_matches(fixed, original)
+    assert (cut / journal.name).exists()  # the input is untouched
