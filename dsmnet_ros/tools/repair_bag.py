@@ -20,8 +20,8 @@ A rosbag2 directory (what ``ros2 bag record`` writes) is repaired into a new dir
 Its ``.mcap`` files are repaired one by one as above. Its ``.db3`` (sqlite3) files are copied,
 after sqlite has applied a leftover ``-wal`` or rolled back a leftover ``-journal`` in the copy (the
 input is never written) and ``PRAGMA integrity_check`` has passed; a database that fails it is
-refused, with its name. Its ``metadata.yaml``, which rosbag2 writes only at a split and at a
-clean stop, is missing or stale after a cut, so it is rebuilt from what the files hold: message
+refused, with its name. Its ``metadata.yaml``, which rosbag2 writes when a recording stops
+cleanly, is missing or stale after a cut, so it is rebuilt from what the files hold: message
 counts, per-topic counts, starting time, duration, per-file entries. QoS profiles and type hashes
 come from the storage files themselves; ``ros_distro``, ``custom_data`` and the compression
 settings are kept from the old metadata when it can be read.
@@ -518,7 +518,7 @@ def dir_report(source: Path, target: Path, summary: DirRepairSummary) -> str:
         note = f" ({f.note})" if f.note else ""
         lines.append(f"  {f.name}: {states[f.state]}{note}: {f.messages} messages{where}")
     old = summary.old_message_count
-    meta = {"missing": "missing (rosbag2 writes it at a split and at a clean stop): rebuilt from the files",
+    meta = {"missing": "missing (rosbag2 writes it when a recording stops cleanly): rebuilt from the files",
             "unreadable": "unreadable: rebuilt from the files",
             "stale": f"stale (it said {old if old is not None else '?'} messages, the files hold "
                      f"{summary.messages}): rebuilt from the files",
