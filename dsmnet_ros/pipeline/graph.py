@@ -590,11 +590,17 @@ class PoseGraph:
                                                    gtsam.noiseModel.Gaussian.Information(scan_info)))
         self._add(gtsam.BetweenFactorPose3(key(i), key(m), pose3(np.asarray(T_i_m, dtype=np.float64)),
                                            gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))))
+        self._hand_over(remove, iterations=self.config.loop_iterations)
+
+    def _hand_over(self, remove: list[int], iterations: int = 0) -> None:
+        """Hand the buffered factors and values to iSAM2 while removing the factors ``remove``,
+        run ``iterations`` more iSAM2 updates, and refresh every estimate."""
+        gtsam = _gtsam()
         self._isam.update(self._graph, self._values, remove)
         self._n_factors += self._graph.size()
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
-        for _ in range(self.config.loop_iterations):
+        for _ in range(iterations):
             self._isam.update()
         self._refresh()
 
@@ -611,11 +617,7 @@ class PoseGraph:
         noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(sig), self._odometry_kernel)
         self._odom_factor[j] = self._add(gtsam.BetweenFactorPose3(key(i), key(j), pose3(step), noise))
         self._odom_sigmas[j] = sig
-        self._isam.update(self._graph, self._values, remove)
-        self._n_factors += self._graph.size()
-        self._graph = gtsam.NonlinearFactorGraph()
-        self._values = gtsam.Values()
-        self._refresh()
+        self._hand_over(remove)
 
     def relocate(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> np.ndarray:
         """Re-localise keyframe ``j`` (already handed to iSAM2): the input jumped between ``i``
@@ -676,13 +678,7 @@ class PoseGraph:
         if back is None:
             self._segment_T.append(offset)
             self._values.insert(segment_key(segment), pose3(offset))
-        self._isam.update(self._graph, self._values, remove)
-        self._n_factors += self._graph.size()
-        self._graph = gtsam.NonlinearFactorGraph()
-        self._values = gtsam.Values()
-        for _ in range(self.config.loop_iterations):
-            self._isam.update()
-        self._refresh()
+        self._hand_over(remove, iterations=self.config.loop_iterations)
         jump = orthonormalize(self._segment_T[segment] @ invert(self._segment_T[self._segment[i]]))
         self.relocations.append((i, j, jump))
         return jump
