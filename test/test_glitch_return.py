@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dsmnet_ros.eval import suite
-from dsmnet_ros.geometry.se3 import exp_se3
+from dsmnet_ros.geometry.se3 import exp_se3, invert
 from dsmnet_ros.odometry.drift import PoseNoiseModel, noisy_poses
 
 
@@ -54,3 +54,54 @@ def test_the_keyframes_after_a_corridor_glitch_come_back_to_the_input(seed):
     assert err_out[~clean].max() < 0.15, err_out[~clean]
     ate_in, ate_out = np.sqrt(np.mean(err_in ** 2)), np.sqrt(np.mean(err_out ** 2))
     assert ate_out < 0.25 * ate_in, (ate_out, ate_in)
+
+
+def _straight(n: int, step_m: float = 0.5) -> np.ndarray:
+    return np.array([exp_se3(np.array([0.0, 0.0, 0.0, step_m * k, 0.0, 0.0])) for k in range(n)])
+
+
+def test_came_back_follows_the_prediction_and_refuses_what_it_cannot_tell():
+    from dsmnet_ros.pipeline.core import _came_back
+
+    gt = _straight(3)
+    T_cv = gt[2]
+    glitched = exp_se3(np.array([0.0, 0.0, 0.0, 0.0, 0.6, 0.0])) @ gt[2]  # 0.6 m to the side
+    assert _came_back(T_cv, gt[2], glitched)      # the prediction sits at the return
+    assert not _came_back(T_cv, glitched, gt[2])  # ... not at the glitch
+    # the two hypotheses 5 cm / 0.5 deg apart: the prediction's own error would decide
+    near = exp_se3(np.array([0.0, 0.0, np.radians(0.5), 0.0, 0.05, 0.0])) @ gt[2]
+    assert not _came_back(T_cv, gt[2], near)
+    # a prediction half-way between the two is not a return either
+    half = exp_se3(np.array([0.0, 0.0, 0.0, 0.0, 0.3, 0.0])) @ gt[2]
+    assert not _came_back(half, gt[2], glitched)
+    # by rotation alone (a 5 deg yaw glitch about the sensor)
+    turned = gt[2] @ exp_se3(np.array([0.0, 0.0, np.radians(5.0), 0.0, 0.0, 0.0]))
+    assert _came_back(T_cv, gt[2], turned) and not _came_back(T_cv, turned, gt[2])
+
+
+def test_drop_input_and_bridge_odometry_take_a_glitch_out_of_the_graph():
+    """Odometry-only graph along a line, keyframe 5's input 0.5 m to the side: with its input
+    dropped and keyframe 6's odometry bridged from 4, keyframe 5 sits on the motion across it
+    and 6..9 are where their input says, not carried off by the step out of the glitch."""
+    from dsmnet_ros.config import GraphConfig
+    from dsmnet_ros.pipeline.graph import PoseGraph, odometry_sigmas
+
+    gt = _straight(10)
+    odom = gt.copy()
+    odom[5] = exp_se3(np.array([0.0, 0.0, 0.0, 0.0, 0.5, 0.0])) @ odom[5]
+    config = GraphConfig()
+    graph = PoseGraph(config)
+    for T in odom:
+        graph.add_keyframe(T)
+    graph.update()
+    before = graph.estimates()
+    assert np.linalg.norm(before[5][:3, 3] - gt[5][:3, 3]) > 0.3  # the glitch is in the graph
+    graph.bridge_odometry(4, 6)
+    across = invert(graph.estimate(4)) @ graph.estimate(6)
+    half = exp_se3(0.5 * np.array([0.0, 0.0, 0.0, *across[:3, 3]]))
+    graph.drop_input(5, 4, half, 3.0 * odometry_sigmas(across, config))
+    after = graph.estimates()
+    assert graph.dropped == {5}
+    assert np.linalg.norm(after[5][:3, 3] - gt[5][:3, 3]) < 0.02, after[5][:3, 3]
+    for k in range(6, 10):
+        assert np.linalg.norm(after[k][:3, 3] - gt[k][:3, 3]) < 0.02, (k, after[k][:3, 3])
