@@ -993,10 +993,14 @@ class RefinerCore:
             return False
         i_spike, j_spike, jump = self.graph.relocations[-1]
         # a glitch of one keyframe: the return is measured from the keyframe before it (the
-        # glitch's pose is about to be dropped, and would carry j along wherever it goes)
+        # glitch's pose is about to be dropped, and would carry j along wherever it goes), as the
+        # input's own step across the glitch (against that keyframe's estimate, it froze in
+        # wherever the glitch's re-localisation had pulled the estimate meanwhile: train street#3,
+        # 0.28 m)
         one = j_spike == j - 1 and i_spike == j - 2
         i = j - 2 if one else j - 1
-        self.graph.relocate(i, j, invert(self.graph.estimate(i)) @ back, a.information)
+        T_i = self.graph.T_input(i) if one else self.graph.estimate(i)
+        self.graph.relocate(i, j, invert(T_i) @ back, a.information)
         self.counters.relocations += 1
         self._event("relocate", f"keyframe {j}: the input came back from a glitch of "
                     f"{np.linalg.norm(jump[:3, 3]):.2f} m (inliers {ratio_j:.0%} -> {a.inlier_ratio:.0%} "

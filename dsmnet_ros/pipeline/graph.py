@@ -612,6 +612,10 @@ class PoseGraph:
         if self._graph.size() or self._values.size():
             self.update()
         remove = [] if self._odom_factor[j] < 0 else [self._odom_factor[j]]
+        if j in self._discrepancy_of:
+            # the step out of the glitch is not the input's jitter or drift (kept, it loosened the
+            # anchors for the rest of the drive: train corridor#3, 0.13 m off a 2 cm input)
+            self._discrepancies[self._discrepancy_of[j]] = np.zeros(6)
         step = invert(self._T_odom[i]) @ self._T_odom[j]
         sig = odometry_sigmas(step, self.config)
         noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(sig), self._odometry_kernel)
