@@ -9,6 +9,14 @@ Each input is derived from the simulated scene's ground-truth trajectory:
 - ``scale09`` / ``scale11``: wheel odometry whose every step is 0.9x / 1.1x too long;
 - ``yawdrift``: a heading that drifts by 0.1 deg per frame.
 
+Glitches of other shapes (not in the default run; ``--inputs glitch2 glitchx glitchrot
+glitchbig``), each on the good stack, one frame in 50 from frame 25:
+
+- ``glitch2``: two consecutive frames 0.5 m / 5 deg off;
+- ``glitchx``: 0.3 m along the sensor's own x axis only (a corridor's axis when walking);
+- ``glitchrot``: 3 deg of yaw about the sensor, no translation;
+- ``glitchbig``: 2 m / 20 deg off.
+
 Every case runs through ``dsmnet_ros.eval.suite.run_case``, as the suite does, and is judged by
 the suite's never-harm rule (refined ATE <= 1.02x input, raw-cloud F >= input F - 0.01). Training
 seeds only: these are for finding failures, not for a table to tune on.
@@ -32,6 +40,7 @@ sys.path.insert(0, str(REPO))
 from dsmnet_ros.threads import limit_blas_threads  # noqa: E402
 
 INPUTS = ("glitch", "jump", "stall", "scale09", "scale11", "yawdrift")
+GLITCHES = ("glitch2", "glitchx", "glitchrot", "glitchbig")
 
 
 def derive(capture, kind: str, seed: int):
@@ -40,11 +49,22 @@ def derive(capture, kind: str, seed: int):
     from dsmnet_ros.odometry.drift import PoseNoiseModel, noisy_poses
 
     gt = capture.T_world_sensor_gt
-    if kind in ("glitch", "jump", "stall"):
+    if kind in ("glitch", "jump", "stall") + GLITCHES:
         T = noisy_poses(gt, seed=seed + 77, model=PoseNoiseModel(0.01, 0.1))
+        world_glitch = exp_se3(np.array([0.0, 0.0, np.radians(5.0), 0.5, -0.3, 0.1]))
         if kind == "glitch":
             for k in range(25, len(T), 50):
-                T[k] = exp_se3(np.array([0.0, 0.0, np.radians(5.0), 0.5, -0.3, 0.1])) @ T[k]
+                T[k] = world_glitch @ T[k]
+        elif kind in GLITCHES:
+            for k in range(25, len(T), 50):
+                if kind == "glitch2":
+                    T[k:k + 2] = world_glitch @ T[k:k + 2]
+                elif kind == "glitchx":
+                    T[k] = T[k] @ exp_se3(np.array([0.0, 0.0, 0.0, 0.3, 0.0, 0.0]))
+                elif kind == "glitchrot":
+                    T[k] = T[k] @ exp_se3(np.array([0.0, 0.0, np.radians(3.0), 0.0, 0.0, 0.0]))
+                else:
+                    T[k] = exp_se3(np.array([0.0, 0.0, np.radians(20.0), 2.0, -1.0, 0.2])) @ T[k]
         elif kind == "jump":
             h = len(T) // 2
             T[h:] = exp_se3(np.array([0.0, 0.0, np.radians(3.0), 0.5, 0.3, 0.0])) @ T[h:]
@@ -61,7 +81,7 @@ def derive(capture, kind: str, seed: int):
             step[:3, 3] *= factor
             T[k] = T[k - 1] @ step @ turn
     else:
-        raise SystemExit(f"unknown input {kind!r}; choose from {', '.join(INPUTS)}")
+        raise SystemExit(f"unknown input {kind!r}; choose from {', '.join(INPUTS + GLITCHES)}")
     return dataclasses.replace(capture, T_world_sensor_odom=T, name=capture.name.replace("/gt", "/" + kind))
 
 
@@ -69,7 +89,7 @@ def main() -> int:
     limit_blas_threads()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenes", nargs="*", default=["street", "loop", "corridor", "object"])
-    parser.add_argument("--inputs", nargs="*", default=list(INPUTS), choices=INPUTS)
+    parser.add_argument("--inputs", nargs="*", default=list(INPUTS), choices=INPUTS + GLITCHES)
     parser.add_argument("--seeds", nargs="*", type=int, default=[1, 2, 3], help="training seeds (default 1 2 3)")
     parser.add_argument("--backend", default="gicp")
     parser.add_argument("--out", default="docs/bench_adversarial", help="path stem for .md/.json")

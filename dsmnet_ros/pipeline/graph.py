@@ -606,12 +606,15 @@ class PoseGraph:
 
     def bridge_odometry(self, i: int, j: int) -> None:
         """Replace the odometry factor into keyframe ``j`` by one from keyframe ``i`` (its input's
-        step from there, with the configured sigmas of that step): the keyframe between was a
-        glitch of the input, and the step out of it carries the glitch back."""
+        step from there, with the configured sigmas of that step), and drop the registrations of
+        the step into ``j``: the keyframe between was a glitch of the input, and the step out of
+        it carries the glitch back."""
         gtsam = _gtsam()
         if self._graph.size() or self._values.size():
             self.update()
-        remove = [] if self._odom_factor[j] < 0 else [self._odom_factor[j]]
+        # the step's registrations too: they were measured against the glitch's pose
+        remove = ([] if self._odom_factor[j] < 0 else [self._odom_factor[j]]) + self._step_factors.pop(j, [])
+        self._step_measured.pop(j, None)
         if j in self._discrepancy_of:
             # the step out of the glitch is not the input's jitter or drift (kept, it loosened the
             # anchors for the rest of the drive: train corridor#3, 0.13 m off a 2 cm input)
