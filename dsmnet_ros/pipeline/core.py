@@ -893,12 +893,10 @@ class RefinerCore:
             if not bridged and back is None and j in registered_whole:
                 continue  # registered in full: the scan and the odometry agreed
             # constant velocity, by time: a stall missed the motion of every frame it held
-            dt_prev = self._traj_stamps[j - 1] - self._traj_stamps[j - 2]
-            dt = self._traj_stamps[j] - self._traj_stamps[j - 1]
-            if dt_prev <= 0 or dt <= 0:
+            T_cv = self._predict_from(j - 1, j)
+            if T_cv is None:
                 continue
             T_prev = self.graph.estimate(j - 1)
-            T_cv = T_prev @ _scaled_step(invert(self.graph.estimate(j - 2)) @ T_prev, dt / dt_prev)
             # the motion says it came back: the constant-velocity prediction lies at its pose under
             # the segment from before, not under the glitch's. Along a corridor's axis the scan
             # cannot tell the two apart, and the return would keep the glitch's offset for good
@@ -933,12 +931,14 @@ class RefinerCore:
                 continue
             ratio_j = self._inliers(j, estimates[j], target)
             ratio_i = self._inliers(j - 1, T_prev, target)
-            if came_back and self._relocate_return(k, T_prev, T_cv, target, ratio_i, ratio_j, motion=True):
+            if came_back and back is not None and self._relocate_return(k, back, T_prev, T_cv, target, ratio_i,
+                                                                        ratio_j, motion=True):
                 relocated = True
                 continue
             if ratio_j >= g.relocate_trigger * ratio_i:
                 continue
-            if self._relocate_return(k, T_prev, T_cv, target, ratio_i, ratio_j):
+            if (self._relocate_return(k, back, T_prev, T_cv, target, ratio_i, ratio_j) if back is not None
+                    else self._relocate_past_glitch(k, target, ratio_i, ratio_j)):
                 relocated = True
                 continue
             around = range(max(0, j - g.relocate_submap_keyframes), j)
@@ -968,10 +968,11 @@ class RefinerCore:
                         f"(inliers {ratio_j:.0%} -> {ratio:.0%}, its predecessor {ratio_i:.0%}); "
                         "re-localised, the input after it re-based")
 
-    def _relocate_return(self, k: Keyframe, T_prev: np.ndarray, T_cv: np.ndarray, target, ratio_i: float,
-                         ratio_j: float, *, motion: bool = False) -> bool:
-        """Re-localise keyframe ``k`` at its own input pose under the segment from before the
-        latest re-localisation, when that is where its scan fits: the input came back from a
+    def _relocate_return(self, k: Keyframe, back: np.ndarray, T_prev: np.ndarray, T_cv: np.ndarray, target,
+                         ratio_i: float, ratio_j: float, *, motion: bool = False) -> bool:
+        """Re-localise keyframe ``k`` at ``back``, its own input pose under the segment from before
+        the latest re-localisation (:meth:`PoseGraph.return_hypothesis`), when that is where its
+        scan fits: the input came back from a
         glitch (one keyframe, or a few, far off), and the odometry itself says where. The wide
         search is not needed then, and where a corridor's axis leaves it free, its GICP slides
         and does not converge (train corridor glitches: the return kept the glitch's offset,
@@ -980,14 +981,9 @@ class RefinerCore:
         there need only fit about as well as at the estimate."""
         g = self.config.graph
         j = k.index
-        back = self.graph.return_hypothesis(j)
-        if back is None:
-            return self._relocate_past_glitch(k, target, ratio_i, ratio_j)
         if not self._heading_agrees(T_prev, T_cv, back):
             return False
-        a = align(self.map.cloud(j).astype(np.float64), back, target, max_distance_m=g.loop_inlier_distance_m,
-                  point_sigma_m=g.registration_point_sigma_m, effective_points=g.loop_effective_points,
-                  max_points=g.registration_max_points)
+        a = self._scan_fit(j, back, target)
         factor = RETURN_MIN_FACTOR if motion else g.relocate_min_factor
         if a.inlier_ratio < max(factor * ratio_j, g.relocate_min_fraction * ratio_i):
             return False
@@ -1043,9 +1039,7 @@ class RefinerCore:
         T_cv = self._predict_from(j - 2, j)
         if T_cv is None or not _came_back(T_cv, T_skip, self.graph.estimate(j)):
             return False
-        a = align(self.map.cloud(j).astype(np.float64), T_skip, target, max_distance_m=g.loop_inlier_distance_m,
-                  point_sigma_m=g.registration_point_sigma_m, effective_points=g.loop_effective_points,
-                  max_points=g.registration_max_points)
+        a = self._scan_fit(j, T_skip, target)
         if a.inlier_ratio < max(g.relocate_min_factor * ratio_j, g.relocate_min_fraction * ratio_i):
             return False
         # j's input is right, in the segment it is in: only its odometry step, out of the glitch, is not
@@ -1072,13 +1066,11 @@ class RefinerCore:
         t = self._traj_stamps
         if not t[m - 2] < t[m - 1] < t[m] < t[j]:
             return False
-        T_a, T_b = self.graph.T_odom(m - 2), self.graph.T_odom(m - 1)
-        motion = invert(T_a) @ T_b
-        dt = t[m - 1] - t[m - 2]
-        off_m = invert(T_b @ _scaled_step(motion, (t[m] - t[m - 1]) / dt)) @ self.graph.T_odom(m)
-        off_j = invert(T_b @ _scaled_step(motion, (t[j] - t[m - 1]) / dt)) @ self.graph.T_odom(j)
-        glitch_m, glitch_deg = float(np.linalg.norm(off_m[:3, 3])), rotation_angle_deg(off_m[:3, :3])
-        back_m, back_deg = float(np.linalg.norm(off_j[:3, 3])), rotation_angle_deg(off_j[:3, :3])
+        P_m = self._predict_from(m - 1, m, pose=self.graph.T_odom)
+        P_j = self._predict_from(m - 1, j, pose=self.graph.T_odom)
+        assert P_m is not None and P_j is not None  # the stamps are in order (checked above)
+        glitch_m, glitch_deg = _size(invert(P_m) @ self.graph.T_odom(m))
+        back_m, back_deg = _size(invert(P_j) @ self.graph.T_odom(j))
         if not (glitch_m > GLITCH_MIN_M or glitch_deg > GLITCH_MIN_DEG):
             return False
         if back_m > 0.25 * glitch_m + 0.05 or back_deg > 0.25 * glitch_deg + 1.0:
@@ -1090,9 +1082,10 @@ class RefinerCore:
                     f"its input dropped, keyframe {j} bridged to {m - 1}")
         return True
 
-    def _predict_from(self, i: int, j: int) -> np.ndarray | None:
-        """Keyframe ``j``'s pose as the motion from keyframe ``i - 1`` to ``i`` (graph estimates)
-        goes on to ``j``'s stamp at constant velocity; None without two earlier keyframes or with
+    def _predict_from(self, i: int, j: int, pose=None) -> np.ndarray | None:
+        """Keyframe ``j``'s pose as the motion from keyframe ``i - 1`` to ``i`` goes on to ``j``'s
+        stamp at constant velocity, with the poses ``pose(index)`` gives (the graph's estimates
+        unless told; the input's, ``graph.T_odom``); None without two earlier keyframes or with
         stamps out of order."""
         if i < 1 or j <= i:
             return None
@@ -1100,8 +1093,18 @@ class RefinerCore:
         dt_before, dt = t[i] - t[i - 1], t[j] - t[i]
         if dt_before <= 0 or dt <= 0:
             return None
-        T_i = self.graph.estimate(i)
-        return T_i @ _scaled_step(invert(self.graph.estimate(i - 1)) @ T_i, dt / dt_before)
+        pose = pose or self.graph.estimate
+        T_i = pose(i)
+        return T_i @ _scaled_step(invert(pose(i - 1)) @ T_i, dt / dt_before)
+
+    def _scan_fit(self, j: int, T_map_j: np.ndarray, target):
+        """Keyframe ``j``'s scan at ``T_map_j`` against ``target`` as a verified loop is judged
+        (``graph.loop_inlier_distance_m``, the registration's point sigma, a loop's effective
+        points): inlier ratio and information, :func:`align`."""
+        g = self.config.graph
+        return align(self.map.cloud(j).astype(np.float64), T_map_j, target, max_distance_m=g.loop_inlier_distance_m,
+                     point_sigma_m=g.registration_point_sigma_m, effective_points=g.loop_effective_points,
+                     max_points=g.registration_max_points)
 
     def _heading_agrees(self, T_prev: np.ndarray, T_cv: np.ndarray, T_found: np.ndarray) -> bool:
         """Whether ``T_found`` lies where the constant-velocity prediction ``T_cv`` from the
@@ -1172,6 +1175,11 @@ class RefinerCore:
         return self._points_out(voxels.points), voxels.counts
 
 
+def _size(T: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) of the relative pose ``T``."""
+    return float(np.linalg.norm(T[:3, 3])), rotation_angle_deg(T[:3, :3])
+
+
 def _came_back(T_cv: np.ndarray, T_back: np.ndarray, T_now: np.ndarray) -> bool:
     """Whether the constant-velocity prediction ``T_cv`` puts a keyframe at ``T_back`` (its input
     pose if the input came back from a glitch) rather than at ``T_now`` (where it is under the
@@ -1181,11 +1189,9 @@ def _came_back(T_cv: np.ndarray, T_back: np.ndarray, T_now: np.ndarray) -> bool:
     (a walker's heading sways more than a prediction over a few frames keeps). Otherwise, where
     they are at least 1 deg apart, by rotation alike (plus 0.5 deg). Closer than that, the
     prediction's own error would decide: False."""
-    apart = invert(T_now) @ T_back
-    apart_m, apart_deg = float(np.linalg.norm(apart[:3, 3])), rotation_angle_deg(apart[:3, :3])
-    to_back, to_now = invert(T_cv) @ T_back, invert(T_cv) @ T_now
-    back_m, back_deg = float(np.linalg.norm(to_back[:3, 3])), rotation_angle_deg(to_back[:3, :3])
-    now_m, now_deg = float(np.linalg.norm(to_now[:3, 3])), rotation_angle_deg(to_now[:3, :3])
+    apart_m, apart_deg = _size(invert(T_now) @ T_back)
+    back_m, back_deg = _size(invert(T_cv) @ T_back)
+    now_m, now_deg = _size(invert(T_cv) @ T_now)
     if apart_m > 0.1:
         return bool(back_m <= 0.25 * apart_m + 0.05 and back_m < now_m and back_deg <= now_deg + 1.0)
     if apart_deg > 1.0:

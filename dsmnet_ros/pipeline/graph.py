@@ -566,11 +566,7 @@ class PoseGraph:
         gtsam = _gtsam()
         if self._graph.size() or self._values.size():
             self.update()  # the buffer first: its factors' indices are counted from what iSAM2 holds
-        remove = ([] if self._odom_factor[m] < 0 else [self._odom_factor[m]]) + self._step_factors.pop(m, [])
-        self._step_measured.pop(m, None)
-        self._odom_factor[m] = -1
-        if m in self._discrepancy_of:
-            self._discrepancies[self._discrepancy_of[m]] = np.zeros(6)
+        remove = self._detach_step(m)
         remove += [a[4] for a in self._anchors if a[0] == m]
         self._anchors = [a for a in self._anchors if a[0] != m]
         self._dropped.add(m)
@@ -592,6 +588,17 @@ class PoseGraph:
                                            gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigmas, dtype=np.float64))))
         self._hand_over(remove, iterations=self.config.loop_iterations)
 
+    def _detach_step(self, j: int) -> list[int]:
+        """Take the step into keyframe ``j`` out of the graph: returns the factors to remove (its
+        odometry factor and the step's registrations), forgets the measured step and zeroes its
+        step error in the drift statistics. The caller adds what replaces them."""
+        remove = ([] if self._odom_factor[j] < 0 else [self._odom_factor[j]]) + self._step_factors.pop(j, [])
+        self._step_measured.pop(j, None)
+        self._odom_factor[j] = -1
+        if j in self._discrepancy_of:
+            self._discrepancies[self._discrepancy_of[j]] = np.zeros(6)
+        return remove
+
     def _hand_over(self, remove: list[int], iterations: int = 0) -> None:
         """Hand the buffered factors and values to iSAM2 while removing the factors ``remove``,
         run ``iterations`` more iSAM2 updates, and refresh every estimate."""
@@ -612,13 +619,10 @@ class PoseGraph:
         gtsam = _gtsam()
         if self._graph.size() or self._values.size():
             self.update()
-        # the step's registrations too: they were measured against the glitch's pose
-        remove = ([] if self._odom_factor[j] < 0 else [self._odom_factor[j]]) + self._step_factors.pop(j, [])
-        self._step_measured.pop(j, None)
-        if j in self._discrepancy_of:
-            # the step out of the glitch is not the input's jitter or drift (kept, it loosened the
-            # anchors for the rest of the drive: train corridor#3, 0.13 m off a 2 cm input)
-            self._discrepancies[self._discrepancy_of[j]] = np.zeros(6)
+        # the step's registrations too: they were measured against the glitch's pose; and the
+        # step out of the glitch is not the input's jitter or drift (kept in the statistics, it
+        # loosened the anchors for the rest of the drive: train corridor#3, 0.13 m off a 2 cm input)
+        remove = self._detach_step(j)
         step = invert(self._T_odom[i]) @ self._T_odom[j]
         sig = odometry_sigmas(step, self.config)
         noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(sig), self._odometry_kernel)
@@ -664,13 +668,9 @@ class PoseGraph:
             # of its own would hang on this one registered step alone, and that step's small
             # rotation error swung the rest of the path (train street spikes: 0.3 m by the end)
             segment = back
-        remove = ([] if self._odom_factor[j] < 0 else [self._odom_factor[j]]) + self._step_factors.pop(j, [])
-        self._step_measured.pop(j, None)
-        self._odom_factor[j] = -1
-        if j in self._discrepancy_of:
-            # the jump is not the input's jitter or drift: against the re-based input, the step
-            # measured here has no error
-            self._discrepancies[self._discrepancy_of[j]] = np.zeros(6)
+        # the jump is not the input's jitter or drift: against the re-based input, the step
+        # measured here has no error
+        remove = self._detach_step(j)
         factor = gtsam.BetweenFactorPose3(key(i), key(j), pose3(T_i_j), gtsam.noiseModel.Gaussian.Information(info))
         self._relocation_factor[j] = (self._add(factor), i, T_i_j.copy(), scan_info)
         old = self._anchors
