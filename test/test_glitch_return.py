@@ -25,17 +25,9 @@ def glitched(capture, seed: int):
 
 @pytest.mark.parametrize("seed", [1, 3])  # 1: a return inside the glitch's window; 3: along the axis
 def test_the_keyframes_after_a_corridor_glitch_come_back_to_the_input(seed):
-    from dsmnet_ros.pipeline.records import CloudRecord, OdometryRecord
-    from dsmnet_ros.pipeline.session import RefinerSession
-
     capture, _ = suite.simulate_scene("corridor", seed, "train", "gt")
     capture, glitches = glitched(capture, seed)
-    session = RefinerSession(suite.suite_config("corridor", "gicp"))
-    for k, stamp in enumerate(capture.stamps_ns):
-        session.add_odometry(OdometryRecord(int(stamp), capture.T_world_sensor_odom[k], frame_id="odom",
-                                            child_frame_id="sensor"))
-        session.add_cloud(CloudRecord(int(stamp), capture.points_sensor[k], frame_id="sensor"))
-    session.flush()
+    session, _ = suite.refine_capture(capture, suite.suite_config("corridor", "gicp"))
     events = [text for kind, text in session.drain_events() if kind == "relocate"]
     assert any("came back from a glitch" in text for text in events), events
     # seed 1: the glitch at frame 25 moved along the axis only, seen from the odometry alone

@@ -155,22 +155,29 @@ def raw_fscore(capture: EvalCapture, stamps_ns: np.ndarray, T_world_sensor: np.n
     return fscore_within(fused, capture.gt_points, tau)
 
 
-def run_case(capture: EvalCapture, scene: str, backend: str, *, seed: int, odometry: str,
-             overrides: dict[str, Any] | None = None) -> SuiteRow:
-    """Drive a refiner session over one capture (as ``refine-bag`` and the benchmark do: odometry
-    first, then the cloud, in the sensor frame) and score it."""
+def refine_capture(capture: EvalCapture, config) -> tuple[Any, list]:
+    """Drive a refiner session with ``config`` over one capture, as ``refine-bag`` and the
+    benchmark do (odometry first, then the cloud, in the sensor frame), and flush it: returns the
+    session and its window outputs."""
     from dsmnet_ros.pipeline.records import CloudRecord, OdometryRecord
     from dsmnet_ros.pipeline.session import RefinerSession
 
-    row = SuiteRow(case=capture.name, scene=scene, odometry=odometry, backend=backend, seed=seed)
-    t0 = time.perf_counter()
-    session = RefinerSession(suite_config(scene, backend, overrides))
+    session = RefinerSession(config)
     outputs = []
     for k, stamp in enumerate(capture.stamps_ns):
         outputs += session.add_odometry(OdometryRecord(int(stamp), capture.T_world_sensor_odom[k],
                                                        frame_id="odom", child_frame_id="sensor"))
         outputs += session.add_cloud(CloudRecord(int(stamp), capture.points_sensor[k], frame_id="sensor"))
     outputs += session.flush()
+    return session, outputs
+
+
+def run_case(capture: EvalCapture, scene: str, backend: str, *, seed: int, odometry: str,
+             overrides: dict[str, Any] | None = None) -> SuiteRow:
+    """Refine one capture (:func:`refine_capture`) and score it."""
+    row = SuiteRow(case=capture.name, scene=scene, odometry=odometry, backend=backend, seed=seed)
+    t0 = time.perf_counter()
+    session, outputs = refine_capture(capture, suite_config(scene, backend, overrides))
     row.wall_s = time.perf_counter() - t0
     stamps, T_out = session.trajectory()
     index = {int(s): i for i, s in enumerate(capture.stamps_ns)}

@@ -910,7 +910,7 @@ class RefinerCore:
             if bridged and not came_back:
                 assert step is not None  # for the type checker
                 T_i_j, information, off_sigma = step
-                if self._heading_agrees(T_prev, T_cv, T_prev @ T_i_j):
+                if self._heading_agrees(T_prev, T_cv, T_prev @ T_i_j) and self._input_left_its_motion(j, T_i_j):
                     offset = self.graph.relocate(j - 1, j, T_i_j, information)
                     self.counters.relocations += 1
                     relocated = True
@@ -1082,6 +1082,26 @@ class RefinerCore:
                     f"its input dropped, keyframe {j} bridged to {m - 1}")
         return True
 
+    def _input_left_its_motion(self, j: int, T_i_j: np.ndarray) -> bool:
+        """Whether the input, and not the registration ``T_i_j`` of the step into keyframe ``j``,
+        is what left the motion (:func:`_left_the_motion`, against the input's own
+        constant-velocity prediction from the two keyframes before). A jump of the odometry
+        stack is a jump of its own motion; a white-noise input whose registration slid 0.57 m
+        along a corridor's axis (38 spreads off the steps before) was on its motion within
+        0.2 m, and its false re-localisation left the keyframe 0.38 m off (train corridor#2
+        gt+noise: ATE 0.089 -> 0.091 m, F of the raw clouds 0.685 where 0.733 is kept)."""
+        P = self._predict_from(j - 1, j, pose=self.graph.T_odom)
+        if P is None:
+            return True  # stamps out of order: the registration's spreads decide, as before
+        T_in, T_reg = self.graph.T_odom(j), self.graph.T_odom(j - 1) @ T_i_j
+        left = _left_the_motion(P, T_in, T_reg)
+        if not left:
+            (apart_m, apart_deg), (in_m, in_deg) = _size(invert(T_in) @ T_reg), _size(invert(P) @ T_in)
+            self._event("relocate", f"keyframe {j}: its registration is {apart_m:.2f} m / {apart_deg:.1f} deg off "
+                        f"the input, but the input is on its own motion ({in_m:.2f} m / {in_deg:.1f} deg off it); "
+                        "not re-localised")
+        return left
+
     def _predict_from(self, i: int, j: int, pose=None) -> np.ndarray | None:
         """Keyframe ``j``'s pose as the motion from keyframe ``i - 1`` to ``i`` goes on to ``j``'s
         stamp at constant velocity, with the poses ``pose(index)`` gives (the graph's estimates
@@ -1197,6 +1217,21 @@ def _came_back(T_cv: np.ndarray, T_back: np.ndarray, T_now: np.ndarray) -> bool:
     if apart_deg > 1.0:
         return bool(back_deg <= 0.25 * apart_deg + 0.5 and back_deg < now_deg)
     return False
+
+
+def _left_the_motion(T_pred: np.ndarray, T_in: np.ndarray, T_reg: np.ndarray) -> bool:
+    """Whether the input pose ``T_in`` left the motion ``T_pred`` predicts (from the input's own
+    poses before) rather than the registered pose ``T_reg``: ``T_pred`` nearer ``T_reg`` than
+    ``T_in``, by translation where the two are more than 10 cm apart, else by rotation where
+    they are more than 1 deg apart. Closer than that: True (nothing to tell them apart by)."""
+    apart_m, apart_deg = _size(invert(T_in) @ T_reg)
+    reg_m, reg_deg = _size(invert(T_pred) @ T_reg)
+    in_m, in_deg = _size(invert(T_pred) @ T_in)
+    if apart_m > 0.1:
+        return bool(reg_m < in_m)
+    if apart_deg > 1.0:
+        return bool(reg_deg < in_deg)
+    return True
 
 
 def _scaled_step(T: np.ndarray, factor: float) -> np.ndarray:
