@@ -151,6 +151,9 @@ def test_a_full_queue_counts_its_drops_once_not_again_as_transport_gaps(tmp_path
         driver.close()
         rc, log = stop_refiner(proc, log_path)
     assert rc == 0, log
+    # the warning says what to change: the keyframe spacing, with its current value
+    assert "worker is behind: dropped the oldest queued cloud" in log, log
+    assert "keyframes.min_translation_m=0.05" in log, log
 
 
 def test_a_malformed_cloud_in_its_slot_is_counted_once_not_also_as_a_transport_gap(tmp_path):

@@ -317,8 +317,15 @@ class RefinerNode(Node):
         if self._queues.put(item) is not None:
             self._count_drop("queue_full")
             option = "cloud_queue_size" if what == "cloud" else "odom_queue_size"
+            hint = ""
+            if what == "cloud":
+                k = self.config.keyframes
+                # each keyframe costs a share of a window; fewer of them is what keeps pace
+                hint = (f"; fewer keyframes keep pace: keyframes.min_translation_m={k.min_translation_m:g} "
+                        f"(e.g. 2.0 at street speed), keyframes.min_rotation_deg={k.min_rotation_deg:g} "
+                        "(docs/NODE.md, Benchmark)")
             self._warn("queue_full", f"worker is behind: dropped the oldest queued {what} "
-                       f"(input.{option}={capacity})")
+                       f"(input.{option}={capacity}){hint}")
 
     def _on_static_transform(self, parent: str, child: str, T_parent_child: np.ndarray) -> None:
         if self.session.add_static_transform(parent, child, T_parent_child):
