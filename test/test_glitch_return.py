@@ -97,3 +97,32 @@ def test_drop_input_and_bridge_odometry_take_a_glitch_out_of_the_graph():
     assert np.linalg.norm(after[5][:3, 3] - gt[5][:3, 3]) < 0.02, after[5][:3, 3]
     for k in range(6, 10):
         assert np.linalg.norm(after[k][:3, 3] - gt[k][:3, 3]) < 0.02, (k, after[k][:3, 3])
+
+
+def test_a_yaw_glitch_about_the_sensor_is_dropped_where_the_vehicle_accelerates():
+    """A good input (1 cm / 0.1 deg) whose frame 25, 75, ... is turned 3 deg about the sensor,
+    then right again. Two keyframes out, the input's own constant-velocity prediction is 10-15 cm
+    off while the car accelerates, so a return judged by translation too was missed, the return
+    was taken for a jump, and the rest of the drive sat on a segment of its own (train street#2:
+    ATE 0.018 -> 0.040 m; loop#2 0.018 -> 0.109 m). "Back" now allows a tenth of the input's
+    path over the two steps more (``RefinerCore._input_out_and_back``)."""
+    from dsmnet_ros.eval.metrics import ate_rmse
+
+    capture, _ = suite.simulate_scene("street", 2, "train", "gt")
+    T = noisy_poses(capture.T_world_sensor_gt, seed=2 + 77, model=PoseNoiseModel(0.01, 0.1))
+    for k in range(25, len(T), 50):
+        T[k] = T[k] @ exp_se3(np.array([0.0, 0.0, np.radians(3.0), 0.0, 0.0, 0.0]))
+    capture.T_world_sensor_odom = T
+    session, _ = suite.refine_capture(capture, suite.suite_config("street", "gicp"))
+    events = [text for kind, text in session.drain_events() if kind == "relocate"]
+    assert any("a glitch of the input" in text for text in events), events
+    assert session.counters().glitches_dropped >= 1, events
+    stamps, T_out = session.trajectory()
+    frame = np.searchsorted(capture.stamps_ns, stamps)
+    gt, prior = capture.T_world_sensor_gt[frame], capture.T_world_sensor_odom[frame]
+    ate_in, ate_out = ate_rmse(prior, gt), ate_rmse(T_out, gt)
+    assert ate_out <= 0.9 * ate_in, (ate_in, ate_out)  # now 0.0182 -> 0.0125 m
+    tau = suite.FIXED_TAU_M["street"]
+    f_in = suite.raw_fscore(capture, stamps, prior, tau, tau / 4)
+    f_out = suite.raw_fscore(capture, stamps, T_out, tau, tau / 4)
+    assert f_out >= f_in - 0.005, (f_in, f_out)

@@ -1063,24 +1063,44 @@ class RefinerCore:
         m = j - 1
         if m < 3 or m in self.graph.dropped or not self.graph.same_segment(m - 2, j):
             return False
-        t = self._traj_stamps
-        if not t[m - 2] < t[m - 1] < t[m] < t[j]:
+        sizes = self._input_out_and_back(j, GLITCH_MIN_M, GLITCH_MIN_DEG)
+        if sizes is None:
             return False
-        P_m = self._predict_from(m - 1, m, pose=self.graph.T_odom)
-        P_j = self._predict_from(m - 1, j, pose=self.graph.T_odom)
-        assert P_m is not None and P_j is not None  # the stamps are in order (checked above)
-        glitch_m, glitch_deg = _size(invert(P_m) @ self.graph.T_odom(m))
-        back_m, back_deg = _size(invert(P_j) @ self.graph.T_odom(j))
-        if not (glitch_m > GLITCH_MIN_M or glitch_deg > GLITCH_MIN_DEG):
-            return False
-        if back_m > 0.25 * glitch_m + 0.05 or back_deg > 0.25 * glitch_deg + 1.0:
-            return False
+        glitch_m, glitch_deg, back_m, back_deg = sizes
         self.graph.bridge_odometry(m - 1, j)
         self._drop_glitch(m)
         self._event("relocate", f"keyframe {m}: a glitch of the input ({glitch_m:.2f} m / {glitch_deg:.1f} deg off "
                     f"the motion before it, keyframe {j} back on it within {back_m:.2f} m / {back_deg:.1f} deg); "
                     f"its input dropped, keyframe {j} bridged to {m - 1}")
         return True
+
+    def _input_out_and_back(self, j: int, min_m: float, min_deg: float) -> tuple[float, float, float, float] | None:
+        """(glitch m, deg, back m, deg) when the input alone has keyframe ``j - 1`` out of its
+        motion and ``j`` back on it, else None. The motion is the constant velocity of the two
+        keyframes before ``j - 1`` by time, input poses only; out: more than ``min_m`` or
+        ``min_deg`` off it; back: within a quarter of that, plus 5 cm / 1 deg and a tenth of the
+        input's path from ``j - 2`` to ``j`` (a vehicle braking hard is further off at ``j``)."""
+        m = j - 1
+        if m < 3:
+            return None
+        t = self._traj_stamps
+        if not t[m - 2] < t[m - 1] < t[m] < t[j]:
+            return None
+        P_m = self._predict_from(m - 1, m, pose=self.graph.T_odom)
+        P_j = self._predict_from(m - 1, j, pose=self.graph.T_odom)
+        assert P_m is not None and P_j is not None  # the stamps are in order (checked above)
+        glitch_m, glitch_deg = _size(invert(P_m) @ self.graph.T_odom(m))
+        back_m, back_deg = _size(invert(P_j) @ self.graph.T_odom(j))
+        if not (glitch_m > min_m or glitch_deg > min_deg):
+            return None
+        # the prediction's own error grows with the motion it extrapolates: a tenth of the input's
+        # path from m - 1 to j more (two keyframes out, a car accelerating at 2.5 m/s^2 is 10-15 cm
+        # off it: train loop#2, a 3.6 deg yaw glitch came back within 1.5 deg and 12 cm, missed)
+        path_m = float(np.linalg.norm(self.graph.T_odom(m)[:3, 3] - self.graph.T_odom(m - 1)[:3, 3])
+                       + np.linalg.norm(self.graph.T_odom(j)[:3, 3] - self.graph.T_odom(m)[:3, 3]))
+        if back_m > 0.25 * glitch_m + 0.05 + 0.1 * path_m or back_deg > 0.25 * glitch_deg + 1.0:
+            return None
+        return glitch_m, glitch_deg, back_m, back_deg
 
     def _input_left_its_motion(self, j: int, T_i_j: np.ndarray) -> bool:
         """Whether the input, and not the registration ``T_i_j`` of the step into keyframe ``j``,
