@@ -103,3 +103,38 @@ def make_loop_capture(n_frames: int = 90, *, seed: int = 0, period_ns: int = 100
         pick = rng.choice(np.nonzero(visible)[0], size=points_per_frame, replace=False)
         clouds.append((local[pick] + rng.normal(0.0, noise_m, size=(points_per_frame, 3))).astype(np.float32))
     return SyntheticCapture(stamps, clouds, np.array(gt), np.array(odom))
+
+
+@dataclass
+class RefinedCapture:
+    """A simulated capture refined with the suite's settings for its scene, per keyframe."""
+
+    session: object
+    relocate_events: list[str]  # the text of every 'relocate' event
+    stamps: np.ndarray  # (K,) keyframe stamps
+    frame: np.ndarray  # (K,) their frame indices in the capture
+    T_out: np.ndarray  # (K, 4, 4) refined poses
+    T_gt: np.ndarray  # (K, 4, 4) ground truth
+    T_in: np.ndarray  # (K, 4, 4) the input odometry
+
+    def raw_fscore(self, capture, scene: str) -> tuple[float, float]:
+        """F-score of the raw keyframe clouds under the input and the refined poses (the suite's
+        tau for ``scene``)."""
+        from dsmnet_ros.eval import suite
+
+        tau = suite.FIXED_TAU_M[scene]
+        return (suite.raw_fscore(capture, self.stamps, self.T_in, tau, tau / 4),
+                suite.raw_fscore(capture, self.stamps, self.T_out, tau, tau / 4))
+
+
+def refine_sim_capture(capture, scene: str) -> RefinedCapture:
+    """Refine ``capture`` (a :class:`dsmnet_ros.eval.benchmark.EvalCapture`) with gicp and the
+    suite's config for ``scene`` (:func:`dsmnet_ros.eval.suite.refine_capture`)."""
+    from dsmnet_ros.eval import suite
+
+    session, _ = suite.refine_capture(capture, suite.suite_config(scene, "gicp"))
+    events = [text for kind, text in session.drain_events() if kind == "relocate"]
+    stamps, T_out = session.trajectory()
+    frame = np.searchsorted(capture.stamps_ns, stamps)
+    return RefinedCapture(session, events, stamps, frame, T_out, capture.T_world_sensor_gt[frame],
+                          capture.T_world_sensor_odom[frame])

@@ -7,6 +7,7 @@ odometry stack is a jump of its own motion (``RefinerCore._input_left_its_motion
 from __future__ import annotations
 
 import numpy as np
+from pipeline_scene import refine_sim_capture
 
 from dsmnet_ros.eval import suite
 from dsmnet_ros.geometry.se3 import exp_se3
@@ -35,19 +36,14 @@ def test_left_the_motion_tells_a_jump_of_the_input_from_a_sliding_registration()
 def test_a_white_noise_input_in_the_corridor_is_not_re_localised():
     from dsmnet_ros.eval.metrics import ate_rmse
     capture, _ = suite.simulate_scene("corridor", 2, "train", "gt+noise")
-    session, _ = suite.refine_capture(capture, suite.suite_config("corridor", "gicp"))
-    events = [text for kind, text in session.drain_events() if kind == "relocate"]
+    r = refine_sim_capture(capture, "corridor")
+    events = r.relocate_events
     assert any("on its own motion" in text and "not re-localised" in text for text in events), events
-    assert session.counters().relocations == 0, events
-    stamps, T_out = session.trajectory()
-    frame = np.searchsorted(capture.stamps_ns, stamps)
-    gt, prior = capture.T_world_sensor_gt[frame], capture.T_world_sensor_odom[frame]
+    assert r.session.counters().relocations == 0, events
     # never harm, both halves (before: ATE 0.0888 -> 0.0913 m, F 0.549 -> 0.685; now 0.083 m, 0.733)
-    ate_in, ate_out = ate_rmse(prior, gt), ate_rmse(T_out, gt)
+    ate_in, ate_out = ate_rmse(r.T_in, r.T_gt), ate_rmse(r.T_out, r.T_gt)
     assert ate_out <= 0.97 * ate_in, (ate_in, ate_out)
-    tau = suite.FIXED_TAU_M["corridor"]
-    f_in = suite.raw_fscore(capture, stamps, prior, tau, tau / 4)
-    f_out = suite.raw_fscore(capture, stamps, T_out, tau, tau / 4)
+    f_in, f_out = r.raw_fscore(capture, "corridor")
     assert f_out >= f_in + 0.1, (f_in, f_out)
     # no keyframe left far off (the false re-localisation left one 0.38 m off)
-    assert np.linalg.norm(T_out[:, :3, 3] - gt[:, :3, 3], axis=1).max() < 0.2
+    assert np.linalg.norm(r.T_out[:, :3, 3] - r.T_gt[:, :3, 3], axis=1).max() < 0.2

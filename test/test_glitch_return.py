@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pipeline_scene import refine_sim_capture
 
 from dsmnet_ros.eval import suite
 from dsmnet_ros.geometry.se3 import exp_se3, invert
@@ -27,14 +28,12 @@ def glitched(capture, seed: int):
 def test_the_keyframes_after_a_corridor_glitch_come_back_to_the_input(seed):
     capture, _ = suite.simulate_scene("corridor", seed, "train", "gt")
     capture, glitches = glitched(capture, seed)
-    session, _ = suite.refine_capture(capture, suite.suite_config("corridor", "gicp"))
-    events = [text for kind, text in session.drain_events() if kind == "relocate"]
+    r = refine_sim_capture(capture, "corridor")
+    events = r.relocate_events
     assert any("came back from a glitch" in text for text in events), events
     # seed 1: the glitch at frame 25 moved along the axis only, seen from the odometry alone
-    assert session.counters().glitches_dropped >= 2, events
-    stamps, T_out = session.trajectory()
-    frame = np.searchsorted(capture.stamps_ns, stamps)
-    gt, prior = capture.T_world_sensor_gt[frame], capture.T_world_sensor_odom[frame]
+    assert r.session.counters().glitches_dropped >= 2, events
+    frame, T_out, gt, prior = r.frame, r.T_out, r.T_gt, r.T_in
     err_out = np.linalg.norm(T_out[:, :3, 3] - gt[:, :3, 3], axis=1)
     err_in = np.linalg.norm(prior[:, :3, 3] - gt[:, :3, 3], axis=1)
     # every keyframe that is not a glitch: the input is within about 3 cm there, and the refined
@@ -113,16 +112,10 @@ def test_a_yaw_glitch_about_the_sensor_is_dropped_where_the_vehicle_accelerates(
     for k in range(25, len(T), 50):
         T[k] = T[k] @ exp_se3(np.array([0.0, 0.0, np.radians(3.0), 0.0, 0.0, 0.0]))
     capture.T_world_sensor_odom = T
-    session, _ = suite.refine_capture(capture, suite.suite_config("street", "gicp"))
-    events = [text for kind, text in session.drain_events() if kind == "relocate"]
-    assert any("a glitch of the input" in text for text in events), events
-    assert session.counters().glitches_dropped >= 1, events
-    stamps, T_out = session.trajectory()
-    frame = np.searchsorted(capture.stamps_ns, stamps)
-    gt, prior = capture.T_world_sensor_gt[frame], capture.T_world_sensor_odom[frame]
-    ate_in, ate_out = ate_rmse(prior, gt), ate_rmse(T_out, gt)
+    r = refine_sim_capture(capture, "street")
+    assert any("a glitch of the input" in text for text in r.relocate_events), r.relocate_events
+    assert r.session.counters().glitches_dropped >= 1, r.relocate_events
+    ate_in, ate_out = ate_rmse(r.T_in, r.T_gt), ate_rmse(r.T_out, r.T_gt)
     assert ate_out <= 0.9 * ate_in, (ate_in, ate_out)  # now 0.0182 -> 0.0125 m
-    tau = suite.FIXED_TAU_M["street"]
-    f_in = suite.raw_fscore(capture, stamps, prior, tau, tau / 4)
-    f_out = suite.raw_fscore(capture, stamps, T_out, tau, tau / 4)
+    f_in, f_out = r.raw_fscore(capture, "street")
     assert f_out >= f_in - 0.005, (f_in, f_out)
