@@ -201,6 +201,8 @@ class PoseGraph:
         self._path_m = 0.0  # odometry path length so far
         # (keyframe, input pose in its segment's odom frame, sigmas, Cauchy k, factor index, segment)
         self._anchors: list[tuple[int, np.ndarray, np.ndarray, float, int, int]] = []
+        # the anchors stacked as arrays for _anchor_error (None: rebuild; cleared on every change)
+        self._anchor_arrays: tuple[np.ndarray, ...] | None = None
         self._odom_factor: list[int] = []  # per keyframe: the index of the odometry factor into it (-1: none)
         self._step_factors: dict[int, list[int]] = {}  # keyframe j: registration factors between j-1 and j
         self._step_measured: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # j: (T_{j-1,j}, information)
@@ -325,6 +327,7 @@ class PoseGraph:
             factor = gtsam.BetweenFactorPose3(segment_key(segment), key(index), pose3(T_input), noise)
         self._anchors.append((index, np.asarray(T_input, dtype=np.float64).copy(), sigmas, k, self._add(factor),
                               segment))
+        self._anchor_arrays = None
 
     def drift_rates(self) -> tuple[float, float]:
         """(translation fraction per metre, degrees per metre) the anchors loosen by.
@@ -569,6 +572,7 @@ class PoseGraph:
         remove = self._detach_step(m)
         remove += [a[4] for a in self._anchors if a[0] == m]
         self._anchors = [a for a in self._anchors if a[0] != m]
+        self._anchor_arrays = None
         self._dropped.add(m)
         segment = self._segment[m]
         if segment and not any(a[5] == segment for a in self._anchors):
@@ -675,6 +679,7 @@ class PoseGraph:
         self._relocation_factor[j] = (self._add(factor), i, T_i_j.copy(), scan_info)
         old = self._anchors
         self._anchors = [a for a in old if a[0] < j]
+        self._anchor_arrays = None
         for index, _, sigmas, k, factor_index, _ in old:
             if index >= j:
                 remove.append(factor_index)
@@ -758,9 +763,13 @@ class PoseGraph:
                 raise KeyError("an anchored keyframe or segment is not in the estimate")
             return at
 
-        index = np.array([a[0] for a in self._anchors], dtype=np.uint64)
-        T_input = np.stack([a[1] for a in self._anchors])
-        segments = np.array([a[5] for a in self._anchors], dtype=np.int64)
+        if self._anchor_arrays is None:
+            self._anchor_arrays = (np.array([a[0] for a in self._anchors], dtype=np.uint64),
+                                   np.stack([a[1] for a in self._anchors]),
+                                   np.array([a[5] for a in self._anchors], dtype=np.int64),
+                                   np.stack([a[2] for a in self._anchors]),
+                                   np.array([a[3] for a in self._anchors], dtype=np.float64))
+        index, T_input, segments, sigmas, k = self._anchor_arrays
         if segments.any():
             used = np.unique(segments[segments > 0])
             offsets = dict(zip(used.tolist(), poses[rows_of(np.array([segment_key(m) for m in used],
@@ -773,8 +782,6 @@ class PoseGraph:
         T_rel[:, :3, 3] = np.einsum("nji,nj->ni", R_in, T_est[:, :3, 3] - t_in)
         T_rel[:, 3, 3] = 1.0
         xi = log_se3_batch(T_rel)
-        sigmas = np.stack([a[2] for a in self._anchors])
-        k = np.array([a[3] for a in self._anchors], dtype=np.float64)
         r2 = np.sum((xi / sigmas) ** 2, axis=1)
         return float(np.sum(0.5 * k * k * np.log1p(r2 / (k * k))))
 
