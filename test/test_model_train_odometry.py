@@ -82,8 +82,12 @@ def test_odometry_pairs_align_under_the_correction():
 
 
 def test_odometry_pairs_refuse_eval_seeds(tmp_path):
-    with pytest.raises(ConfigError, match="not training seeds"):
+    with pytest.raises(ConfigError, match=r"\[10000\] are not train seeds"):
         generate_odometry_registration_set(tmp_path, object_seeds=[EVAL_SEEDS[0]], street_seeds=[])
+    with pytest.raises(ConfigError, match=r"\[1\] are not eval seeds"):
+        generate_odometry_registration_set(tmp_path, object_seeds=[1], street_seeds=[], split="eval")
+    with pytest.raises(ConfigError, match="split="):
+        generate_odometry_registration_set(tmp_path, object_seeds=[1], street_seeds=[], split="val")
     with pytest.raises(ConfigError, match="methods"):
         generate_odometry_registration_set(tmp_path, object_seeds=[1], street_seeds=[], methods=("ndt",))
 
@@ -141,3 +145,31 @@ def test_train_cli_arguments():
     assert args.odometry_object_seeds == [1, 2] and args.odometry_street_seeds == [11]
     defaults = parser.parse_args([])
     assert defaults.registration is None and defaults.init is None and defaults.odometry_object_seeds == []
+
+
+def test_the_held_out_odometry_pairs_are_scored_per_scale_and_runner(tmp_path):
+    # the held-out counterpart of the training pairs (dsmnet evaluate --regimes odometry): built
+    # from EVAL_SEEDS, split 'eval', and scored per scale / runner as well as in all
+    from dsmnet_ros.eval.model_eval import evaluate_registration, group_table
+    from dsmnet_ros.model.data import RegistrationData
+    from dsmnet_ros.model.inference import DSMNetInference
+
+    out = tmp_path / "odo_eval"
+    generate_odometry_registration_set(out, object_seeds=[EVAL_SEEDS[1]], street_seeds=[EVAL_SEEDS[11]],
+                                       object_names=["chair"], methods=("icp",), hpmb_groups=2, street_frames=8,
+                                       pairs_per_capture=2, street_pairs_per_capture=2, n_points=256,
+                                       rng_seed=5, split="eval")
+    data = RegistrationData.load(out)
+    assert data.manifest["split"] == "eval"
+    with np.load(out / "pairs.npz") as z:
+        groups = np.char.add(np.char.add(z["scale"].astype(str), "/"), z["method"].astype(str))
+        prior = z["prior_E_R_deg"]
+    summary = evaluate_registration(DSMNetInference.from_weights(None, iterations=1), data, groups=groups)
+    by = summary["by_group"]
+    assert set(by) == {"object/icp", "street/icp"}
+    assert sum(g["identity"]["n"] for g in by.values()) == summary["identity"]["n"] == len(data)
+    # identity is the runner's own prior: its error is the residual the generator recorded
+    sel = groups == "object/icp"
+    assert by["object/icp"]["identity"]["E_R_deg_median"] == pytest.approx(float(np.median(prior[sel])), abs=1e-6)
+    table = group_table(summary)
+    assert "| object/icp |" in table and "| street/icp |" in table and "dsmnet median" in table

@@ -68,8 +68,10 @@ def fpfh_ransac_align(model: DSMNetInference, source: np.ndarray, target: np.nda
 
 
 def evaluate_registration(model: DSMNetInference, data: RegistrationData, *, limit: int | None = None,
-                          progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Per-method E_R (deg) / E_t (m) summaries over the pairs.
+                          progress: Callable[[int, int], None] | None = None,
+                          groups: np.ndarray | None = None) -> dict[str, Any]:
+    """Per-method E_R (deg) / E_t (m) summaries over the pairs; with ``groups`` (one label per
+    pair, e.g. 'object/kiss'), also per label under ``summary['by_group']``.
 
     Set ``model.model.config.pcr.max_correction_deg`` beforehand for global registration (the
     default 10 deg keeps DSMNet a refiner of its prior); when that turns PCR's coarse stage on,
@@ -105,7 +107,14 @@ def evaluate_registration(model: DSMNetInference, data: RegistrationData, *, lim
             methods[name].append(pose_error(T, T_gt))
         if progress is not None:
             progress(i + 1, n)
-    return _summarise(methods, times)
+    summary = _summarise(methods, times)
+    if groups is not None:
+        labels = np.asarray(groups)[:n]
+        summary["by_group"] = {
+            str(g): _summarise({k: [v[i] for i in np.flatnonzero(labels == g)] for k, v in methods.items()},
+                               {k: [v[i] for i in np.flatnonzero(labels == g)] for k, v in times.items()})
+            for g in sorted(set(labels.tolist()))}
+    return summary
 
 
 def _summarise(methods: dict[str, list[tuple[float, float]]], times: dict[str, list[float]]) -> dict[str, Any]:
@@ -186,8 +195,22 @@ def registration_table(summary: dict[str, Any]) -> str:
              "| success (E_R<1deg, E_t<2cm) | median time (s) |",
              "|---|---|---|---|---|---|---|"]
     for name, s in summary.items():
+        if name == "by_group":
+            continue
         lines.append(f"| {name} | {s['E_R_deg_median']:.3f} | {s['E_R_deg_mean']:.3f} | {100 * s['E_t_m_median']:.2f} "
                      f"| {100 * s['E_t_m_mean']:.2f} | {100 * s['success_rate']:.0f}% | {s['time_s_median']:.3f} |")
+    return "\n".join(lines)
+
+
+def group_table(summary: dict[str, Any]) -> str:
+    """Median E_R (deg) / E_t (cm) per group (``summary['by_group']``) and method, one row per group."""
+    groups = summary.get("by_group", {})
+    methods = [m for m in summary if m != "by_group"]
+    lines = ["| group | pairs | " + " | ".join(f"{m} median E_R (deg) / E_t (cm)" for m in methods) + " |",
+             "|---|---|" + "---|" * len(methods)]
+    for g, per in groups.items():
+        cells = [f"{per[m]['E_R_deg_median']:.3f} / {100 * per[m]['E_t_m_median']:.2f}" for m in methods]
+        lines.append(f"| {g} | {per[methods[0]]['n']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

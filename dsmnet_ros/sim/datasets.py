@@ -28,7 +28,7 @@ from dsmnet_ros.io.atomic import atomic_path, atomic_write_text
 from dsmnet_ros.sim.objects import OBJECT_NAMES, make_object
 from dsmnet_ros.sim.raycast import RayScene, scan, xyz
 from dsmnet_ros.sim.sensors import get_sensor
-from dsmnet_ros.sim.splits import TRAIN_SEEDS, split_of
+from dsmnet_ros.sim.splits import EVAL_SEEDS, TRAIN_SEEDS, split_of
 from dsmnet_ros.sim.trajectories import hpmb_viewpoint
 
 DATASET_VERSION = 1
@@ -407,7 +407,8 @@ def generate_odometry_registration_set(out_dir: str | os.PathLike[str], *, objec
                                        offsets: Sequence[int] = (1, 2, 3, 4), hpmb_groups: int = 18,
                                        street_frames: int = 60, street_pairs_per_capture: int = 60,
                                        sensor: str = "vlp16", n_points: int = 2048, rng_seed: int = 0,
-                                       max_frame_points: int = 2048, progress: Progress | None = None) -> Path:
+                                       max_frame_points: int = 2048, progress: Progress | None = None,
+                                       split: str = "train") -> Path:
     """Registration pairs whose prior errors are the real odometry runners' residuals.
 
     Object scale: one HPMB capture (``simulate_hpmb``, ``hpmb_groups`` rail positions x 5 turntable
@@ -419,7 +420,9 @@ def generate_odometry_registration_set(out_dir: str | os.PathLike[str], *, objec
     ``T_target_source`` is the correction from that prior to the truth. Residuals beyond
     :data:`ODOMETRY_RESIDUAL_LIMITS` (divergences) are left out and counted. Street frames are
     voxel-downsampled to at most ``max_frame_points`` centroids first, as the vehicle-scale
-    backend does. Both seed lists must lie in TRAIN_SEEDS.
+    backend does. Both seed lists must lie in the ``split``'s seeds: TRAIN_SEEDS for training
+    ('train', the default), EVAL_SEEDS for the held-out counterpart ('eval', ``dsmnet evaluate
+    --regimes odometry``).
 
     npz arrays: those of :func:`generate_registration_set` (object_name is 'street' for drives)
     plus method (N,) str, scale (N,) str, offset (N,) int64, prior_E_R_deg / prior_E_t_m (N,).
@@ -430,10 +433,12 @@ def generate_odometry_registration_set(out_dir: str | os.PathLike[str], *, objec
     object_seeds, street_seeds = [int(s) for s in object_seeds], [int(s) for s in street_seeds]
     if not object_seeds and not street_seeds:
         raise ConfigError("object_seeds and street_seeds are both empty")
-    outside = [s for s in object_seeds + street_seeds if s not in TRAIN_SEEDS]
+    if split not in ("train", "eval"):
+        raise ConfigError(f"split={split!r} must be 'train' or 'eval'")
+    allowed, label = (TRAIN_SEEDS, "TRAIN_SEEDS") if split == "train" else (EVAL_SEEDS, "EVAL_SEEDS")
+    outside = [s for s in object_seeds + street_seeds if s not in allowed]
     if outside:
-        raise ConfigError(f"seeds {outside} are not training seeds (TRAIN_SEEDS = [{TRAIN_SEEDS.start}, "
-                          f"{TRAIN_SEEDS.stop}))")
+        raise ConfigError(f"seeds {outside} are not {split} seeds ({label} = [{allowed.start}, {allowed.stop}))")
     unknown = [m for m in methods if m not in ODOMETRY_METHODS]
     if unknown or not methods:
         raise ConfigError(f"methods {list(methods)} must be among {ODOMETRY_METHODS}")

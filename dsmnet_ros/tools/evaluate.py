@@ -27,7 +27,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--n-pairs", type=int, default=100, help="pairs per regime")
     parser.add_argument("--n-sets", type=int, default=50, help="sampling sets")
     parser.add_argument("--data-seed", type=int, default=100, help="rng seed of the held-out sets")
-    parser.add_argument("--regimes", default="small,large", help="comma-separated registration regimes")
+    parser.add_argument("--regimes", default="small,large",
+                        help="comma-separated registration regimes: small, large, odometry (pairs whose priors "
+                             "are the icp/gicp/kiss runners' residuals on EVAL_SEEDS captures, per scale and runner)")
+    parser.add_argument("--odometry-object-seeds", type=int, nargs="*", default=[10001],
+                        help="EVAL_SEEDS of the odometry regime's HPMB captures (one per object name)")
+    parser.add_argument("--odometry-street-seeds", type=int, nargs="*", default=[10011, 10012],
+                        help="EVAL_SEEDS of the odometry regime's street drives")
+    parser.add_argument("--odometry-pairs-per-capture", type=int, default=8,
+                        help="odometry regime: pairs per object capture and runner (street: 2.5x this)")
     parser.add_argument("--skip-sampling", action="store_true")
     parser.add_argument("--windows", type=int, default=0,
                         help="also refine this many simulated 5-frame HPMB windows with perturbed priors")
@@ -42,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         evaluate_registration,
         evaluate_sampling,
         evaluate_windows,
+        group_table,
         registration_table,
         sampling_table,
         windows_table,
@@ -53,14 +62,23 @@ def run(args: argparse.Namespace) -> int:
 
     regimes = [r for r in args.regimes.split(",") if r]
     for r in regimes:
-        if r not in ("small", "large"):
-            raise ConfigError(f"--regimes: unknown regime {r!r} (small, large)")
+        if r not in ("small", "large", "odometry"):
+            raise ConfigError(f"--regimes: unknown regime {r!r} (small, large, odometry)")
     torch.set_num_threads(args.threads)
     data_dir = Path(args.data_dir)
     if args.generate:
         from dsmnet_ros.sim.datasets import generate_registration_set, generate_sampling_set
 
         for i, regime in enumerate(regimes):
+            if regime == "odometry":
+                from dsmnet_ros.sim.datasets import generate_odometry_registration_set
+
+                generate_odometry_registration_set(
+                    data_dir / "registration_odometry", object_seeds=args.odometry_object_seeds,
+                    street_seeds=args.odometry_street_seeds, pairs_per_capture=args.odometry_pairs_per_capture,
+                    street_pairs_per_capture=int(2.5 * args.odometry_pairs_per_capture), sensor=args.sensor,
+                    rng_seed=args.data_seed + i, split="eval")
+                continue
             generate_registration_set(data_dir / f"registration_{regime}", n_pairs=args.n_pairs, regime=regime,
                                       sensor=args.sensor, seeds=EVAL_SEEDS, rng_seed=args.data_seed + i)
         if not args.skip_sampling:
@@ -81,6 +99,19 @@ def run(args: argparse.Namespace) -> int:
         # small residuals: DSMNet refines its prior (corrections <= 10 deg, the default); large
         # rotations are a global registration problem: let RANSAC propose any rotation
         model.model.config.pcr.max_correction_deg = 180.0 if regime == "large" else default_max_correction
+        if regime == "odometry":
+            import numpy as np
+
+            with np.load(data_dir / "registration_odometry" / "pairs.npz") as z:
+                groups = np.char.add(np.char.add(z["scale"].astype(str), "/"), z["method"].astype(str))
+            summary = evaluate_registration(model, data, groups=groups)
+            results["registration"][regime] = summary
+            md += [f"### PCR on odometry residuals ({summary['identity']['n']} pairs: frame a at its true pose, "
+                   "frame a + d (d = 1..4) placed by the runner; identity = the runner's own prior; "
+                   f"DSMNet max_correction_deg = {model.model.config.pcr.max_correction_deg:g})", "",
+                   registration_table(summary), "", group_table(summary), ""]
+            print(f"registration {regime}: {time.perf_counter() - t0:.0f} s", flush=True)
+            continue
         summary = evaluate_registration(model, data, limit=args.n_pairs)
         results["registration"][regime] = summary
         limits = data.manifest.get("regime_limits", {})
