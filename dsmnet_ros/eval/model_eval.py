@@ -110,10 +110,11 @@ def evaluate_registration(model: DSMNetInference, data: RegistrationData, *, lim
     summary = _summarise(methods, times)
     if groups is not None:
         labels = np.asarray(groups)[:n]
+        members = {str(g): np.flatnonzero(labels == g) for g in sorted(set(labels.tolist()))}
         summary["by_group"] = {
-            str(g): _summarise({k: [v[i] for i in np.flatnonzero(labels == g)] for k, v in methods.items()},
-                               {k: [v[i] for i in np.flatnonzero(labels == g)] for k, v in times.items()})
-            for g in sorted(set(labels.tolist()))}
+            g: _summarise({k: [v[i] for i in at] for k, v in methods.items()},
+                          {k: [v[i] for i in at] for k, v in times.items()})
+            for g, at in members.items()}
     return summary
 
 

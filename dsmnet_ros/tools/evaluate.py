@@ -24,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", default="/tmp/dsmnet_eval_data", help="held-out sets (built with --generate)")
     parser.add_argument("--generate", action="store_true", help="build the held-out sets from EVAL_SEEDS first")
     parser.add_argument("--sensor", default="vlp16")
-    parser.add_argument("--n-pairs", type=int, default=100, help="pairs per regime")
+    parser.add_argument("--n-pairs", type=int, default=100,
+                        help="pairs per regime (small, large; the odometry regime scores all its pairs)")
     parser.add_argument("--n-sets", type=int, default=50, help="sampling sets")
     parser.add_argument("--data-seed", type=int, default=100, help="rng seed of the held-out sets")
     parser.add_argument("--regimes", default="small,large",
