@@ -150,7 +150,7 @@ def test_train_cli_arguments():
 def test_the_held_out_odometry_pairs_are_scored_per_scale_and_runner(tmp_path):
     # the held-out counterpart of the training pairs (dsmnet evaluate --regimes odometry): built
     # from EVAL_SEEDS, split 'eval', and scored per scale / runner as well as in all
-    from dsmnet_ros.eval.model_eval import evaluate_registration, group_table
+    from dsmnet_ros.eval.model_eval import evaluate_registration, group_table, odometry_pair_groups
     from dsmnet_ros.model.data import RegistrationData
     from dsmnet_ros.model.inference import DSMNetInference
 
@@ -161,8 +161,8 @@ def test_the_held_out_odometry_pairs_are_scored_per_scale_and_runner(tmp_path):
                                        rng_seed=5, split="eval")
     data = RegistrationData.load(out)
     assert data.manifest["split"] == "eval"
+    groups = odometry_pair_groups(out)
     with np.load(out / "pairs.npz") as z:
-        groups = np.char.add(np.char.add(z["scale"].astype(str), "/"), z["method"].astype(str))
         prior = z["prior_E_R_deg"]
     summary = evaluate_registration(DSMNetInference.from_weights(None, iterations=1), data, groups=groups)
     by = summary["by_group"]

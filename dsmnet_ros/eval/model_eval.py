@@ -16,8 +16,10 @@ points only.
 """
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -201,6 +203,13 @@ def registration_table(summary: dict[str, Any]) -> str:
         lines.append(f"| {name} | {s['E_R_deg_median']:.3f} | {s['E_R_deg_mean']:.3f} | {100 * s['E_t_m_median']:.2f} "
                      f"| {100 * s['E_t_m_mean']:.2f} | {100 * s['success_rate']:.0f}% | {s['time_s_median']:.3f} |")
     return "\n".join(lines)
+
+
+def odometry_pair_groups(directory: str | os.PathLike[str]) -> np.ndarray:
+    """One 'scale/runner' label per pair (e.g. 'object/kiss') of an odometry-residual set written
+    by :func:`dsmnet_ros.sim.datasets.generate_odometry_registration_set`, in pair order."""
+    with np.load(Path(directory) / "pairs.npz") as z:
+        return np.char.add(np.char.add(z["scale"].astype(str), "/"), z["method"].astype(str))
 
 
 def group_table(summary: dict[str, Any]) -> str:

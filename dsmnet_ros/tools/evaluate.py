@@ -52,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         evaluate_sampling,
         evaluate_windows,
         group_table,
+        odometry_pair_groups,
         registration_table,
         sampling_table,
         windows_table,
@@ -100,26 +101,21 @@ def run(args: argparse.Namespace) -> int:
         # small residuals: DSMNet refines its prior (corrections <= 10 deg, the default); large
         # rotations are a global registration problem: let RANSAC propose any rotation
         model.model.config.pcr.max_correction_deg = 180.0 if regime == "large" else default_max_correction
+        correction = model.model.config.pcr.max_correction_deg
         if regime == "odometry":
-            import numpy as np
-
-            with np.load(data_dir / "registration_odometry" / "pairs.npz") as z:
-                groups = np.char.add(np.char.add(z["scale"].astype(str), "/"), z["method"].astype(str))
+            groups = odometry_pair_groups(data_dir / "registration_odometry")
             summary = evaluate_registration(model, data, groups=groups)
-            results["registration"][regime] = summary
             md += [f"### PCR on odometry residuals ({summary['identity']['n']} pairs: frame a at its true pose, "
                    "frame a + d (d = 1..4) placed by the runner; identity = the runner's own prior; "
-                   f"DSMNet max_correction_deg = {model.model.config.pcr.max_correction_deg:g})", "",
+                   f"DSMNet max_correction_deg = {correction:g})", "",
                    registration_table(summary), "", group_table(summary), ""]
-            print(f"registration {regime}: {time.perf_counter() - t0:.0f} s", flush=True)
-            continue
-        summary = evaluate_registration(model, data, limit=args.n_pairs)
+        else:
+            summary = evaluate_registration(model, data, limit=args.n_pairs)
+            limits = data.manifest.get("regime_limits", {})
+            md += [f"### PCR, {regime} regime ({summary['identity']['n']} pairs, rotation <= "
+                   f"{limits.get('max_rotation_deg', '?')} deg, translation <= {limits.get('max_translation_m', '?')} "
+                   f"m; DSMNet max_correction_deg = {correction:g})", "", registration_table(summary), ""]
         results["registration"][regime] = summary
-        limits = data.manifest.get("regime_limits", {})
-        md += [f"### PCR, {regime} regime ({summary['identity']['n']} pairs, rotation <= "
-               f"{limits.get('max_rotation_deg', '?')} deg, translation <= {limits.get('max_translation_m', '?')} m; "
-               f"DSMNet max_correction_deg = {model.model.config.pcr.max_correction_deg:g})",
-               "", registration_table(summary), ""]
         print(f"registration {regime}: {time.perf_counter() - t0:.0f} s", flush=True)
     if not args.skip_sampling:
         data = SamplingData.load(data_dir / "sampling")
