@@ -8,7 +8,11 @@ node over loopback DDS at 10 Hz for ``--seconds`` (600 by default: 6,000 clouds)
 - window latency per window, here in the driver: cloud published -> the node's ``~/cloud``
   output with that cloud's stamp received; p50 / p95 of the first and of the last minute;
 - the node's RSS (from /proc) every second, and its growth after ``--warmup`` seconds;
-- drops by reason, keyframes, windows, loop closures and map voxels (the node's /diagnostics).
+- drops by reason, keyframes, windows, loop closures and map voxels (the node's /diagnostics),
+  and how the map, the keyframes and the loop closures grew, every 30 s;
+- the trajectory: the node's last ``~/path`` against the simulator's truth (ATE of the refined
+  keyframe poses beside the input odometry's at the same stamps, over all and lap by lap), so a
+  run whose map grows because its poses went wrong says so.
 
 Writes docs/bench_long_run.md and .json. Run it in the background (it takes ``--seconds`` + 1 min):
 
@@ -34,7 +38,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO))
 
-from street_drive import load_drive  # noqa: E402
+from street_drive import PERIOD_NS as PERIOD_NS_STREAM  # noqa: E402
+from street_drive import StreetDrive, load_drive  # noqa: E402
 
 PERIOD_S = 0.1
 
@@ -48,6 +53,53 @@ def _rss_mb(pid: int) -> float:
 
 def _pct(values: list[float], q: float) -> float | None:
     return round(float(np.percentile(values, q)), 4) if values else None
+
+
+def _growth(diagnostics: list[tuple[float, dict[str, str]]], start: float) -> list[dict[str, float]]:
+    """The node's map voxels, keyframes, loop closures and drops every 30 s of the run."""
+    out: list[dict[str, float]] = []
+    next_t = 0.0
+    for t, values in diagnostics:
+        if t - start >= next_t:
+            out.append({"t_s": round(t - start), "map_voxels": int(values.get("map_voxels", 0)),
+                        "keyframes": int(values.get("keyframes", 0)),
+                        "loop_closures": int(values.get("graph.loop_closures", 0)),
+                        "dropped": int(values.get("dropped", 0))})
+            next_t += 30.0
+    return out
+
+
+def _trajectory(path: object, drive: StreetDrive, D: np.ndarray, out: Path) -> dict[str, object] | None:
+    """ATE of the node's last ``~/path`` and of the input odometry at its stamps, against the truth
+    (the path is written beside the results, ``<out>.path.tum``)."""
+    if path is None or not getattr(path, "poses", None):
+        return None
+    import msgs_adapters as ma
+    from dsmnet_ros.eval.metrics import ate_rmse
+    from dsmnet_ros.io.trajectory import write_tum
+
+    stamps = np.array([ma.stamp_ns_from_header(p.header) for p in path.poses], dtype=np.int64)
+    refined = np.stack([ma.T_from_pose(p.pose) for p in path.poses])
+    k = (stamps - drive.frame(0, D)[0]) // PERIOD_NS_STREAM
+    truth = drive.T_world_sensor_gt[k % drive.n]
+    odom = np.stack([drive.frame(int(i), D)[2] for i in k])
+    laps = k // drive.n
+    write_tum(out.with_suffix(".path.tum"), stamps, refined)
+    by_lap = []
+    for lap in np.unique(laps):
+        sel = laps == lap
+        by_lap.append([int(lap), round(ate_rmse(odom[sel], truth[sel]), 3), round(ate_rmse(refined[sel], truth[sel]), 3)])
+    return {"keyframes": len(k), "ate_input_m": round(ate_rmse(odom, truth), 3),
+            "ate_refined_m": round(ate_rmse(refined, truth), 3), "by_lap_input_refined_m": by_lap}
+
+
+def _trajectory_lines(traj: dict | None) -> list[str]:
+    if traj is None:
+        return ["Trajectory: no `~/path` message was received.", ""]
+    laps = traj["by_lap_input_refined_m"]
+    return [f"Trajectory ({traj['keyframes']} keyframes of the last `~/path`, against the simulator's truth, no "
+            f"alignment): ATE input {traj['ate_input_m']} m, refined {traj['ate_refined_m']} m. Lap by lap "
+            "(input / refined m): " + ", ".join(f"{lap}: {a} / {b}" for lap, a, b in laps), ""]
 
 
 def main() -> int:
@@ -66,6 +118,7 @@ def main() -> int:
     from ament_index_python.packages import get_package_prefix
     from diagnostic_msgs.msg import DiagnosticArray
     from nav_msgs.msg import Odometry
+    from nav_msgs.msg import Path as PathMsg
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.qos import QoSProfile
@@ -100,6 +153,11 @@ def main() -> int:
             if status.name.startswith("refiner"):
                 diagnostics.append((time.monotonic(), {kv.key: kv.value for kv in status.values}))
 
+    last_path: list[PathMsg] = []
+
+    def on_path(msg: PathMsg) -> None:
+        last_path[:] = [msg]
+
     def on_window(msg: PointCloud2) -> None:
         stamp = ma.stamp_ns_from_header(msg.header)
         if stamp in sent_s:
@@ -108,6 +166,7 @@ def main() -> int:
 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     node.create_subscription(PointCloud2, "/refiner/cloud", on_window, 50)
+    node.create_subscription(PathMsg, "/refiner/path", on_path, 1)
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline and (pub_points.get_subscription_count() == 0 or not diagnostics):
         executor.spin_once(timeout_sec=0.05)
@@ -178,6 +237,8 @@ def main() -> int:
         "rss_trace_mb": [[round(t, 1), round(m, 1)] for t, m in rss[::6]],
         "backend": args.backend, "params": params,
                "points_per_cloud_median": int(np.median([len(c) for c in drive.clouds])),
+        "growth_every_30s": _growth(diagnostics, start),
+        "trajectory": _trajectory(last_path[0] if last_path else None, drive, D, Path(args.out)),
         "refiner_exit_status": rc, "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
         "load_avg_end": os.getloadavg()[0],
     }
@@ -202,6 +263,10 @@ def main() -> int:
         f"{results['loop_closures']} | report |",
         f"| map voxels at the end | {results['map_voxels']} | report |", "",
         "Per minute (p50 / p95 s): " + ", ".join(f"{m}: {a} / {b}" for m, a, b in results["latency_by_minute"]), "",
+        *_trajectory_lines(results["trajectory"]),
+        "Every 30 s (s: map voxels / keyframes / loop closures / dropped): "
+        + ", ".join(f"{g['t_s']}: {g['map_voxels']} / {g['keyframes']} / {g['loop_closures']} / {g['dropped']}"
+                    for g in results["growth_every_30s"]), "",
     ]
     md = "\n".join(lines)
     atomic_write_text(Path(args.out).with_suffix(".md"), md)

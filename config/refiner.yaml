@@ -79,6 +79,10 @@ refiner:
       anchor_white_min_deg: 0.03
       anchor_white_sigma_factor: 1.0
       anchor_white_max_bias_t: 3.0
+      anchor_white_refute_loops: 2
+      anchor_white_refute_m: 0.2
+      anchor_white_refute_deg: 1.0
+      anchor_white_refute_sigmas: 10.0
       anchor_gated_fraction: 0.0
       odom_kernel_k: 3.0
       prior_sigma_m: 0.001

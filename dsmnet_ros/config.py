@@ -204,6 +204,18 @@ class GraphConfig:
     anchor_white_max_bias_t: float = _leaf(
         3.0, "... and when the mean of its step errors on every axis is within this many standard "
         "errors of zero (a steady bias is drift)", lo=0.0, hi=1000.0)
+    anchor_white_refute_loops: int = _leaf(
+        2, "a drift-free input is refuted by this many accepted loop closures that each measure the "
+        "input's relative pose far off (graph.anchor_white_refute_*): its anchors then loosen with "
+        "the path like a drifting input's, the earlier ones too, for the rest of the run (0: off)",
+        lo=0, hi=1000)
+    anchor_white_refute_m: float = _leaf(
+        0.2, "... far off: more than this (m), and more than anchor_white_refute_sigmas times the "
+        "drift-free anchors' sigma", lo=0.0, hi=1000.0)
+    anchor_white_refute_deg: float = _leaf(1.0, "... or turned more than this (deg), likewise",
+                                           lo=0.0, hi=180.0)
+    anchor_white_refute_sigmas: float = _leaf(10.0, "... the sigmas of the drift-free anchors it must "
+                                              "exceed as well", lo=0.0, hi=1000.0)
     anchor_gated_fraction: float = _leaf(
         0.0, "an input counts as drift-free, anchored at graph.anchor_white_min_m / _deg, when the "
         "quality gate found its pose fitting better than the registration's on at least this "

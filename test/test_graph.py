@@ -403,6 +403,49 @@ def test_an_input_the_gate_prefers_on_most_keyframes_is_anchored_at_the_floor():
     assert sig_off[3] > 10 * sig_on[3]  # 31 m of path at the drift caps
 
 
+def test_loop_closures_refute_a_drifting_input_taken_for_drift_free_and_loosen_its_anchors():
+    # a drifting stack (0.2 deg yaw and 1% scale per step around a 40 m square) that the gate
+    # happens to prefer on most keyframes, as an irregular keyframe stream made KISS-ICP look:
+    # it is taken for drift-free and anchored tightly at its poses. Revisits then measure it
+    # far off; two such loops refute it, and its anchors loosen like a drifting input's. (On the
+    # drive the loops came first and were kept; here the chi-square test is opened so that both
+    # are kept against the tight anchors)
+    gt = _square()
+    odom = _drifted(gt)
+    n = len(gt)
+
+    def ate(poses: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] - gt[:, :3, 3]) ** 2, axis=1))))
+
+    out = {}
+    for refute_loops in (2, 0):
+        graph = PoseGraph(GraphConfig(anchor_gated_fraction=0.7, anchor_white_refute_loops=refute_loops,
+                                      loop_max_chi2=1e9))
+        for k, T in enumerate(odom):
+            graph.add_keyframe(T)
+            if k:
+                graph.note_registration(k, gated=True)
+        graph.update()
+        assert graph._white, "the test needs the input taken for drift-free first"
+        graph.add_loop(0, n - 1, invert(gt[0]) @ gt[n - 1], _strong_info())
+        graph.update()
+        assert graph._white and not graph.drift_proven, "one loop alone does not refute it"
+        graph.add_loop(1, n - 2, invert(gt[1]) @ gt[n - 2], _strong_info())
+        graph.update()
+        assert graph.stats.loop_factors == 2
+        assert graph.drift_proven == (refute_loops == 2)
+        out[refute_loops] = ate(graph.estimates())
+        if refute_loops:
+            # every anchor, the earlier ones too, loosens with the path now: none is left at the floor
+            assert min(a[2][3] for a in graph._anchors) > GraphConfig().anchor_white_min_m
+            graph.add_keyframe(odom[-1] @ invert(odom[-2]) @ odom[-1])
+            assert not graph._anchor_sigmas()[1], "later keyframes get a drifting input's anchors too"
+    # held by the drift-free anchors, the middle of the square stays near the input (0.44 of
+    # 0.48 m); refuted, it is straightened as a drifting input's is (0.22 m)
+    assert out[0] > 0.8 * ate(odom), (ate(odom), out)
+    assert out[2] < 0.6 * out[0], (ate(odom), out)
+
+
 def test_an_agreed_revisit_skips_the_same_revisits_next_attempts_but_never_a_local_loop():
     from dsmnet_ros.pipeline.loops import LoopDetector
 

@@ -603,6 +603,7 @@ class RefinerNode(Node):
             "graph.refuse_deferred_windows": c.refuse_deferred_windows,
             "graph.refused_when_idle": c.refused_when_idle,
             "graph.loops_skipped": c.loops_skipped, "graph.glitches_dropped": c.glitches_dropped,
+            "graph.drift_refuted": c.drift_refuted,
             "window_latency_p50_s": float(np.percentile(latencies, 50)) if len(latencies) else 0.0,
             "window_latency_p95_s": float(np.percentile(latencies, 95)) if len(latencies) else 0.0,
             "cloud_callback_p50_ms": float(np.percentile(callbacks_ms, 50)) if len(callbacks_ms) else 0.0,

@@ -127,6 +127,9 @@ class Counters:
     #: keyframes whose input was a glitch (out and back within one keyframe), dropped for the motion
     #: across it
     glitches_dropped: int = 0
+    #: times loop closures refuted an input taken for drift-free (graph.anchor_white_refute_*):
+    #: its anchors were loosened like a drifting input's
+    drift_refuted: int = 0
     #: loop attempts skipped after an agreed loop on the same stretch (graph.loop_agreed_skip_keyframes)
     loops_skipped: int = 0
     #: windows that left moved keyframes for later because the worker was behind
@@ -1178,7 +1181,13 @@ class RefinerCore:
             self._event("loop", f"loop closure: keyframe {loop.new} -> {loop.old} "
                         f"({loop.inlier_ratio:.0%} inliers, residual {loop.residual_m * 1e3:.1f} mm)")
             kept = len(self.graph.stats.loops)
+            proven = self.graph.drift_proven
             self.graph.update()
+            if self.graph.drift_proven and not proven:
+                self.counters.drift_refuted += 1
+                self._event("anchors", f"loop closures up to keyframe {loop.new} measured the input far off "
+                            "where it had been taken for drift-free (graph.anchor_white_refute_*): its anchors "
+                            "now loosen with the path, the earlier ones too")
             added = self.graph.stats.loops[kept:]
             if added and added[-1].prior_error <= self.config.graph.loop_agreed_error:
                 self.loops.note_agreed(loop.old, loop.new)

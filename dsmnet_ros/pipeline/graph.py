@@ -216,6 +216,10 @@ class PoseGraph:
         # keyframe j: (factor index, i, T_i_j, the scan's own clamped information) of its relocation
         self._relocation_factor: dict[int, tuple[int, int, np.ndarray, np.ndarray]] = {}
         self._white = False  # the input was recognised as drift-free
+        # loop closures refuted that (anchor_white_refute_*): drifting anchors from then on
+        self._drift_proven = False
+        self._refuting_loops = 0  # accepted loops that measured a drift-free input far off
+        self._path_at: list[float] = []  # per keyframe: the odometry path length up to it (m)
         # the last 4 x anchor_white_min_samples keyframes, in order: whether the gate found the
         # input fitting better than the registration
         self._gated: collections.deque[bool] = collections.deque(maxlen=4 * config.anchor_white_min_samples)
@@ -305,6 +309,7 @@ class PoseGraph:
         self._segment.append(segment)
         self._cov.append(None if covariance is None else np.asarray(covariance, dtype=np.float64).reshape(6, 6))
         self._odom_sigmas.append(None if index == 0 else np.asarray(sig, dtype=np.float64))
+        self._path_at.append(self._path_m)
         self.stats.keyframes += 1
         return index
 
@@ -360,22 +365,78 @@ class PoseGraph:
         registrations must not walk away from it.
         """
         c = self.config
-        rate_t, rate_deg = self.drift_rates()
-        sigma_t = c.anchor_sigma_m + rate_t * self._path_m
-        sigma_r = np.radians(c.anchor_sigma_deg + rate_deg * self._path_m)
-        # a heading that drifts by rate_deg per metre moves the position by its integral, which
-        # grows with the square of the path: the translation anchors loosen that fast too
-        sigma_t += c.anchor_heading_lever * np.radians(rate_deg) * self._path_m ** 2 / 2.0
+        sigmas = self._drift_sigmas(self._path_m, *self.drift_rates())
+        sigma_r, sigma_t = float(sigmas[0]), float(sigmas[3])
         jitter = self.input_jitter
         if jitter is None and self._gated_precise():
             # the input fits the scans better than the registrations on most keyframes: too
             # precise for its step errors to be measured; anchored at the floor
             jitter = (0.0, 0.0)
+        if self._drift_proven:
+            jitter = None  # loop closures measured its drift (_refutes_white)
         if jitter is not None:
             jitter_t, jitter_r = jitter
             sigma_t = min(sigma_t, max(c.anchor_white_min_m, c.anchor_white_sigma_factor * jitter_t))
             sigma_r = min(sigma_r, max(np.radians(c.anchor_white_min_deg), c.anchor_white_sigma_factor * jitter_r))
         return np.array([sigma_r] * 3 + [sigma_t] * 3), jitter is not None
+
+    def _drift_sigmas(self, path_m: float, rate_t: float, rate_deg: float) -> np.ndarray:
+        """(6,) sigmas of a drifting input's anchor ``path_m`` metres along the path."""
+        c = self.config
+        sigma_t = c.anchor_sigma_m + rate_t * path_m
+        sigma_r = np.radians(c.anchor_sigma_deg + rate_deg * path_m)
+        # a heading that drifts by rate_deg per metre moves the position by its integral, which
+        # grows with the square of the path: the translation anchors loosen that fast too
+        sigma_t += c.anchor_heading_lever * np.radians(rate_deg) * path_m ** 2 / 2.0
+        return np.array([sigma_r] * 3 + [sigma_t] * 3)
+
+    def _refutes_white(self, loop: LoopFactor) -> bool:
+        """Whether an accepted loop closure measures a drift-free input far off
+        (``anchor_white_refute_*``): its relative pose against the input's between the same two
+        keyframes (one input segment, neither dropped). A drift-free input is right on average
+        everywhere, so a revisit finds it off by its per-pose noise; a drifting one is off by
+        what it drifted between the visits. The drift test of the step errors cannot tell a
+        drifting input from white registration noise once the keyframes are irregular (every
+        other cloud dropped by a node that falls behind: KISS-ICP on the revisiting street drive
+        was taken for drift-free, its anchors then held each lap where it had drifted, ATE
+        0.16 -> 0.86 m)."""
+        c = self.config
+        if (not self._white or c.anchor_white_refute_loops <= 0 or not self.same_segment(loop.old, loop.new)
+                or loop.old in self._dropped or loop.new in self._dropped):
+            return False
+        white = [a[2] for a in self._anchors if a[3] == c.anchor_white_kernel_k]
+        if not white:
+            return False
+        sigma_r, sigma_t = float(white[-1][0]), float(white[-1][3])
+        T_input = invert(self.T_input(loop.old)) @ self.T_input(loop.new)
+        xi = np.asarray(_gtsam().Pose3.Logmap(pose3(invert(T_input) @ loop.T_old_new))).reshape(6)
+        off_m, off_rad = float(np.linalg.norm(xi[3:])), float(np.linalg.norm(xi[:3]))
+        return (off_m > max(c.anchor_white_refute_m, c.anchor_white_refute_sigmas * sigma_t)
+                or off_rad > max(np.radians(c.anchor_white_refute_deg), c.anchor_white_refute_sigmas * sigma_r))
+
+    def _revoke_white(self) -> None:
+        """Loop closures refuted the drift-free input: every drift-free anchor is replaced by a
+        drifting input's (sigmas growing with its keyframe's path, at the drift rates now), and
+        later anchors are drifting ones too."""
+        self._white = False
+        self._drift_proven = True
+        rates = self.drift_rates()
+        white_k = self.config.anchor_white_kernel_k
+        old = self._anchors
+        self._anchors = [a for a in old if a[3] != white_k]
+        self._anchor_arrays = None
+        remove = []
+        for index, T_input, _, k, factor_index, segment in old:
+            if k == white_k:
+                remove.append(factor_index)
+                self._add_anchor(index, T_input, self._drift_sigmas(self._path_at[index], *rates), white=False,
+                                 segment=segment)
+        self._hand_over(remove, iterations=self.config.loop_iterations)
+
+    @property
+    def drift_proven(self) -> bool:
+        """Whether loop closures refuted a drift-free input (``anchor_white_refute_*``)."""
+        return self._drift_proven
 
     def note_registration(self, j: int, *, gated: bool) -> None:
         """Record whether the quality gate found keyframe ``j``'s input pose fitting its window
@@ -819,7 +880,11 @@ class PoseGraph:
             else:
                 self.stats.loop_factors += 1
                 self.stats.loops.append(loop)
+                if self._refutes_white(loop):
+                    self._refuting_loops += 1
         self._pending_loops = []
+        if self._white and 0 < self.config.anchor_white_refute_loops <= self._refuting_loops:
+            self._revoke_white()
 
     def _refresh(self) -> None:
         """Every estimate from iSAM2 in one vectorised read (gtsam orders 'x' keys by index)."""

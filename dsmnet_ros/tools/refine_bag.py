@@ -360,7 +360,7 @@ def refine_bag(in_path: str | os.PathLike[str], out_path: str | os.PathLike[str]
                      "gate_rejected": counters.gate_rejected, "loop_closures": counters.loop_closures,
                      "loops_rejected": counters.loops_rejected, "refused_keyframes": counters.refused_keyframes,
                      "relocations": counters.relocations, "loops_skipped": counters.loops_skipped,
-                     "glitches_dropped": counters.glitches_dropped}
+                     "glitches_dropped": counters.glitches_dropped, "drift_refuted": counters.drift_refuted}
     summary.bad_point_times = session.bad_point_times
     summary.deskewed = counters.deskewed
     choice = session.profile_choice
@@ -495,7 +495,9 @@ def run(args: argparse.Namespace) -> int:
               f"({g['loops_rejected']} removed as inconsistent, {g['loops_skipped']} attempts skipped on "
               f"agreed stretches), {g['refused_keyframes']} keyframes re-fused, "
               f"{g['relocations']} re-localised after a jump of the input, "
-              f"{g.get('glitches_dropped', 0)} glitches of the input dropped")
+              f"{g.get('glitches_dropped', 0)} glitches of the input dropped"
+              + (", the input's drift-free anchors loosened after loop closures measured it far off"
+                 if g.get("drift_refuted") else ""))
     if summary.bad_point_times:
         print(f"refine-bag: {summary.bad_point_times} clouds with an unusable per-point time field: kept, "
               "not deskewed")
