@@ -99,6 +99,34 @@ def test_clouds_the_transport_dropped_itself_are_not_counted_again_as_transport_
         raise AssertionError("an unknown stream name was accepted")
 
 
+def test_a_long_run_of_clouds_the_transport_dropped_is_not_a_jump_ahead():
+    """A worker behind its input drops the oldest queued clouds for seconds on end (queue_full,
+    noted with note_skipped): the next cloud taken is more than 20 periods after the last cloud
+    the core saw, but the noted stamps fill the gap, so it is the stream going on, not a stamp
+    far ahead of it (the 10-minute node run dropped a good cloud after each such run as
+    'ahead of the stream'). An unnoted gap that long still is held as ahead."""
+    core, capture = _passthrough_core(80, 300)
+    s, T, clouds = capture.stamps_ns, capture.T_odom_sensor, capture.clouds_sensor
+    assert s[1] - s[0] == 100 * MS
+    for i in range(80):
+        core.add_odometry(s[i], T[i])
+    for i in range(10):
+        core.add_cloud(s[i], clouds[i])
+    for i in range(10, 35):  # 2.5 s of clouds dropped by the transport, each noted
+        core.note_skipped("cloud", s[i])
+    for i in range(35, 45):
+        core.add_cloud(s[i], clouds[i])
+    drops = core.counters.drops
+    assert drops.get("bad_stamp", 0) == 0 and drops.get("transport_gap", 0) == 0, drops
+    assert core.counters.frames_in == 20 and core._skipped_ns["cloud"] == []
+    for i in (46, 47, 49):  # a gap noted but for one cloud (48): that one was lost in transport
+        core.note_skipped("cloud", s[i])
+    core.add_cloud(s[50], clouds[50])
+    assert core.counters.drops.get("transport_gap", 0) == 2, core.counters.drops  # 45 and 48
+    core.add_cloud(s[75], clouds[75])  # 2.5 s on, nothing noted: held as ahead
+    assert core.counters.drops.get("bad_stamp", 0) == 1, core.counters.drops
+
+
 def test_content_drops_leave_no_transport_gap_and_odometry_must_be_a_rigid_pose():
     """A cloud with no finite points, an odometry pose with NaNs or with a block that is not a
     rotation: each is dropped for what it holds and counted once, not again as a gap."""

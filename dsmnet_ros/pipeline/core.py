@@ -514,6 +514,13 @@ class RefinerCore:
         or to the stream's start), then True. See :mod:`dsmnet_ros.pipeline.stream_time`."""
         clock = self._stream_clocks[what]
         clock.jump_back_ns = int(self.config.sync.time_jump_back_s * 1e9)
+        skipped = self._skipped_ns[what]
+        # messages the transport dropped and noted (queue_full) are the stream going on: the
+        # newest of them before this stamp is where the stream was, so that seconds of them (a
+        # worker behind its input) are not a jump ahead; gaps between them are still counted
+        seen = sorted({newest_ns, *(s for s in skipped if newest_ns < s < stamp_ns)}) if newest_ns is not None else []
+        if seen:
+            newest_ns = seen[-1]
         verdict = clock.judge(stamp_ns, newest_ns, use_own_newest=False)
         if verdict.kind == "ahead":
             self._drop("bad_stamp", f"{what} with stamp {stamp_ns} ns dropped: "
@@ -545,12 +552,12 @@ class RefinerCore:
                 self._drop("out_of_order", f"{what} at {stamp_ns} ns is from before the loop "
                            f"({ahead_ns / 1e9:.3f} s ahead of the other stream)")
                 return False
-        skipped = self._skipped_ns[what]
         missing = verdict.missing
+        if verdict.kind == "ok" and verdict.period_ns > 0:
+            period = verdict.period_ns
+            missing += sum(max(int(round((b - a) / period)) - 1, 0) for a, b in zip(seen, seen[1:])
+                           if b - a > stream_time.GAP_PERIODS * period)
         if skipped:
-            if verdict.kind == "ok" and missing and newest_ns is not None:
-                # the transport's own drops in this gap are counted already (e.g. queue_full)
-                missing = max(missing - sum(1 for s in skipped if newest_ns < s < stamp_ns), 0)
             skipped[:] = [s for s in skipped if s > stamp_ns] if verdict.kind != "loop" else []
         if verdict.kind == "loop":
             self._newest_before_loop = {"cloud": self._newest_cloud_ns, "odometry": self._newest_odom_ns}
