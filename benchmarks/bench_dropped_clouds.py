@@ -27,13 +27,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO))
 
-from street_drive import PERIOD_NS, load_drive  # noqa: E402
+from street_drive import load_drive  # noqa: E402
 
 
 def run(laps: int, drop: float, burst: int, seed: int, params: dict[str, object]) -> dict[str, object]:
     """One offline run; returns its figures."""
     from dsmnet_ros.config import RefinerConfig, apply_flat
-    from dsmnet_ros.eval.metrics import ate_rmse
     from dsmnet_ros.pipeline.records import CloudRecord, OdometryRecord
     from dsmnet_ros.pipeline.session import RefinerSession
 
@@ -58,16 +57,9 @@ def run(laps: int, drop: float, burst: int, seed: int, params: dict[str, object]
     session.flush()
     wall_s = time.perf_counter() - t0
     stamps, refined = session.trajectory()
-    k = (stamps - drive.frame(0, D)[0]) // PERIOD_NS
-    truth = drive.T_world_sensor_gt[k % drive.n]
-    odom = np.stack([drive.frame(int(i), D)[2] for i in k])
-    lap = k // drive.n
-    by_lap = [[int(m), round(ate_rmse(odom[lap == m], truth[lap == m]), 3),
-               round(ate_rmse(refined[lap == m], truth[lap == m]), 3)] for m in np.unique(lap)]
     c = session.counters()
     return {"drop": drop, "burst": burst, "seed": seed, "clouds": laps * drive.n, "dropped": dropped,
-            "keyframes": len(k), "ate_input_m": round(ate_rmse(odom, truth), 3),
-            "ate_refined_m": round(ate_rmse(refined, truth), 3), "by_lap_input_refined_m": by_lap,
+            **drive.score_trajectory(stamps, refined, D),
             "loop_closures": c.loop_closures, "drift_refuted": c.drift_refuted, "wall_s": round(wall_s, 1)}
 
 

@@ -38,7 +38,6 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO))
 
-from street_drive import PERIOD_NS as PERIOD_NS_STREAM  # noqa: E402
 from street_drive import StreetDrive, load_drive  # noqa: E402
 
 PERIOD_S = 0.1
@@ -75,22 +74,12 @@ def _trajectory(path: object, drive: StreetDrive, D: np.ndarray, out: Path) -> d
     if path is None or not getattr(path, "poses", None):
         return None
     import msgs_adapters as ma
-    from dsmnet_ros.eval.metrics import ate_rmse
     from dsmnet_ros.io.trajectory import write_tum
 
     stamps = np.array([ma.stamp_ns_from_header(p.header) for p in path.poses], dtype=np.int64)
     refined = np.stack([ma.T_from_pose(p.pose) for p in path.poses])
-    k = (stamps - drive.frame(0, D)[0]) // PERIOD_NS_STREAM
-    truth = drive.T_world_sensor_gt[k % drive.n]
-    odom = np.stack([drive.frame(int(i), D)[2] for i in k])
-    laps = k // drive.n
     write_tum(out.with_suffix(".path.tum"), stamps, refined)
-    by_lap = []
-    for lap in np.unique(laps):
-        sel = laps == lap
-        by_lap.append([int(lap), round(ate_rmse(odom[sel], truth[sel]), 3), round(ate_rmse(refined[sel], truth[sel]), 3)])
-    return {"keyframes": len(k), "ate_input_m": round(ate_rmse(odom, truth), 3),
-            "ate_refined_m": round(ate_rmse(refined, truth), 3), "by_lap_input_refined_m": by_lap}
+    return drive.score_trajectory(stamps, refined, D)
 
 
 def _trajectory_lines(traj: dict | None) -> list[str]:

@@ -53,6 +53,21 @@ class StreetDrive:
         return (1_700_000_000_000_000_000 + k * PERIOD_NS, self.clouds[i],
                 np.linalg.matrix_power(D, lap) @ self.T_odom_sensor[i])
 
+    def score_trajectory(self, stamps_ns: np.ndarray, T_refined: np.ndarray, D: np.ndarray) -> dict[str, object]:
+        """ATE (m, no alignment) of refined keyframe poses at streamed stamps ``stamps_ns`` and of
+        the input odometry at the same stamps, against the truth, over all and lap by lap
+        (``by_lap_input_refined_m``: [lap, input, refined] rows)."""
+        from dsmnet_ros.eval.metrics import ate_rmse
+
+        k = (np.asarray(stamps_ns, dtype=np.int64) - self.frame(0, D)[0]) // PERIOD_NS
+        truth = self.T_world_sensor_gt[k % self.n]
+        odom = np.stack([self.frame(int(i), D)[2] for i in k])
+        laps = k // self.n
+        by_lap = [[int(m), round(ate_rmse(odom[laps == m], truth[laps == m]), 3),
+                   round(ate_rmse(T_refined[laps == m], truth[laps == m]), 3)] for m in np.unique(laps)]
+        return {"keyframes": len(k), "ate_input_m": round(ate_rmse(odom, truth), 3),
+                "ate_refined_m": round(ate_rmse(T_refined, truth), 3), "by_lap_input_refined_m": by_lap}
+
 
 def load_drive(n_frames: int = 200, *, verbose: bool = True) -> StreetDrive:
     cache = Path(tempfile.gettempdir()) / f"dsmnet_street_drive_{n_frames}.npz"
