@@ -380,6 +380,11 @@ class PoseGraph:
             sigma_r = min(sigma_r, max(np.radians(c.anchor_white_min_deg), c.anchor_white_sigma_factor * jitter_r))
         return np.array([sigma_r] * 3 + [sigma_t] * 3), jitter is not None
 
+    def _is_white(self, anchor: tuple) -> bool:
+        """Whether an entry of ``_anchors`` is a drift-free input's anchor: told by its kernel
+        width (``anchor_white_kernel_k``; with both widths set equal, every anchor counts)."""
+        return anchor[3] == self.config.anchor_white_kernel_k
+
     def _drift_sigmas(self, path_m: float, rate_t: float, rate_deg: float) -> np.ndarray:
         """(6,) sigmas of a drifting input's anchor ``path_m`` metres along the path."""
         c = self.config
@@ -404,10 +409,10 @@ class PoseGraph:
         if (not self._white or c.anchor_white_refute_loops <= 0 or not self.same_segment(loop.old, loop.new)
                 or loop.old in self._dropped or loop.new in self._dropped):
             return False
-        white = [a[2] for a in self._anchors if a[3] == c.anchor_white_kernel_k]
-        if not white:
+        newest = next((a[2] for a in reversed(self._anchors) if self._is_white(a)), None)
+        if newest is None:
             return False
-        sigma_r, sigma_t = float(white[-1][0]), float(white[-1][3])
+        sigma_r, sigma_t = float(newest[0]), float(newest[3])
         T_input = invert(self.T_input(loop.old)) @ self.T_input(loop.new)
         xi = np.asarray(_gtsam().Pose3.Logmap(pose3(invert(T_input) @ loop.T_old_new))).reshape(6)
         off_m, off_rad = float(np.linalg.norm(xi[3:])), float(np.linalg.norm(xi[:3]))
@@ -421,16 +426,15 @@ class PoseGraph:
         self._white = False
         self._drift_proven = True
         rates = self.drift_rates()
-        white_k = self.config.anchor_white_kernel_k
         old = self._anchors
-        self._anchors = [a for a in old if a[3] != white_k]
+        self._anchors = [a for a in old if not self._is_white(a)]
         self._anchor_arrays = None
         remove = []
-        for index, T_input, _, k, factor_index, segment in old:
-            if k == white_k:
-                remove.append(factor_index)
-                self._add_anchor(index, T_input, self._drift_sigmas(self._path_at[index], *rates), white=False,
-                                 segment=segment)
+        for anchor in filter(self._is_white, old):
+            index, T_input, _, _, factor_index, segment = anchor
+            remove.append(factor_index)
+            self._add_anchor(index, T_input, self._drift_sigmas(self._path_at[index], *rates), white=False,
+                             segment=segment)
         self._hand_over(remove, iterations=self.config.loop_iterations)
 
     @property
@@ -741,11 +745,11 @@ class PoseGraph:
         old = self._anchors
         self._anchors = [a for a in old if a[0] < j]
         self._anchor_arrays = None
-        for index, _, sigmas, k, factor_index, _ in old:
+        for anchor in old:
+            index, _, sigmas, _, factor_index, _ = anchor
             if index >= j:
                 remove.append(factor_index)
-                self._add_anchor(index, self._T_odom[index], sigmas, white=k == self.config.anchor_white_kernel_k,
-                                 segment=segment)
+                self._add_anchor(index, self._T_odom[index], sigmas, white=self._is_white(anchor), segment=segment)
         for index in range(j, len(self._segment)):
             self._segment[index] = segment
         if back is None:
